@@ -1,0 +1,89 @@
+"""Configuration read and validated in one place (as Klipper does): a TOML file, then dotted
+command-line overrides (`drive.sigma_mm=1.0`), validated by the daemon's pydantic model. A bad
+file fails at start-up with the file, the field and what is wrong."""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class ConfigError(ValueError):
+    pass
+
+
+class TlsConfig(BaseModel):
+    """Mutual TLS: our certificate and key, the private CA that signs the peer, and the name the
+    peer's certificate must carry (CERT_REQUIRED alone only proves "signed by our CA")."""
+
+    model_config = ConfigDict(extra="forbid")
+    cert_file: str
+    key_file: str
+    ca_file: str
+    peer_name: str
+
+
+class LinkConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    host: str = "127.0.0.1"
+    port: int = Field(default=5710, ge=0, le=65535)
+    tls: TlsConfig | None = None
+    link_timeout_s: float = Field(default=0.5, gt=0.0, le=60.0)
+    heartbeat_interval_s: float = Field(default=0.1, gt=0.0, le=10.0)
+
+
+def _set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node = data
+    for key in keys[:-1]:
+        node = node.setdefault(key, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {dotted}: {key} is not a section")
+    node[keys[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """`a.b=value` with value parsed as TOML (so 1.5, true, "x", [1, 2] work; bare words are
+    strings)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected key=value")
+    key, raw = text.split("=", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip(), value
+
+
+def load_config(
+    model: type[M],
+    path: str | os.PathLike[str] | None = None,
+    overrides: list[str] | dict[str, Any] | None = None,
+) -> M:
+    data: dict[str, Any] = {}
+    source = "defaults"
+    if path is not None:
+        source = str(path)
+        try:
+            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise ConfigError(f"cannot read config {path}: {exc.strerror}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    items = overrides.items() if isinstance(overrides, dict) else map(parse_override, overrides or [])
+    for key, value in items:
+        _set_dotted(data, key, value)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        lines = [
+            f"  {'.'.join(str(p) for p in err['loc']) or '(top)'}: {err['msg']}"
+            for err in exc.errors()
+        ]
+        raise ConfigError(f"invalid configuration ({source}):\n" + "\n".join(lines)) from exc

@@ -1,0 +1,38 @@
+"""structlog set-up, one place for both daemons and the tools: JSON lines for daemons (journald
+and log shippers parse them), human-readable console output for interactive tools."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Literal
+
+import structlog
+
+
+def configure_logging(
+    fmt: Literal["json", "console"] = "json", level: str = "info", stream=None
+) -> None:
+    stream = stream or sys.stderr
+    renderer = (
+        structlog.processors.JSONRenderer()
+        if fmt == "json"
+        else structlog.dev.ConsoleRenderer(colors=False)
+    )
+    structlog.configure(
+        processors=[
+            structlog.contextvars.merge_contextvars,
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            structlog.processors.StackInfoRenderer(),
+            structlog.processors.format_exc_info,
+            renderer,
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(
+            logging.getLevelNamesMapping()[level.upper()]
+        ),
+        logger_factory=structlog.PrintLoggerFactory(file=stream),
+        cache_logger_on_first_use=False,
+    )
+    # libraries (pymodbus, asyncio) log through stdlib logging: route warnings to stderr
+    logging.basicConfig(level=logging.WARNING, stream=stream, format="%(name)s %(message)s")

@@ -1,0 +1,202 @@
+"""The slave's plant model: how far the carriage really moves for a commanded step.
+
+One library, used by the simulated drives (loopback mode) and by the analysis (`rcs analyze`).
+Per step: `u` displacement sent to the drive (mm, signed), `v` master velocity (mm/s, signed),
+`X` commanded cumulative position. The slave moves `d = det(u, v, X) + e`. The baseline is the
+paper's in-silico model (Equation 5): `det = u`, `e ~ N(0, sigma^2)`.
+
+`PlantSpec` is the plant *file* (JSON); `PlantSimulator` is the stateful per-run simulator the
+drives use; `deterministic_response` (vector.py) is the same physics for whole logs at once;
+`generate_steplog` (generate.py) writes synthetic step logs for tests and benchmarks. Effects
+compose in the order of issue 5's table: scale, stiction, step_saturation, velocity_lag on the
+sent step, then backlash on the cumulative position, then periodic; ar1 shapes the error.
+Noise: `sigma_mm` is the scale of the innovation η (its standard deviation when Gaussian);
+`noise_df` set makes η Student-t with that many degrees of freedom (heavy tails).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from firmware_shims.plant.effects import (
+    AR1,
+    EFFECT_ORDER,
+    EFFECT_TYPES,
+    PARAM_NAMES,
+    PER_STEP,
+    Backlash,
+    Effect,
+    Periodic,
+    Scale,
+    StepSaturation,
+    Stiction,
+    VelocityLag,
+    make_effect,
+    sort_effects,
+)
+from firmware_shims.plant.vector import RunLayout, deterministic_response, per_step
+
+__all__ = [
+    "AR1", "EFFECT_ORDER", "EFFECT_TYPES", "PARAM_NAMES", "Backlash", "Effect", "Periodic",
+    "PlantSimulator", "PlantSpec", "RunLayout", "Scale", "StepSaturation", "Stiction",
+    "VelocityLag", "baseline_plant", "default_plant", "deterministic_response", "load_plant",
+    "make_effect", "reference_robot_path", "sample_innovations", "simulate_runs",
+]
+
+
+class PlantSpec(BaseModel):
+    """A plant file. `effects` is empty for the paper's baseline."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    version: int = 1
+    sigma_mm: float = Field(default=0.0, ge=0.0, le=10.0)
+    noise_df: float | None = Field(default=None, gt=1.0, le=1000.0)
+    effects: list[Effect] = Field(default_factory=list)
+    description: str = ""
+    provenance: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("effects")
+    @classmethod
+    def _ordered(cls, v: list) -> list:
+        return sort_effects(list(v))
+
+    def effect(self, name: str) -> Any | None:
+        return next((e for e in self.effects if e.name == name), None)
+
+    @property
+    def phi(self) -> float:
+        ar = self.effect("ar1")
+        return float(ar.phi) if ar is not None else 0.0
+
+    def simulator(self, seed: int | None = None) -> PlantSimulator:
+        return PlantSimulator(self, seed)
+
+    def dump(self, path: str | os.PathLike[str]) -> None:
+        Path(path).write_text(self.model_dump_json(indent=2) + "\n", encoding="utf-8")
+
+
+def sample_innovations(rng: np.random.Generator, spec: PlantSpec, size: Any) -> np.ndarray:
+    """η draws: Gaussian of std `sigma_mm`, or Student-t of scale `sigma_mm`."""
+    if spec.noise_df is None:
+        return spec.sigma_mm * rng.standard_normal(size)
+    return spec.sigma_mm * rng.standard_t(spec.noise_df, size)
+
+
+class PlantSimulator:
+    """Stateful per-run simulation: `reset(start)` at the start of a run, then `step(u, v)`.
+
+    `position_mm` (actual) and `command_mm` (commanded cumulative X) are public: the simulated
+    drive reads them and, when a move is interrupted, rewrites both. A change of `command_mm`
+    made from outside shifts the internal backlash/periodic state by the same amount, so the
+    plant stays consistent with the drive's idea of where it was told to go."""
+
+    def __init__(self, spec: PlantSpec, seed: int | None = None) -> None:
+        self.spec = spec
+        self.rng = np.random.default_rng(seed)
+        self._steps = [e for e in spec.effects if e.name in PER_STEP]
+        self._backlash = spec.effect("backlash")
+        self._periodic = spec.effect("periodic")
+        self._phi = spec.phi
+        self.reset(0.0)
+
+    def reset(self, start_mm: float) -> None:
+        self.position_mm = float(start_mm)
+        self.command_mm = float(start_mm)
+        self._seen_command = self.command_mm
+        self._y = self.command_mm  # cumulative position after the per-step effects
+        self._z: float | None = None  # backlash output, engaged on the first move
+        self._e = 0.0  # last per-step error (ar1 state)
+
+    def _s(self, x: float) -> float:
+        p = self._periodic
+        if p is None:
+            return x
+        return x + p.amplitude_mm * math.sin(2.0 * math.pi * x / p.period_mm + p.phase_rad)
+
+    def step(self, u_mm: float, v_mm_s: float) -> float:
+        """Return the slave's actual displacement for a sent step `u_mm` at velocity `v_mm_s`."""
+        if self.command_mm != self._seen_command:  # rewritten by the drive (interrupted move)
+            shift = self.command_mm - self._seen_command
+            self._y += shift
+            if self._z is not None:
+                self._z += shift
+        if not u_mm:
+            self._seen_command = self.command_mm
+            self._e *= self._phi  # a zero step carries no innovation: the ar1 error decays
+            return 0.0
+        du = float(per_step(np.array([u_mm]), np.array([v_mm_s]), self._steps)[0])
+        y0 = self._y
+        self._y += du
+        if self._backlash is not None and self._backlash.gap_mm > 0:
+            h = 0.5 * self._backlash.gap_mm
+            if self._z is None:
+                self._z = y0 - math.copysign(h, u_mm)
+            z0 = self._z
+            self._z = min(max(z0, self._y - h), self._y + h)
+            z1 = self._z
+        else:
+            z0, z1 = y0, self._y
+        det = self._s(z1) - self._s(z0)
+        eta = float(sample_innovations(self.rng, self.spec, None)) if self.spec.sigma_mm else 0.0
+        self._e = self._phi * self._e + eta
+        d = det + self._e
+        self.command_mm += u_mm
+        self._seen_command = self.command_mm
+        self.position_mm += d
+        return d
+
+
+def simulate_runs(
+    spec: PlantSpec,
+    u_mm: np.ndarray,
+    v_mm_s: np.ndarray,
+    start_mm: np.ndarray,
+    layout: RunLayout,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Actual displacements `d` for whole runs (vectorised twin of `PlantSimulator`)."""
+    from scipy.signal import lfilter
+
+    det = deterministic_response(u_mm, v_mm_s, start_mm, spec.effects, layout)
+    moving = np.asarray(u_mm) != 0
+    eta = np.where(moving, sample_innovations(rng, spec, det.size), 0.0)
+    phi = spec.phi
+    if phi:
+        # filter each run (zero steps carry η = 0, so the error decays over them, as in the
+        # stateful simulator)
+        idx = layout.padded
+        mask = np.arange(idx.shape[1])[None, :] < layout.length[:, None]
+        ep = np.where(mask, eta[idx], 0.0)
+        e = np.empty_like(eta)
+        e[idx[mask]] = lfilter([1.0], [1.0, -phi], ep, axis=1)[mask]
+        eta = np.where(moving, e, 0.0)
+    return det + eta
+
+
+def baseline_plant(sigma_mm: float) -> PlantSpec:
+    return PlantSpec(sigma_mm=sigma_mm, description=f"paper Eq. 5, sigma {sigma_mm} mm")
+
+
+def load_plant(path: str | os.PathLike[str]) -> PlantSpec:
+    try:
+        return PlantSpec.model_validate(json.loads(Path(path).read_text(encoding="utf-8")))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"cannot read plant file {path}: {exc}") from exc
+
+
+def reference_robot_path() -> Path:
+    return Path(str(resources.files(__name__).joinpath("reference_robot.json")))
+
+
+def default_plant() -> PlantSpec:
+    """The default robot of loopback mode: the reference robot calibrated by
+    `rcs analyze --paper` (see docs/analysis.md)."""
+    return load_plant(reference_robot_path())

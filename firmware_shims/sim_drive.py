@@ -1,0 +1,95 @@
+"""`SimDrive`: an in-process drive whose carriage follows a plant model over simulated time.
+
+The fast path for unit tests and for `rcs loopback --drive sim`; the register-level AZD-KD
+simulation on a pty is the faithful one. Motion time follows a trapezoidal speed profile.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+from firmware_shims.clock import Clock
+from firmware_shims.drive import Drive, DriveFault, DriveStats, MoveResult
+from firmware_shims.plant import PlantSpec
+from protocol.messages import AckReason, Axis
+
+
+def move_time_s(distance_mu: float, speed_mu_s: float, accel_mu_s2: float) -> float:
+    """Duration of a trapezoidal (or triangular) move from rest to rest."""
+    d = abs(distance_mu)
+    if d == 0.0:
+        return 0.0
+    if speed_mu_s * speed_mu_s / accel_mu_s2 <= d:
+        return d / speed_mu_s + speed_mu_s / accel_mu_s2
+    return 2.0 * math.sqrt(d / accel_mu_s2)
+
+
+class SimDrive(Drive):
+    def __init__(
+        self,
+        axis: Axis,
+        plant: PlantSpec,
+        *,
+        clock: Clock,
+        seed: int | None = None,
+        start_mu: float = 0.0,
+        accel_mu_s2: float = 200.0,
+        stroke_mu: tuple[float, float] = (-math.inf, math.inf),
+    ) -> None:
+        self.axis = axis
+        self.stats = DriveStats()
+        self.clock = clock
+        self.accel_mu_s2 = accel_mu_s2
+        self.stroke_mu = stroke_mu
+        self.sim = plant.simulator(seed)
+        self.sim.reset(start_mu)
+        self._stop = asyncio.Event()
+        self._alarm = 0
+
+    async def read_position_mu(self) -> float:
+        self.stats.requests += 1
+        return self.sim.position_mm
+
+    async def move_absolute(self, target_mu: float, speed_mu_s: float) -> MoveResult:
+        if self._alarm:
+            raise DriveFault(AckReason.DRIVE_ALARM, "alarm active", alarm_code=self._alarm,
+                             hint="reset the alarm first (rcs reset)")
+        if speed_mu_s <= 0:
+            raise DriveFault(AckReason.SPEED_OUT_OF_RANGE, f"speed {speed_mu_s}")
+        self.stats.moves += 1
+        self.stats.requests += 1
+        u = target_mu - self.sim.command_mm
+        start = self.sim.position_mm
+        duration = move_time_s(u, speed_mu_s, self.accel_mu_s2)
+        self._stop.clear()
+        t0 = self.clock.now()
+        stopped = False
+        if duration > 0:
+            try:
+                await asyncio.wait_for(self._stop.wait(), duration / self.clock.time_scale)
+                stopped = True
+            except TimeoutError:
+                pass
+        elapsed = self.clock.now() - t0
+        d = self.sim.step(u, speed_mu_s * math.copysign(1.0, u) if u else 0.0)
+        if stopped:
+            # the carriage stopped part-way; keep the plant's command in step with it
+            frac = min(1.0, elapsed / duration) if duration else 1.0
+            self.sim.position_mm = start + d * frac
+            self.sim.command_mm = self.sim.command_mm - u + u * frac
+            raise DriveFault(AckReason.STOPPED, "stopped during the move",
+                             position_mu=self.sim.position_mm)
+        lo, hi = self.stroke_mu
+        if not lo <= self.sim.position_mm <= hi:
+            self._alarm = 0x66  # travel beyond the stroke (hardware overtravel)
+            self.stats.alarms += 1
+            raise DriveFault(AckReason.DRIVE_ALARM, "travel beyond the stroke",
+                             alarm_code=self._alarm, position_mu=self.sim.position_mm)
+        return MoveResult(self.sim.position_mm, elapsed)
+
+    async def stop(self) -> None:
+        self._stop.set()
+
+    async def reset_alarm(self) -> None:
+        self._alarm = 0

@@ -1,0 +1,52 @@
+"""The master's configuration, validated in one place; each section's model lives with the
+object it configures."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from firmware_shims.config import LinkConfig
+from master_daemon.segmenter import SegmenterConfig
+
+
+class ProfileConfig(BaseModel):
+    """The scripted (simulated) operator of loopback mode."""
+
+    model_config = ConfigDict(extra="forbid")
+    backend: Literal["profile"] = "profile"
+    profile: Literal["uniform", "varying"] = "uniform"
+    distance_mm: float = Field(default=120.0, ge=-1000.0, le=1000.0)
+    velocity_mm_s: float = Field(default=10.0, gt=0.0, le=200.0)
+    steps_mm: tuple[float, float] = (3.0, 5.0)  # varying profile increments
+    pause_s: float = Field(default=0.4, ge=0.0)
+    seed: int = 0
+
+
+MotionConfig = ProfileConfig  # becomes a discriminated union as backends are added
+
+
+class ReconnectConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    initial_s: float = Field(default=0.05, gt=0.0)
+    max_s: float = Field(default=2.0, gt=0.0)
+    factor: float = Field(default=2.0, ge=1.0)
+    give_up_after_s: float | None = None  # None: keep trying (a daemon); loopback sets a bound
+
+
+class MasterConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    link: LinkConfig = LinkConfig()
+    reconnect: ReconnectConfig = ReconnectConfig()
+    time_scale: float = Field(default=1.0, gt=0.0, le=1000.0)  # simulated backends only
+    sample_rate_hz: float = Field(default=1000.0, gt=0.0, le=20000.0)
+    translation: SegmenterConfig = SegmenterConfig()
+    rotation: SegmenterConfig = SegmenterConfig(mode="varying", min_step_mm=0.5,
+                                                max_step_mm=45.0, speed_limit_mm_s=180.0)
+    motion: MotionConfig = ProfileConfig()
+    step_log: str | None = None  # CSV path; None: no log
+    run_id: int = Field(default=0, ge=0)
+    exit_when_done: bool = False  # scripted sources: exit once the profile is played and acked
+    log_format: Literal["json", "console"] = "json"
+    log_level: str = "info"

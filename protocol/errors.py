@@ -1,0 +1,40 @@
+"""Typed protocol violations: every rejection carries a machine-readable reason."""
+
+from __future__ import annotations
+
+import enum
+
+
+class Reason(enum.IntEnum):
+    """Why a frame or message was refused. Sent on the wire in `Error.reason`."""
+
+    BAD_MAGIC = 1
+    BAD_VERSION = 2
+    BAD_LENGTH = 3
+    FRAME_TOO_LARGE = 4
+    BAD_CRC = 5
+    UNKNOWN_TYPE = 6
+    BAD_FIELD = 7
+    BAD_STATE = 8
+    OUT_OF_ORDER = 9
+    BUSY = 10
+    BAD_SESSION = 11
+    TIMEOUT = 12
+    INTERNAL = 13
+
+
+class ProtocolError(Exception):
+    """A violation of the wire protocol; the connection that produced it must be closed."""
+
+    def __init__(self, reason: Reason, detail: str = "") -> None:
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason.name}: {detail}" if detail else reason.name)
+
+
+class LocalProtocolError(ProtocolError):
+    """We tried to send something the session state does not allow (a bug on our side)."""
+
+
+class RemoteProtocolError(ProtocolError):
+    """The peer sent something malformed or not allowed in the current state."""

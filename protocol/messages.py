@@ -1,0 +1,351 @@
+"""Wire messages: frozen pydantic models with validated ranges and units in field names.
+
+Units. Axis-generic fields use *machine units* (`_mu`, as LinuxCNC calls them): millimetres on
+the translation axis, degrees on the rotation axis. Axis-specific fields carry their own unit
+(`translation_mm`, `rotation_deg`). Durations are `_ms`/`_s`, forces `_n`.
+
+Every model lists its binary layout in `WIRE` (see `protocol.codec`); the order there is the
+order on the wire and is part of the protocol version.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Annotated, Any, ClassVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from protocol.codec import Layout
+from protocol.errors import Reason, RemoteProtocolError
+
+#: hard bounds checked on every frame, whatever the slave's configuration says (that is tighter)
+MAX_ABS_POSITION_MU = 100_000.0
+MAX_ABS_DELTA_MU = 360.0
+MAX_ABS_VELOCITY_MU_S = 10_000.0
+U32_MAX = 2**32 - 1
+U64_MAX = 2**64 - 1
+
+PositionMu = Annotated[float, Field(ge=-MAX_ABS_POSITION_MU, le=MAX_ABS_POSITION_MU)]
+DeltaMu = Annotated[float, Field(ge=-MAX_ABS_DELTA_MU, le=MAX_ABS_DELTA_MU)]
+VelocityMuS = Annotated[float, Field(ge=-MAX_ABS_VELOCITY_MU_S, le=MAX_ABS_VELOCITY_MU_S)]
+DurationMs = Annotated[float, Field(ge=0.0, le=3_600_000.0)]
+Text = Annotated[str, Field(max_length=512)]
+
+
+class Axis(enum.IntEnum):
+    TRANSLATION = 0  # mm
+    ROTATION = 1  # degrees
+
+
+class StepMode(enum.IntEnum):
+    UNIFORM = 0  # fixed step size (the paper's experiments)
+    VARYING = 1  # the operator's own increments
+
+
+class Role(enum.IntEnum):
+    MASTER = 0  # sends motion; one at a time
+    MONITOR = 1  # `rcs status` / `rcs reset`: status, stop and reset only
+
+
+class AckStatus(enum.IntEnum):
+    DONE = 0
+    REJECTED = 1  # refused before anything was written to the drive
+    FAULT = 2  # the drive faulted; the fault is latched until reset
+
+
+class AckReason(enum.IntEnum):
+    """Why a step was rejected or faulted (NONE for DONE)."""
+
+    NONE = 0
+    OUT_OF_LIMITS = 1
+    SPEED_OUT_OF_RANGE = 2
+    UNKNOWN_AXIS = 3
+    STEP_TOO_LARGE = 4
+    CLAMP_OPEN = 5
+    FAULT_LATCHED = 6
+    STOPPED = 7
+    LINK_LOST = 8
+    DRIVE_TIMEOUT = 20
+    DRIVE_CRC = 21
+    DRIVE_EXCEPTION = 22
+    DRIVE_ALARM = 23
+    POSITION_MISMATCH = 24
+    MOVE_TIMEOUT = 25
+    DRIVE_NOT_READY = 26
+    INTERNAL = 99
+
+
+class Message(BaseModel):
+    """Base of every wire message."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+    TYPE: ClassVar[int]
+    WIRE: ClassVar[tuple[tuple[str, str], ...]] = ()
+    _layout: ClassVar[Layout]
+
+    def encode_payload(self) -> bytes:
+        return self._layout.pack(self)
+
+    @classmethod
+    def decode_payload(cls, payload: bytes | memoryview) -> Message:
+        values = cls._layout.unpack(payload)
+        try:
+            return cls.model_validate(values)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"])
+            raise RemoteProtocolError(
+                Reason.BAD_FIELD, f"{cls.__name__}.{where}: {first['msg']}"
+            ) from exc
+
+
+class Hello(Message):
+    """Master → slave, first frame of a connection. The header's session id names the master
+    instance: a reconnect with the same id resumes its step ledger (duplicates are replayed)."""
+
+    TYPE: ClassVar[int] = 1
+    WIRE = (
+        ("role", "B"),
+        ("last_acked_seq", "Q"),
+        ("heartbeat_interval_ms", "I"),
+        ("software", "s"),
+    )
+    role: Role = Role.MASTER
+    last_acked_seq: int = Field(default=0, ge=0, le=U64_MAX)
+    heartbeat_interval_ms: int = Field(default=100, ge=1, le=60_000)
+    software: Text = ""
+
+
+class HelloAck(Message):
+    """Slave → master: where the slave is, what it last executed, its limits and model."""
+
+    TYPE: ClassVar[int] = 2
+    WIRE = (
+        ("resumed", "?"),
+        ("last_executed_seq", "Q"),
+        ("translation_mm", "d"),
+        ("translation_target_mm", "d"),
+        ("rotation_deg", "d"),
+        ("rotation_target_deg", "d"),
+        ("translation_min_mm", "d"),
+        ("translation_max_mm", "d"),
+        ("max_step_mm", "d"),
+        ("max_speed_mm_s", "d"),
+        ("link_timeout_ms", "I"),
+        ("clamp_closed", "?"),
+        ("fault", "?"),
+        ("model_id", "s"),
+    )
+    resumed: bool
+    last_executed_seq: int = Field(ge=0, le=U64_MAX)
+    translation_mm: PositionMu
+    translation_target_mm: PositionMu
+    rotation_deg: PositionMu
+    rotation_target_deg: PositionMu
+    translation_min_mm: PositionMu
+    translation_max_mm: PositionMu
+    max_step_mm: float = Field(gt=0.0, le=MAX_ABS_DELTA_MU)
+    max_speed_mm_s: float = Field(gt=0.0, le=MAX_ABS_VELOCITY_MU_S)
+    link_timeout_ms: int = Field(ge=1, le=600_000)
+    clamp_closed: bool = True
+    fault: bool = False
+    model_id: Text = ""
+
+
+class Step(Message):
+    """Master → slave: one discrete move. `target_mu` is the running sum of commanded deltas, so a
+    repeated step (same sequence number) is recognisably the same move."""
+
+    TYPE: ClassVar[int] = 3
+    WIRE = (
+        ("axis", "B"),
+        ("mode", "B"),
+        ("delta_mu", "d"),
+        ("target_mu", "d"),
+        ("master_v_mu_s", "d"),
+        ("master_mu", "d"),
+    )
+    axis: Axis
+    mode: StepMode = StepMode.UNIFORM
+    delta_mu: DeltaMu
+    target_mu: PositionMu
+    master_v_mu_s: VelocityMuS = 0.0
+    master_mu: PositionMu = 0.0  # the knob's own position (for the step log), not a command
+
+
+class StepAck(Message):
+    """Slave → master, after the drive reported completion (or refused/faulted)."""
+
+    TYPE: ClassVar[int] = 4
+    WIRE = (
+        ("axis", "B"),
+        ("status", "B"),
+        ("reason", "B"),
+        ("alarm_code", "H"),
+        ("cmd_delta_mu", "d"),
+        ("sent_delta_mu", "d"),
+        ("target_mu", "d"),
+        ("slave_before_mu", "d"),
+        ("slave_after_mu", "d"),
+        ("compensate_ms", "d"),
+        ("move_ms", "d"),
+        ("total_ms", "d"),
+        ("force_n", "o"),
+        ("force_age_ms", "o"),
+        ("detail", "s"),
+    )
+    axis: Axis
+    status: AckStatus
+    reason: AckReason = AckReason.NONE
+    alarm_code: int = Field(default=0, ge=0, le=0xFFFF)
+    cmd_delta_mu: DeltaMu
+    sent_delta_mu: DeltaMu = 0.0
+    target_mu: PositionMu
+    slave_before_mu: PositionMu
+    slave_after_mu: PositionMu
+    compensate_ms: DurationMs = 0.0
+    move_ms: DurationMs = 0.0
+    total_ms: DurationMs = 0.0
+    force_n: float | None = Field(default=None, ge=-1000.0, le=1000.0)
+    force_age_ms: float | None = Field(default=None, ge=0.0)
+    detail: Text = ""
+
+
+class Heartbeat(Message):
+    TYPE: ClassVar[int] = 5
+    WIRE = (("sent_ns", "Q"),)
+    sent_ns: int = Field(ge=0, le=U64_MAX)  # sender's monotonic clock, echoed for RTT
+
+
+class HeartbeatAck(Message):
+    TYPE: ClassVar[int] = 6
+    WIRE = (("sent_ns", "Q"), ("busy", "?"), ("fault", "?"))
+    sent_ns: int = Field(ge=0, le=U64_MAX)
+    busy: bool = False
+    fault: bool = False
+
+
+class Stop(Message):
+    """Halt every axis now (operator stop, master shutting down, monitor e-stop)."""
+
+    TYPE: ClassVar[int] = 7
+    WIRE = (("reason", "s"),)
+    reason: Text = ""
+
+
+class StatusRequest(Message):
+    TYPE: ClassVar[int] = 8
+
+
+class Status(Message):
+    """Slave state for `rcs status`; `extra_json` carries backend statistics (bus, force)."""
+
+    TYPE: ClassVar[int] = 9
+    WIRE = (
+        ("translation_mm", "d"),
+        ("rotation_deg", "d"),
+        ("fault_reason", "B"),
+        ("alarm_code", "H"),
+        ("clamp_closed", "?"),
+        ("master_connected", "?"),
+        ("steps_done", "Q"),
+        ("steps_rejected", "Q"),
+        ("steps_fault", "Q"),
+        ("steps_replayed", "Q"),
+        ("frames_rejected", "Q"),
+        ("deadman_trips", "Q"),
+        ("uptime_s", "d"),
+        ("force_n", "o"),
+        ("force_age_ms", "o"),
+        ("state", "s"),
+        ("model_id", "s"),
+        ("fault_detail", "s"),
+        ("extra_json", "s"),
+    )
+    translation_mm: PositionMu
+    rotation_deg: PositionMu
+    fault_reason: AckReason = AckReason.NONE
+    alarm_code: int = Field(default=0, ge=0, le=0xFFFF)
+    clamp_closed: bool = True
+    master_connected: bool = False
+    steps_done: int = Field(default=0, ge=0, le=U64_MAX)
+    steps_rejected: int = Field(default=0, ge=0, le=U64_MAX)
+    steps_fault: int = Field(default=0, ge=0, le=U64_MAX)
+    steps_replayed: int = Field(default=0, ge=0, le=U64_MAX)
+    frames_rejected: int = Field(default=0, ge=0, le=U64_MAX)
+    deadman_trips: int = Field(default=0, ge=0, le=U64_MAX)
+    uptime_s: float = Field(default=0.0, ge=0.0)
+    force_n: float | None = Field(default=None, ge=-1000.0, le=1000.0)
+    force_age_ms: float | None = Field(default=None, ge=0.0)
+    state: Text = ""
+    model_id: Text = ""
+    fault_detail: Text = ""
+    extra_json: Annotated[str, Field(max_length=1500)] = "{}"
+
+
+class Error(Message):
+    """Sent before closing a connection that violated the protocol (or a second master)."""
+
+    TYPE: ClassVar[int] = 10
+    WIRE = (("reason", "B"), ("detail", "s"))
+    reason: Reason
+    detail: Text = ""
+
+
+class Clamp(Message):
+    """Master → slave: open or close the tool clamp. Sequenced and acknowledged like a step."""
+
+    TYPE: ClassVar[int] = 11
+    WIRE = (("closed", "?"),)
+    closed: bool
+
+
+class ClampAck(Message):
+    TYPE: ClassVar[int] = 12
+    WIRE = (("closed", "?"), ("status", "B"), ("reason", "B"), ("detail", "s"))
+    closed: bool
+    status: AckStatus
+    reason: AckReason = AckReason.NONE
+    detail: Text = ""
+
+
+class Reset(Message):
+    """Clear a latched drive fault (after the operator has checked the robot)."""
+
+    TYPE: ClassVar[int] = 13
+
+
+class ResetAck(Message):
+    TYPE: ClassVar[int] = 14
+    WIRE = (("ok", "?"), ("detail", "s"))
+    ok: bool
+    detail: Text = ""
+
+
+MESSAGE_TYPES: dict[int, type[Message]] = {
+    cls.TYPE: cls
+    for cls in (
+        Hello,
+        HelloAck,
+        Step,
+        StepAck,
+        Heartbeat,
+        HeartbeatAck,
+        Stop,
+        StatusRequest,
+        Status,
+        Error,
+        Clamp,
+        ClampAck,
+        Reset,
+        ResetAck,
+    )
+}
+
+for _cls in MESSAGE_TYPES.values():
+    _cls._layout = Layout.compile(_cls.WIRE)
+
+
+def message_fields(msg: Message) -> dict[str, Any]:
+    """Plain dict of a message (for logs)."""
+    return msg.model_dump(mode="json")

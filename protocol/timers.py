@@ -1,0 +1,64 @@
+"""Link timers, sans-IO: the caller passes the time in (seconds, any monotonic clock)."""
+
+from __future__ import annotations
+
+
+class Deadman:
+    """Slave side: fires once when neither a step nor a heartbeat arrived within `timeout_s`.
+    Unarmed until first fed (no master, nothing moving), re-armed by the next feed."""
+
+    def __init__(self, timeout_s: float) -> None:
+        if timeout_s <= 0:
+            raise ValueError("timeout_s must be > 0")
+        self.timeout_s = timeout_s
+        self._last: float | None = None
+        self._fired = False
+        self.trips = 0
+
+    def feed(self, now: float) -> None:
+        self._last = now
+        self._fired = False
+
+    def disarm(self) -> None:
+        self._last = None
+        self._fired = False
+
+    @property
+    def armed(self) -> bool:
+        return self._last is not None and not self._fired
+
+    def expired(self, now: float) -> bool:
+        """True exactly once per silence longer than the timeout: the moment to halt."""
+        if self._last is None or self._fired:
+            return False
+        if now - self._last >= self.timeout_s:
+            self._fired = True
+            self.trips += 1
+            return True
+        return False
+
+    def remaining(self, now: float) -> float:
+        if self._last is None:
+            return self.timeout_s
+        return max(0.0, self._last + self.timeout_s - now)
+
+
+class HeartbeatSchedule:
+    """Master side: says when the next heartbeat is due (any frame sent counts as one)."""
+
+    def __init__(self, interval_s: float) -> None:
+        if interval_s <= 0:
+            raise ValueError("interval_s must be > 0")
+        self.interval_s = interval_s
+        self._last_sent: float | None = None
+
+    def sent(self, now: float) -> None:
+        self._last_sent = now
+
+    def due(self, now: float) -> bool:
+        return self._last_sent is None or now - self._last_sent >= self.interval_s
+
+    def wait_s(self, now: float) -> float:
+        if self._last_sent is None:
+            return 0.0
+        return max(0.0, self._last_sent + self.interval_s - now)

@@ -1,0 +1,237 @@
+"""Executes steps: limits check, compensation, the absolute drive move, completion, measured
+position, and the latched fault (cleared only by an explicit reset, as Klipper latches a
+shutdown with its reason).
+
+The executor is independent of the network: the server feeds it steps and sends its acks.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import structlog
+
+from firmware_shims.drive import Drive, DriveFault
+from protocol.messages import AckReason, AckStatus, Axis, Clamp, ClampAck, Step, StepAck
+from slave_daemon.clamp import ClampActuator
+from slave_daemon.compensation import Compensator, IdentityCompensator, StepContext
+
+log = structlog.get_logger("slave.executor")
+
+#: returns (force_n, age_ms); (None, None) when no sensor or no reading yet
+ForceReader = Callable[[], tuple[float | None, float | None]]
+
+
+@dataclass(frozen=True, slots=True)
+class AxisLimits:
+    """Soft limits, machine units."""
+
+    min_mu: float
+    max_mu: float
+    max_step_mu: float
+    min_speed_mu_s: float
+    max_speed_mu_s: float
+
+
+@dataclass
+class LatchedFault:
+    axis: Axis
+    reason: AckReason
+    detail: str
+    alarm_code: int = 0
+    hint: str = ""
+
+
+class AxisRunner:
+    """One axis: its drive, its compensator, and the drive's commanded position."""
+
+    def __init__(self, drive: Drive, limits: AxisLimits, compensator: Compensator) -> None:
+        self.drive = drive
+        self.axis = drive.axis
+        self.limits = limits
+        self.compensator = compensator
+        self.position_mu = math.nan  # last measured position
+        self.command_mu = math.nan  # the drive's absolute commanded position
+        self.target_mu = math.nan  # the master's last commanded absolute position
+
+    async def sync(self) -> None:
+        """Read where the axis really is (start-up, after a fault reset)."""
+        self.position_mu = await self.drive.read_position_mu()
+        self.command_mu = self.position_mu
+        if math.isnan(self.target_mu):
+            self.target_mu = self.position_mu
+
+
+class StepExecutor:
+    def __init__(
+        self,
+        axes: dict[Axis, AxisRunner],
+        clamp: ClampActuator,
+        force: ForceReader | None = None,
+    ) -> None:
+        self.axes = axes
+        self.clamp = clamp
+        self.force = force or (lambda: (None, None))
+        self.fault: LatchedFault | None = None
+        self.steps_done = 0
+        self.steps_rejected = 0
+        self.steps_fault = 0
+
+    async def start(self) -> None:
+        for runner in self.axes.values():
+            await runner.drive.open()
+            await runner.sync()
+
+    async def close(self) -> None:
+        for runner in self.axes.values():
+            try:
+                await runner.drive.stop()
+            finally:
+                await runner.drive.close()
+
+    # ------------------------------------------------------------------------------------------
+    def _ack(self, step: Step, status: AckStatus, reason: AckReason, runner: AxisRunner | None,
+             *, sent: float = 0.0, before: float | None = None, after: float | None = None,
+             alarm: int = 0, detail: str = "", comp_ms: float = 0.0, move_ms: float = 0.0,
+             t0: float = 0.0) -> StepAck:
+        pos = runner.position_mu if runner is not None else 0.0
+        force_n, age_ms = self.force()
+        if status is AckStatus.DONE:
+            self.steps_done += 1
+        elif status is AckStatus.REJECTED:
+            self.steps_rejected += 1
+        else:
+            self.steps_fault += 1
+        return StepAck(
+            axis=step.axis,
+            status=status,
+            reason=reason,
+            alarm_code=alarm,
+            cmd_delta_mu=step.delta_mu,
+            sent_delta_mu=sent,
+            target_mu=step.target_mu,
+            slave_before_mu=pos if before is None else before,
+            slave_after_mu=pos if after is None else after,
+            compensate_ms=comp_ms,
+            move_ms=move_ms,
+            total_ms=(time.perf_counter() - t0) * 1e3 if t0 else 0.0,
+            force_n=force_n,
+            force_age_ms=age_ms,
+            detail=detail[:500],
+        )
+
+    def _reject(self, step: Step, reason: AckReason, runner: AxisRunner | None, detail: str,
+                t0: float) -> StepAck:
+        log.warning("step_rejected", axis=step.axis.name, reason=reason.name, detail=detail)
+        return self._ack(step, AckStatus.REJECTED, reason, runner, detail=detail, t0=t0)
+
+    async def execute_step(self, step: Step) -> StepAck:
+        t0 = time.perf_counter()
+        runner = self.axes.get(step.axis)
+        if runner is None:
+            return self._reject(step, AckReason.UNKNOWN_AXIS, None, f"axis {step.axis}", t0)
+        if self.fault is not None:
+            return self._reject(step, AckReason.FAULT_LATCHED, runner,
+                                f"{self.fault.reason.name}: {self.fault.detail}", t0)
+        lim = runner.limits
+        if abs(step.delta_mu) > lim.max_step_mu:
+            return self._reject(step, AckReason.STEP_TOO_LARGE, runner,
+                                f"|{step.delta_mu:.4g}| > {lim.max_step_mu:.4g}", t0)
+        speed = abs(step.master_v_mu_s)
+        if speed > lim.max_speed_mu_s:
+            return self._reject(step, AckReason.SPEED_OUT_OF_RANGE, runner,
+                                f"{speed:.4g} > {lim.max_speed_mu_s:.4g} per s", t0)
+        speed = max(speed, lim.min_speed_mu_s)
+        if step.axis is Axis.TRANSLATION and not self.clamp.closed:
+            return self._reject(step, AckReason.CLAMP_OPEN, runner,
+                                "clamp open: translating would let the tool slip", t0)
+        ctx = StepContext(
+            axis=step.axis,
+            cmd_delta_mu=step.delta_mu,
+            target_mu=step.target_mu,
+            master_v_mu_s=step.master_v_mu_s,
+            slave_position_mu=runner.position_mu,
+            drive_command_mu=runner.command_mu,
+        )
+        tc = time.perf_counter()
+        sent = runner.compensator.compensate(ctx)
+        comp_ms = (time.perf_counter() - tc) * 1e3
+        drive_target = runner.command_mu + sent
+        if not lim.min_mu <= drive_target <= lim.max_mu:
+            return self._reject(step, AckReason.OUT_OF_LIMITS, runner,
+                                f"target {drive_target:.4f} outside [{lim.min_mu}, {lim.max_mu}]",
+                                t0)
+        before = runner.position_mu
+        tm = time.perf_counter()
+        try:
+            result = await runner.drive.move_absolute(drive_target, speed)
+        except DriveFault as fault:
+            return await self._fault(step, runner, fault, sent, before, comp_ms, t0)
+        move_ms = (time.perf_counter() - tm) * 1e3  # wall time in the drive call
+        runner.command_mu = drive_target
+        runner.target_mu = step.target_mu
+        runner.position_mu = result.position_mu
+        runner.compensator.observe(ctx, sent, result.position_mu - before)
+        return self._ack(step, AckStatus.DONE, AckReason.NONE, runner, sent=sent, before=before,
+                         after=result.position_mu, comp_ms=comp_ms, move_ms=move_ms,
+                         t0=t0)
+
+    async def _fault(self, step: Step, runner: AxisRunner, fault: DriveFault, sent: float,
+                     before: float, comp_ms: float, t0: float) -> StepAck:
+        self.fault = LatchedFault(step.axis, fault.reason, fault.detail, fault.alarm_code,
+                                  fault.hint)
+        log.error("drive_fault", axis=step.axis.name, reason=fault.reason.name,
+                  detail=fault.detail, alarm_code=fault.alarm_code, hint=fault.hint)
+        await self.halt("fault")
+        after = fault.position_mu
+        if after is None:
+            try:
+                after = await runner.drive.read_position_mu()
+            except DriveFault:
+                after = math.nan
+        if not math.isnan(after):
+            runner.position_mu = after
+        detail = fault.detail + (f" (hint: {fault.hint})" if fault.hint else "")
+        return self._ack(step, AckStatus.FAULT, fault.reason, runner, sent=sent, before=before,
+                         after=runner.position_mu if math.isnan(after) else after,
+                         alarm=fault.alarm_code, detail=detail, comp_ms=comp_ms, t0=t0)
+
+    async def execute_clamp(self, clamp: Clamp) -> ClampAck:
+        if self.fault is not None:
+            return ClampAck(closed=self.clamp.closed, status=AckStatus.REJECTED,
+                            reason=AckReason.FAULT_LATCHED, detail=self.fault.detail[:500])
+        await self.clamp.set_closed(clamp.closed)
+        log.info("clamp", closed=self.clamp.closed)
+        return ClampAck(closed=self.clamp.closed, status=AckStatus.DONE)
+
+    def internal_error_ack(self, action: Step | Clamp, detail: str) -> StepAck | ClampAck:
+        self.fault = LatchedFault(Axis.TRANSLATION, AckReason.INTERNAL, detail)
+        if isinstance(action, Clamp):
+            return ClampAck(closed=self.clamp.closed, status=AckStatus.FAULT,
+                            reason=AckReason.INTERNAL, detail=detail[:500])
+        return self._ack(action, AckStatus.FAULT, AckReason.INTERNAL, self.axes.get(action.axis),
+                         detail=detail)
+
+    async def halt(self, why: str) -> None:
+        """Stop every axis now. Never raises: a stop must reach every drive it can."""
+        for runner in self.axes.values():
+            try:
+                await runner.drive.stop()
+            except Exception as exc:  # noqa: BLE001 - keep stopping the others
+                log.error("stop_failed", axis=runner.axis.name, error=str(exc), why=why)
+
+    async def reset(self) -> tuple[bool, str]:
+        """Clear the drives' alarms and the latched fault, then re-read the positions."""
+        previous = self.fault
+        try:
+            for runner in self.axes.values():
+                await runner.drive.reset_alarm()
+                await runner.sync()
+        except DriveFault as exc:
+            return False, f"reset failed: {exc}"
+        self.fault = None
+        log.info("fault_reset", previous=previous.reason.name if previous else None)
+        return True, f"cleared {previous.reason.name}" if previous else "no fault latched"

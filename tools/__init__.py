@@ -1,0 +1,1 @@
+"""The `rcs` command-line tool and the offline tooling (recording, analysis, training)."""

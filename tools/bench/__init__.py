@@ -1,0 +1,76 @@
+"""Benchmarks behind `rcs bench NAME`: one module per benchmark, discovered by name.
+
+Each module defines `NAME`, `DESCRIPTION`, `add_arguments(parser)` and `run(args) -> BenchResult`.
+Targets are printed beside the figures, never asserted: a noisy machine must not fail a test.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+import platform
+from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class BenchResult:
+    name: str
+    rows: list[dict[str, Any]]  # one dict per table row
+    figures: dict[str, Any] = field(default_factory=dict)  # machine-readable summary
+    notes: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"benchmark": self.name, "machine": machine(), "figures": self.figures,
+                "rows": self.rows, "notes": self.notes}
+
+    def table(self) -> str:
+        if not self.rows:
+            return "(no rows)"
+        cols = list(self.rows[0])
+        cells = [[_cell(r.get(c)) for c in cols] for r in self.rows]
+        widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
+        line = "  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True))
+        sep = "  ".join("-" * w for w in widths)
+        body = ["  ".join(v.ljust(w) for v, w in zip(row, widths, strict=True)) for row in cells]
+        return "\n".join([line, sep, *body, *self.notes])
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def machine() -> dict[str, Any]:
+    import os
+
+    return {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+    }
+
+
+def percentiles(samples: list[float] | np.ndarray, scale: float = 1.0) -> dict[str, float]:
+    a = np.asarray(samples, dtype=float) * scale
+    return {
+        "n": int(a.size),
+        "p50": float(np.percentile(a, 50)),
+        "p90": float(np.percentile(a, 90)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+    }
+
+
+def discover() -> dict[str, ModuleType]:
+    found = {}
+    for info in pkgutil.iter_modules(__path__):
+        module = importlib.import_module(f"{__name__}.{info.name}")
+        if hasattr(module, "NAME") and hasattr(module, "run"):
+            found[module.NAME] = module
+    return found

@@ -1,0 +1,1 @@
+"""Sub-commands of `rcs`, one module each (discovered by tools.cli)."""

@@ -1,0 +1,80 @@
+"""`rcs loopback`: run the master–slave pair on this machine with the simulated robot."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from tools.loopback import LoopbackError, LoopbackRun, run_loopback
+
+PROFILES = ["uniform", "varying"]
+
+
+def _range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected LO:HI in mm, got {text!r}") from exc
+    if not 0 < lo <= hi:
+        raise argparse.ArgumentTypeError("need 0 < LO <= HI")
+    return lo, hi
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("loopback", help="run the master and slave daemons on 127.0.0.1",
+                       description=__doc__)
+    p.add_argument("--profile", choices=PROFILES, default="uniform")
+    p.add_argument("--step-mm", type=float, default=5.0, help="uniform step size (1-10 mm)")
+    p.add_argument("--steps-mm", type=_range, default=(3.0, 5.0), metavar="LO:HI",
+                   help="varying profile increments")
+    p.add_argument("--distance-mm", type=float, default=120.0)
+    p.add_argument("--velocity-mm-s", type=float, default=10.0, help="the operator's speed")
+    p.add_argument("--runs", type=int, default=1, help="strokes (odd runs retract)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--time-scale", type=float, default=10.0,
+                   help="simulated time runs this many times faster than real time")
+    p.add_argument("--sigma-mm", type=float, default=None,
+                   help="use the paper's in-silico plant (Eq. 5) with this sigma")
+    p.add_argument("--plant", default=None, help="plant file (JSON) for the simulated slave")
+    p.add_argument("--slave-set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--master-set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--out", default=None, help="step log path (default: a new file here)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else Path(f"steplog-{time.strftime('%Y%m%d-%H%M%S')}.csv")
+    spec = LoopbackRun(
+        profile=args.profile, distance_mm=args.distance_mm, step_mm=args.step_mm,
+        steps_mm=args.steps_mm, velocity_mm_s=args.velocity_mm_s, runs=args.runs,
+        seed=args.seed, time_scale=args.time_scale, sigma_mm=args.sigma_mm,
+        plant_file=args.plant, slave_set=args.slave_set, master_set=args.master_set,
+    )
+    try:
+        result = run_loopback(spec, out)
+    except LoopbackError as exc:
+        print(f"rcs loopback: {exc}", file=sys.stderr)
+        return 1
+    s = result.summary
+    s["step_log"] = str(result.step_log)
+    s["logs"] = str(result.logs_dir)
+    if args.json:
+        json.dump(s, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    print(f"loopback: {s['runs']} run(s), {s['steps']} steps, profile {args.profile}")
+    print(f"  per-step error  mean {s['mean_step_error_mm']:+.4f} mm  "
+          f"mean |e| {s['mean_abs_step_error_mm']:.4f} mm  max |e| "
+          f"{s['max_abs_step_error_mm']:.4f} mm")
+    print("  final position error " + ", ".join(f"{e:+.4f}" for e in s["final_error_mm"])
+          + " mm")
+    if "step_overhead_ms_p50" in s:
+        print(f"  step round trip excluding motion: p50 {s['step_overhead_ms_p50']:.2f} ms, "
+              f"p99 {s['step_overhead_ms_p99']:.2f} ms")
+    print(f"  step log: {result.step_log}")
+    print(f"  daemon logs: {result.logs_dir}")
+    return 0

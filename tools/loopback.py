@@ -1,0 +1,191 @@
+"""Loopback mode: the real slave and master daemons as two OS processes on 127.0.0.1 (an
+ephemeral port), with simulated hardware behind every boundary. This is the README's main job,
+the end-to-end test and the data recorder of the offline tooling."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.steplog import read_steplog, write_steplog
+
+
+class LoopbackError(RuntimeError):
+    pass
+
+
+@dataclass
+class LoopbackRun:
+    """What to run. `slave_set`/`master_set` are extra `--set key=value` overrides."""
+
+    profile: str = "uniform"
+    distance_mm: float = 120.0
+    step_mm: float = 5.0
+    steps_mm: tuple[float, float] = (3.0, 5.0)
+    velocity_mm_s: float = 10.0
+    runs: int = 1
+    seed: int = 0
+    time_scale: float = 10.0
+    sigma_mm: float | None = None
+    plant_file: str | None = None
+    slave_set: list[str] = field(default_factory=list)
+    master_set: list[str] = field(default_factory=list)
+    timeout_s: float = 120.0
+
+
+@dataclass
+class LoopbackResult:
+    step_log: Path
+    logs_dir: Path
+    columns: dict[str, np.ndarray]
+    exit_codes: list[int]
+    summary: dict[str, Any]
+
+
+def _python() -> list[str]:
+    return [sys.executable, "-m"]
+
+
+def _wait_ready(path: Path, proc: subprocess.Popen, timeout_s: float) -> int:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists():
+            return int(path.read_text().strip())
+        if proc.poll() is not None:
+            raise LoopbackError(f"slave exited with {proc.returncode} before listening")
+        time.sleep(0.01)
+    raise LoopbackError(f"slave not listening after {timeout_s} s")
+
+
+def slave_overrides(spec: LoopbackRun) -> list[str]:
+    sets = ["link.host=127.0.0.1", "link.port=0", f"time_scale={spec.time_scale}",
+            f"drive.seed={spec.seed}"]
+    if spec.sigma_mm is not None:
+        sets.append(f"drive.sigma_mm={spec.sigma_mm}")
+    if spec.plant_file is not None:
+        sets.append(f'drive.plant_file="{Path(spec.plant_file).resolve()}"')
+    return sets + spec.slave_set
+
+
+def master_overrides(spec: LoopbackRun, port: int, run: int, log_path: Path) -> list[str]:
+    direction = 1.0 if run % 2 == 0 else -1.0  # odd runs retract back along the stroke
+    mode = "uniform" if spec.profile == "uniform" else "varying"
+    sets = [
+        "link.host=127.0.0.1", f"link.port={port}", f"time_scale={spec.time_scale}",
+        "exit_when_done=true", f"run_id={run}", f'step_log="{log_path}"',
+        "reconnect.give_up_after_s=10.0",
+        f"translation.mode={mode}", f"translation.step_mm={spec.step_mm}",
+        f"motion.profile={'uniform' if spec.profile == 'uniform' else 'varying'}",
+        f"motion.distance_mm={direction * spec.distance_mm}",
+        f"motion.velocity_mm_s={spec.velocity_mm_s}",
+        f"motion.steps_mm=[{spec.steps_mm[0]}, {spec.steps_mm[1]}]",
+        f"motion.seed={spec.seed * 1000 + run}",
+    ]
+    return sets + spec.master_set
+
+
+def _args(sets: list[str]) -> list[str]:
+    out: list[str] = []
+    for s in sets:
+        out += ["--set", s]
+    return out
+
+
+def run_loopback(spec: LoopbackRun, out: Path, logs_dir: Path | None = None) -> LoopbackResult:
+    """Start the slave, run `spec.runs` master processes one after the other against it, stop the
+    slave, merge the step logs into `out`, and summarise."""
+    out = Path(out)
+    logs_dir = Path(logs_dir) if logs_dir else out.with_suffix(".logs")
+    logs_dir.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    with tempfile.TemporaryDirectory(prefix="rcs-loopback-") as tmp:
+        ready = Path(tmp) / "slave.port"
+        slave_log = (logs_dir / "slave.jsonl").open("w")
+        slave = subprocess.Popen(
+            [*_python(), "slave_daemon", "--ready-file", str(ready), *_args(slave_overrides(spec))],
+            stdout=slave_log, stderr=subprocess.STDOUT, env=env,
+        )
+        codes: list[int] = []
+        parts: list[Path] = []
+        try:
+            port = _wait_ready(ready, slave, 30.0)
+            for run in range(spec.runs):
+                part = Path(tmp) / f"run{run}.csv"
+                with (logs_dir / f"master-run{run}.jsonl").open("w") as mlog:
+                    master = subprocess.run(
+                        [*_python(), "master_daemon",
+                         *_args(master_overrides(spec, port, run, part))],
+                        stdout=mlog, stderr=subprocess.STDOUT, env=env,
+                        timeout=spec.timeout_s, check=False,
+                    )
+                codes.append(master.returncode)
+                if master.returncode != 0:
+                    raise LoopbackError(
+                        f"master run {run} exited with {master.returncode}; see {mlog.name}")
+                parts.append(part)
+        finally:
+            if slave.poll() is None:
+                slave.send_signal(signal.SIGTERM)
+                try:
+                    slave.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    slave.kill()
+            slave_log.close()
+        columns = _merge(parts, out)
+    return LoopbackResult(out, logs_dir, columns, codes, summarise(columns, spec))
+
+
+def _merge(parts: list[Path], out: Path) -> dict[str, np.ndarray]:
+    merged: dict[str, list] = {}
+    for part in parts:
+        cols = read_steplog(part)
+        for key, values in cols.items():
+            merged.setdefault(key, []).extend(values.tolist())
+    columns = {k: np.asarray(v) for k, v in merged.items()}
+    write_steplog(out, columns)
+    return columns
+
+
+def summarise(cols: dict[str, np.ndarray], spec: LoopbackRun | None = None) -> dict[str, Any]:
+    """Steps, per-step errors (slave displacement minus command) and end-of-run errors."""
+    if cols["run"].size == 0:
+        return {"steps": 0, "runs": 0}
+    d = cols["slave_after_mm"] - cols["slave_before_mm"]
+    step_err = d - cols["cmd_mm"]
+    runs = sorted(set(cols["run"].tolist()))
+    finals, travels, cmd_sums = [], [], []
+    for r in runs:
+        m = cols["run"] == r
+        finals.append(float(cols["master_mm"][m][-1] - cols["slave_after_mm"][m][-1]))
+        travels.append(float(cols["master_mm"][m][-1] - (cols["master_mm"][m][0]
+                                                         - cols["cmd_mm"][m][0])))
+        cmd_sums.append(float(cols["cmd_mm"][m].sum()))
+    summary: dict[str, Any] = {
+        "steps": int(cols["run"].size),
+        "runs": len(runs),
+        "mean_abs_step_error_mm": float(np.mean(np.abs(step_err))),
+        "mean_step_error_mm": float(np.mean(step_err)),
+        "std_step_error_mm": float(np.std(step_err, ddof=1)) if step_err.size > 1 else 0.0,
+        "max_abs_step_error_mm": float(np.max(np.abs(step_err))),
+        "final_error_mm": finals,
+        "max_abs_final_error_mm": float(np.max(np.abs(finals))),
+        "commanded_sum_mm": cmd_sums,
+        "master_travel_mm": travels,
+    }
+    if "rtt_ms" in cols and "move_ms" in cols:
+        overhead = cols["rtt_ms"] - cols["move_ms"]
+        summary["step_overhead_ms_p50"] = float(np.nanpercentile(overhead, 50))
+        summary["step_overhead_ms_p99"] = float(np.nanpercentile(overhead, 99))
+    if spec is not None:
+        summary["profile"] = spec.profile
+        summary["distance_mm"] = spec.distance_mm
+    return summary
