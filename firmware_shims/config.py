@@ -76,7 +76,10 @@ def load_config(
             raise ConfigError(f"cannot read config {path}: {exc.strerror}") from exc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    items = overrides.items() if isinstance(overrides, dict) else map(parse_override, overrides or [])
+    if isinstance(overrides, dict):
+        items = list(overrides.items())
+    else:
+        items = [parse_override(o) for o in overrides or []]
     for key, value in items:
         _set_dotted(data, key, value)
     try:

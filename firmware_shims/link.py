@@ -40,7 +40,8 @@ def peer_names(cert: dict | None) -> set[str]:
     """DNS names and common names of a peer certificate (from `getpeercert()`)."""
     if not cert:
         return set()
-    names = {value for kind, value in cert.get("subjectAltName", ()) if kind in ("DNS", "IP Address")}
+    alt = cert.get("subjectAltName", ())
+    names = {value for kind, value in alt if kind in ("DNS", "IP Address")}
     for rdn in cert.get("subject", ()):
         for key, value in rdn:
             if key == "commonName":

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import abc
 import bisect
+import itertools
 
 import numpy as np
 
@@ -46,7 +47,7 @@ class PiecewiseProfile(MotionProfile):
     def __init__(self, times_s: list[float], positions_mm: list[float]) -> None:
         if len(times_s) != len(positions_mm) or len(times_s) < 2:
             raise ValueError("need at least two knots of (time, position)")
-        if any(b < a for a, b in zip(times_s, times_s[1:], strict=False)):
+        if any(b < a for a, b in itertools.pairwise(times_s)):
             raise ValueError("knot times must not decrease")
         self.times_s = list(times_s)
         self.positions_mm = list(positions_mm)

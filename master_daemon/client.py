@@ -6,6 +6,7 @@ executed it."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import secrets
 import ssl
@@ -295,10 +296,8 @@ class MasterDaemon:
             planned = self._plan()
             if planned is None:
                 self._sample_event.clear()
-                try:
+                with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._sample_event.wait(), timeout=0.05)
-                except TimeoutError:
-                    pass
                 continue
             axis, step = planned
             await self._send_step(axis, step, writer)

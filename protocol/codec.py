@@ -70,36 +70,32 @@ class Layout:
             parts.append(raw)
         return b"".join(parts)
 
-    def unpack(self, payload: bytes | memoryview) -> dict[str, Any]:
+    def unpack(self, payload: bytes | bytearray) -> dict[str, Any]:
         size = self.fixed.size
-        if len(payload) < size:
+        end = len(payload)
+        if end < size or (end != size and not self.string_names):
             raise RemoteProtocolError(
-                Reason.BAD_LENGTH, f"payload {len(payload)} B shorter than fixed part {size} B"
+                Reason.BAD_LENGTH, f"payload {end} B, fixed part {size} B"
             )
-        fixed = self.fixed.unpack_from(payload, 0)
+        fixed = self.fixed.unpack_from(payload)
         if self.optional_index:
             fixed = list(fixed)
             for i in self.optional_index:
                 if fixed[i] != fixed[i]:  # NaN marks "no value"
                     fixed[i] = None
-        values = dict(zip(self.fixed_names, fixed, strict=True))
-        end = len(payload)
+        values = dict(zip(self.fixed_names, fixed))  # noqa: B905 - lengths equal by layout
         if not self.string_names:
-            if end != size:
-                raise RemoteProtocolError(
-                    Reason.BAD_LENGTH, f"payload {end} B, layout wants {size} B"
-                )
             return values
         pos = size
         for name in self.string_names:
             if pos + 2 > end:
                 raise RemoteProtocolError(Reason.BAD_LENGTH, f"string {name} truncated")
-            (n,) = _U16.unpack_from(payload, pos)
+            n = (payload[pos] << 8) | payload[pos + 1]
             pos += 2
             if n > MAX_STRING_BYTES or pos + n > end:
                 raise RemoteProtocolError(Reason.BAD_LENGTH, f"string {name} length {n} invalid")
             try:
-                values[name] = bytes(payload[pos : pos + n]).decode("utf-8")
+                values[name] = payload[pos : pos + n].decode("utf-8")
             except UnicodeDecodeError as exc:
                 raise RemoteProtocolError(Reason.BAD_FIELD, f"{name}: not UTF-8") from exc
             pos += n

@@ -87,10 +87,10 @@ class Message(BaseModel):
         return self._layout.pack(self)
 
     @classmethod
-    def decode_payload(cls, payload: bytes | memoryview) -> Message:
+    def decode_payload(cls, payload: bytes | bytearray) -> Message:
         values = cls._layout.unpack(payload)
         try:
-            return cls.model_validate(values)
+            return cls.__pydantic_validator__.validate_python(values)
         except ValidationError as exc:
             first = exc.errors()[0]
             where = ".".join(str(p) for p in first["loc"])

@@ -125,7 +125,9 @@ class MasterSession:
         if isinstance(message, ACTIONS):
             return self.send_action(message)
         if not isinstance(message, Heartbeat | Stop | StatusRequest | Reset):
-            raise LocalProtocolError(Reason.BAD_STATE, f"master never sends {type(message).__name__}")
+            raise LocalProtocolError(
+                Reason.BAD_STATE, f"master never sends {type(message).__name__}"
+            )
         if self.state in (MasterState.DISCONNECTED, MasterState.CLOSED):
             raise LocalProtocolError(Reason.BAD_STATE, f"not connected ({self.state.value})")
         return encode_frame(message, session_id=self.session_id)
@@ -375,7 +377,9 @@ class SlaveSession:
         elif isinstance(message, Error):
             self.state = SlaveState.CLOSED
         elif not isinstance(message, HeartbeatAck | Status | ResetAck):
-            raise LocalProtocolError(Reason.BAD_STATE, f"slave never sends {type(message).__name__}")
+            raise LocalProtocolError(
+                Reason.BAD_STATE, f"slave never sends {type(message).__name__}"
+            )
         return encode_frame(message, session_id=self.session_id, seq=seq)
 
     def awaits_ack(self, seq: int) -> bool:

@@ -137,7 +137,8 @@ def read_steplog(source: str | os.PathLike[str] | io.TextIOBase) -> dict[str, np
     if isinstance(source, io.TextIOBase):
         name, handle, close = "<stream>", source, False
     else:
-        name, handle, close = str(source), Path(source).open(newline="", encoding="utf-8"), True
+        name, close = str(source), True
+        handle = open(source, newline="", encoding="utf-8")  # noqa: SIM115 - closed below
     try:
         raw: dict[str, list[str]] = {}
         for lineno, row in enumerate(_iter_rows(handle, name), start=2):

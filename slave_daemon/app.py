@@ -11,6 +11,7 @@ import structlog
 
 from firmware_shims.clock import make_clock
 from firmware_shims.drives import build_drives
+from firmware_shims.force import build_force_sensor
 from firmware_shims.link import require_tls_off_loopback, server_ssl_context
 from firmware_shims.systemd import notify, watchdog_loop
 from protocol.messages import Axis
@@ -45,7 +46,8 @@ class SlaveApp:
             ),
         }
         self.clamp = SimClamp(self.clock)
-        self.executor = StepExecutor(axes, self.clamp)
+        self.force = build_force_sensor(config.force, self.clock)
+        self.executor = StepExecutor(axes, self.clamp, force=self.force.reading)
         link = config.link
         require_tls_off_loopback(link.host, link.tls)
         self.server = SlaveServer(
@@ -59,12 +61,18 @@ class SlaveApp:
         )
 
     async def start(self) -> int:
-        await self.executor.start()
+        await self.force.start()
+        try:
+            await self.executor.start()
+        except BaseException:
+            await self.force.close()
+            raise
         return await self.server.start()
 
     async def close(self) -> None:
         await self.server.close()
         await self.executor.close()
+        await self.force.close()
 
     async def run(self, ready_file: str | None = None) -> int:
         port = await self.start()

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from firmware_shims.config import LinkConfig
 from firmware_shims.drives import DriveConfig, SimDriveConfig
+from firmware_shims.force import ForceConfig
 from slave_daemon.compensation import CompensationConfig
 
 
@@ -49,6 +50,7 @@ class SlaveConfig(BaseModel):
     rotation: RotationLimits = RotationLimits()
     drive: DriveConfig = SimDriveConfig()
     compensation: CompensationConfig = CompensationConfig()
+    force: ForceConfig = ForceConfig()
     max_monitors: int = Field(default=4, ge=0, le=32)
     log_format: Literal["json", "console"] = "json"
     log_level: str = "info"

@@ -17,9 +17,12 @@ import structlog
 from firmware_shims.drive import Drive, DriveFault
 from protocol.messages import AckReason, AckStatus, Axis, Clamp, ClampAck, Step, StepAck
 from slave_daemon.clamp import ClampActuator
-from slave_daemon.compensation import Compensator, IdentityCompensator, StepContext
+from slave_daemon.compensation import Compensator, StepContext
 
 log = structlog.get_logger("slave.executor")
+
+#: float sums of many steps may land a hair outside a limit they were meant to reach exactly
+LIMIT_SLACK_MU = 1e-6
 
 #: returns (force_n, age_ms); (None, None) when no sensor or no reading yet
 ForceReader = Callable[[], tuple[float | None, float | None]]
@@ -160,7 +163,7 @@ class StepExecutor:
         sent = runner.compensator.compensate(ctx)
         comp_ms = (time.perf_counter() - tc) * 1e3
         drive_target = runner.command_mu + sent
-        if not lim.min_mu <= drive_target <= lim.max_mu:
+        if not lim.min_mu - LIMIT_SLACK_MU <= drive_target <= lim.max_mu + LIMIT_SLACK_MU:
             return self._reject(step, AckReason.OUT_OF_LIMITS, runner,
                                 f"target {drive_target:.4f} outside [{lim.min_mu}, {lim.max_mu}]",
                                 t0)
@@ -220,7 +223,7 @@ class StepExecutor:
         for runner in self.axes.values():
             try:
                 await runner.drive.stop()
-            except Exception as exc:  # noqa: BLE001 - keep stopping the others
+            except Exception as exc:
                 log.error("stop_failed", axis=runner.axis.name, error=str(exc), why=why)
 
     async def reset(self) -> tuple[bool, str]:

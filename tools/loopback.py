@@ -166,8 +166,10 @@ def summarise(cols: dict[str, np.ndarray], spec: LoopbackRun | None = None) -> d
     for r in runs:
         m = cols["run"] == r
         finals.append(float(cols["master_mm"][m][-1] - cols["slave_after_mm"][m][-1]))
-        travels.append(float(cols["master_mm"][m][-1] - (cols["master_mm"][m][0]
-                                                         - cols["cmd_mm"][m][0])))
+        # the run starts where its first step's target minus that step lies (slave frame)
+        start = (cols["target_mm"][m][0] if "target_mm" in cols else cols["slave_before_mm"][m][0]
+                 + cols["cmd_mm"][m][0]) - cols["cmd_mm"][m][0]
+        travels.append(float(cols["master_mm"][m][-1] - start))
         cmd_sums.append(float(cols["cmd_mm"][m].sum()))
     summary: dict[str, Any] = {
         "steps": int(cols["run"].size),

@@ -1,0 +1,352 @@
+"""Session state machines: every illegal transition, the duplicate-step replay (same connection
+and after a reconnect), out-of-order numbers, the deadman and the heartbeat schedule."""
+
+from __future__ import annotations
+
+import pytest
+
+from protocol import (
+    FLAG_REPLAY,
+    AwaitRunning,
+    Control,
+    ExecuteAction,
+    HelloReceived,
+    LocalProtocolError,
+    MasterSession,
+    MasterState,
+    Reason,
+    RemoteProtocolError,
+    ReplayAck,
+    SlaveSession,
+    SlaveState,
+    StepLedger,
+    encode_frame,
+)
+from protocol.messages import (
+    AckStatus,
+    Axis,
+    Clamp,
+    ClampAck,
+    Heartbeat,
+    HeartbeatAck,
+    Hello,
+    HelloAck,
+    Reset,
+    Role,
+    Status,
+    StatusRequest,
+    Step,
+    StepAck,
+    Stop,
+)
+from protocol.timers import Deadman, HeartbeatSchedule
+
+SID = 0xABCD
+
+
+def hello_ack(**kw) -> HelloAck:
+    base = dict(resumed=False, last_executed_seq=0, translation_mm=15.0,
+                translation_target_mm=15.0, rotation_deg=0.0, rotation_target_deg=0.0,
+                translation_min_mm=15.0, translation_max_mm=135.0, max_step_mm=10.0,
+                max_speed_mm_s=50.0, link_timeout_ms=500)
+    return HelloAck(**{**base, **kw})
+
+
+def step(n: int) -> Step:
+    return Step(axis=Axis.TRANSLATION, delta_mu=1.0, target_mu=15.0 + n, master_v_mu_s=5.0)
+
+
+def ack_for(s: Step) -> StepAck:
+    return StepAck(axis=s.axis, status=AckStatus.DONE, cmd_delta_mu=s.delta_mu,
+                   sent_delta_mu=s.delta_mu, target_mu=s.target_mu,
+                   slave_before_mu=s.target_mu - 1, slave_after_mu=s.target_mu)
+
+
+def pair(ledger: StepLedger | None = None) -> tuple[MasterSession, SlaveSession]:
+    master = MasterSession(SID)
+    slave = SlaveSession(ledger or StepLedger())
+    (ev,) = slave.receive_data(master.connect())
+    assert isinstance(ev, HelloReceived)
+    resumed = slave.admit()
+    master.receive_data(slave.send(hello_ack(resumed=resumed,
+                                              last_executed_seq=slave.ledger.last_executed_seq)))
+    assert master.state is MasterState.READY and slave.state is SlaveState.READY
+    return master, slave
+
+
+def execute(master: MasterSession, slave: SlaveSession, s: Step) -> StepAck:
+    (ev,) = slave.receive_data(master.send_action(s))
+    assert isinstance(ev, ExecuteAction) and ev.action == s
+    ack = ack_for(s)
+    slave.ledger.complete(ev.seq, ack)
+    (frame,) = master.receive_data(slave.send(ack, seq=ev.seq))
+    assert frame.message == ack and not frame.replay
+    return ack
+
+
+def test_happy_path_stop_and_wait() -> None:
+    master, slave = pair()
+    for n in range(1, 6):
+        execute(master, slave, step(n))
+    assert master.last_acked_seq == 5 and slave.ledger.last_executed_seq == 5
+
+
+# ---- master side ---------------------------------------------------------------------------
+def test_master_cannot_send_a_second_action_while_one_is_outstanding() -> None:
+    master, _ = pair()
+    master.send_action(step(1))
+    with pytest.raises(LocalProtocolError) as info:
+        master.send_action(step(2))
+    assert info.value.reason is Reason.BAD_STATE
+
+
+def test_master_cannot_send_before_the_handshake() -> None:
+    master = MasterSession(SID)
+    with pytest.raises(LocalProtocolError):
+        master.send(Heartbeat(sent_ns=1))
+    master.connect()
+    with pytest.raises(LocalProtocolError):
+        master.send_action(step(1))  # HelloAck not yet received
+
+
+@pytest.mark.parametrize("msg", [Hello(), Step(axis=0, delta_mu=1, target_mu=1), Stop()],
+                         ids=["hello", "step", "stop"])
+def test_master_refuses_messages_a_slave_never_sends(msg) -> None:
+    master, _ = pair()
+    with pytest.raises(RemoteProtocolError) as info:
+        master.receive_data(encode_frame(msg, session_id=SID))
+    assert info.value.reason is Reason.BAD_STATE
+
+
+def test_master_refuses_an_ack_for_another_step_or_none() -> None:
+    master, _ = pair()
+    with pytest.raises(RemoteProtocolError) as info:
+        master.receive_data(encode_frame(ack_for(step(1)), session_id=SID, seq=1))
+    assert info.value.reason is Reason.BAD_STATE
+    master, _ = pair()
+    master.send_action(step(1))
+    with pytest.raises(RemoteProtocolError) as info:
+        master.receive_data(encode_frame(ack_for(step(1)), session_id=SID, seq=7))
+    assert info.value.reason is Reason.OUT_OF_ORDER
+    master, _slave = pair()
+    master.send_action(step(1))
+    with pytest.raises(RemoteProtocolError) as info:  # a ClampAck for a Step
+        master.receive_data(encode_frame(ClampAck(closed=True, status=0), session_id=SID, seq=1))
+    assert info.value.reason is Reason.BAD_STATE
+
+
+def test_master_refuses_a_second_hello_ack_and_a_foreign_session() -> None:
+    master, _ = pair()
+    with pytest.raises(RemoteProtocolError):
+        master.receive_data(encode_frame(hello_ack(), session_id=SID))
+    master, _ = pair()
+    with pytest.raises(RemoteProtocolError) as info:
+        master.receive_data(encode_frame(HeartbeatAck(sent_ns=1), session_id=SID + 1))
+    assert info.value.reason is Reason.BAD_SESSION
+
+
+# ---- slave side ----------------------------------------------------------------------------
+@pytest.mark.parametrize("msg", [Step(axis=0, delta_mu=1, target_mu=1), Heartbeat(sent_ns=0),
+                                 StatusRequest(), Reset(), Stop()],
+                         ids=["step", "heartbeat", "status", "reset", "stop"])
+def test_slave_refuses_anything_before_hello(msg) -> None:
+    slave = SlaveSession(StepLedger())
+    with pytest.raises(RemoteProtocolError) as info:
+        slave.receive_data(encode_frame(msg, session_id=SID, seq=1))
+    assert info.value.reason is Reason.BAD_STATE
+
+
+def test_slave_refuses_frames_before_it_answered_the_hello() -> None:
+    slave = SlaveSession(StepLedger())
+    slave.receive_data(encode_frame(Hello(), session_id=SID))
+    with pytest.raises(RemoteProtocolError):
+        slave.receive_data(encode_frame(step(1), session_id=SID, seq=1))
+
+
+@pytest.mark.parametrize("msg", [hello_ack(), ack_for(step(1)), Status(translation_mm=0,
+                                                                      rotation_deg=0)],
+                         ids=["hello_ack", "step_ack", "status"])
+def test_slave_refuses_messages_a_master_never_sends(msg) -> None:
+    _, slave = pair()
+    with pytest.raises(RemoteProtocolError) as info:
+        slave.receive_data(encode_frame(msg, session_id=SID, seq=1))
+    assert info.value.reason is Reason.BAD_STATE
+
+
+def test_slave_refuses_a_second_action_while_executing() -> None:
+    master, slave = pair()
+    slave.receive_data(master.send_action(step(1)))
+    with pytest.raises(RemoteProtocolError) as info:
+        slave.receive_data(encode_frame(step(2), session_id=SID, seq=2))
+    assert info.value.reason is Reason.BAD_STATE
+
+
+def test_slave_refuses_out_of_order_numbers() -> None:
+    _master, slave = pair()
+    with pytest.raises(RemoteProtocolError) as info:
+        slave.receive_data(encode_frame(step(3), session_id=SID, seq=3))
+    assert info.value.reason is Reason.OUT_OF_ORDER
+
+
+def test_slave_refuses_a_foreign_session_id_mid_connection() -> None:
+    _, slave = pair()
+    with pytest.raises(RemoteProtocolError) as info:
+        slave.receive_data(encode_frame(step(1), session_id=SID + 1, seq=1))
+    assert info.value.reason is Reason.BAD_SESSION
+
+
+def test_slave_cannot_ack_what_it_is_not_executing() -> None:
+    _, slave = pair()
+    with pytest.raises(LocalProtocolError):
+        slave.send(ack_for(step(1)), seq=1)
+    with pytest.raises(LocalProtocolError):
+        slave.send(hello_ack())  # handshake already done
+
+
+def test_monitor_may_not_command_motion_and_does_not_touch_the_ledger() -> None:
+    ledger = StepLedger()
+    _master, _ = pair(ledger)
+    monitor = SlaveSession(ledger)
+    monitor.receive_data(encode_frame(Hello(role=Role.MONITOR), session_id=99))
+    assert monitor.admit() is False
+    monitor.send(hello_ack())
+    assert ledger.session_id == SID
+    (ev,) = monitor.receive_data(encode_frame(StatusRequest(), session_id=99))
+    assert isinstance(ev, Control)
+    with pytest.raises(RemoteProtocolError):
+        monitor.receive_data(encode_frame(step(1), session_id=99, seq=1))
+
+
+def test_controls_are_allowed_while_a_step_executes() -> None:
+    master, slave = pair()
+    slave.receive_data(master.send_action(step(1)))
+    for msg in (Heartbeat(sent_ns=5), StatusRequest(), Stop(reason="operator")):
+        (ev,) = slave.receive_data(master.send(msg))
+        assert isinstance(ev, Control) and ev.message == msg
+    (frame,) = master.receive_data(slave.send(HeartbeatAck(sent_ns=5, busy=True)))
+    assert frame.message.busy
+
+
+# ---- duplicates and replay -----------------------------------------------------------------
+def test_duplicate_on_the_same_connection_is_replayed_not_executed() -> None:
+    master, slave = pair()
+    ack = execute(master, slave, step(1))
+    raw = encode_frame(step(1), session_id=SID, seq=1)  # the same step again
+    (ev,) = slave.receive_data(raw)
+    assert isinstance(ev, ReplayAck) and ev.ack == ack
+    assert slave.state is SlaveState.READY
+    assert ev.data[4] & FLAG_REPLAY  # the flags byte of the header marks it a replay
+
+
+def test_reused_number_with_different_content_is_an_error() -> None:
+    master, slave = pair()
+    execute(master, slave, step(1))
+    with pytest.raises(RemoteProtocolError) as info:
+        slave.receive_data(encode_frame(step(9), session_id=SID, seq=1))
+    assert info.value.reason is Reason.BAD_FIELD
+
+
+def test_reconnect_resends_outstanding_step_and_gets_the_cached_ack() -> None:
+    ledger = StepLedger()
+    master, slave = pair(ledger)
+    execute(master, slave, step(1))
+    (ev,) = slave.receive_data(master.send_action(step(2)))
+    ack2 = ack_for(step(2))
+    ledger.complete(ev.seq, ack2)  # executed, but the ack is lost with the connection
+    master.connection_lost()
+    # same master reconnects
+    slave2 = SlaveSession(ledger)
+    (hello,) = slave2.receive_data(master.connect())
+    assert isinstance(hello, HelloReceived)
+    assert slave2.admit() is True  # same session id: resumed
+    master.receive_data(slave2.send(hello_ack(resumed=True, last_executed_seq=2)))
+    (ev,) = slave2.receive_data(master.resend_outstanding())
+    assert isinstance(ev, ReplayAck) and ev.ack == ack2
+    (frame,) = master.receive_data(ev.data)
+    assert frame.replay and frame.message == ack2
+    assert master.state is MasterState.READY and master.last_acked_seq == 2
+    assert ledger.last_executed_seq == 2  # executed once
+
+
+def test_reconnect_while_the_step_still_runs_waits_for_it() -> None:
+    ledger = StepLedger()
+    master, slave = pair(ledger)
+    (_ev,) = slave.receive_data(master.send_action(step(1)))
+    master.connection_lost()
+    slave2 = SlaveSession(ledger)
+    slave2.receive_data(master.connect())
+    slave2.admit()
+    master.receive_data(slave2.send(hello_ack(resumed=True)))
+    (ev2,) = slave2.receive_data(master.resend_outstanding())
+    assert isinstance(ev2, AwaitRunning) and ev2.seq == 1
+    ledger.complete(1, ack_for(step(1)))
+    assert slave2.awaits_ack(1)
+    master.receive_data(slave2.send(ack_for(step(1)), seq=1))
+    assert master.state is MasterState.READY
+
+
+def test_a_new_master_session_starts_a_fresh_ledger() -> None:
+    ledger = StepLedger()
+    master, slave = pair(ledger)
+    execute(master, slave, step(1))
+    other = MasterSession(SID + 7)
+    s2 = SlaveSession(ledger)
+    s2.receive_data(other.connect())
+    assert s2.admit() is False
+    assert ledger.last_executed_seq == 0
+
+
+def test_abandon_outstanding_after_slave_restart() -> None:
+    master, _slave = pair()
+    master.send_action(step(1))
+    master.connection_lost()
+    master.connect()
+    master.receive_data(encode_frame(hello_ack(resumed=False), session_id=SID))
+    dropped = master.abandon_outstanding(1)
+    assert dropped == step(1) and master.outstanding is None and master.next_seq == 1
+
+
+def test_ledger_is_bounded() -> None:
+    ledger = StepLedger(capacity=4)
+    ledger.begin(1)
+    for n in range(1, 11):
+        ledger.start(n, step(n))
+        ledger.complete(n, ack_for(step(n)))
+    assert ledger.cached_ack(10) is not None and ledger.cached_ack(6) is None
+    with pytest.raises(RemoteProtocolError) as info:
+        ledger.classify(3, step(3))
+    assert info.value.reason is Reason.OUT_OF_ORDER
+
+
+def test_clamp_is_an_action_like_a_step() -> None:
+    master, slave = pair()
+    (ev,) = slave.receive_data(master.send_action(Clamp(closed=False)))
+    assert isinstance(ev, ExecuteAction)
+    ack = ClampAck(closed=False, status=AckStatus.DONE)
+    slave.ledger.complete(ev.seq, ack)
+    (frame,) = master.receive_data(slave.send(ack, seq=ev.seq))
+    assert frame.message == ack and master.state is MasterState.READY
+
+
+# ---- timers --------------------------------------------------------------------------------
+def test_deadman_fires_once_per_silence_and_not_before_armed() -> None:
+    dm = Deadman(0.5)
+    assert not dm.expired(100.0)  # never fed: nothing to guard
+    dm.feed(0.0)
+    assert not dm.expired(0.49)
+    assert dm.expired(0.5)
+    assert not dm.expired(0.9)  # fired once
+    dm.feed(1.0)
+    assert not dm.expired(1.2)
+    assert dm.expired(1.6) and dm.trips == 2
+    assert dm.remaining(1.6) == 0.0
+
+
+def test_heartbeat_schedule() -> None:
+    hb = HeartbeatSchedule(0.1)
+    assert hb.due(0.0)
+    hb.sent(0.0)
+    assert not hb.due(0.05) and hb.wait_s(0.05) == pytest.approx(0.05)
+    assert hb.due(0.1)
+    with pytest.raises(ValueError):
+        Deadman(0)

@@ -1,0 +1,283 @@
+"""The slave daemon over real TCP sockets: one master at a time, bad frames, the deadman, the
+replay across a reconnect, status, stop and reset."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import pytest
+
+from firmware_shims.clock import ScaledClock
+from firmware_shims.drive import DriveFault
+from firmware_shims.plant import baseline_plant
+from firmware_shims.sim_drive import SimDrive
+from protocol import FrameDecoder, MasterSession, Reason, encode_frame
+from protocol.messages import (
+    AckReason,
+    AckStatus,
+    Axis,
+    Error,
+    Heartbeat,
+    HeartbeatAck,
+    Hello,
+    HelloAck,
+    Reset,
+    ResetAck,
+    Role,
+    Status,
+    StatusRequest,
+    Step,
+    StepAck,
+    Stop,
+)
+from slave_daemon.clamp import SimClamp
+from slave_daemon.compensation import IdentityCompensator
+from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
+from slave_daemon.server import SlaveServer
+
+LIMITS = AxisLimits(15.0, 135.0, 10.0, 0.5, 50.0)
+
+
+class CountingDrive(SimDrive):
+    """A SimDrive that counts moves and stops, and can be told to fail."""
+
+    def __init__(self, *a, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.moves = 0
+        self.stops = 0
+        self.fail_next: DriveFault | None = None
+
+    async def move_absolute(self, target_mu: float, speed_mu_s: float):
+        self.moves += 1
+        if self.fail_next is not None:
+            fault, self.fail_next = self.fail_next, None
+            raise fault
+        return await super().move_absolute(target_mu, speed_mu_s)
+
+    async def stop(self) -> None:
+        self.stops += 1
+        await super().stop()
+
+
+async def make_server(link_timeout_s: float = 0.5, time_scale: float = 50.0):
+    clock = ScaledClock(time_scale)
+    drive = CountingDrive(Axis.TRANSLATION, baseline_plant(0.0), clock=clock, start_mu=15.0)
+    rot = CountingDrive(Axis.ROTATION, baseline_plant(0.0), clock=clock)
+    executor = StepExecutor(
+        {Axis.TRANSLATION: AxisRunner(drive, LIMITS, IdentityCompensator()),
+         Axis.ROTATION: AxisRunner(rot, AxisLimits(-360, 360, 90, 1, 360), IdentityCompensator())},
+        SimClamp(clock),
+    )
+    await executor.start()
+    server = SlaveServer(executor, port=0, link_timeout_s=link_timeout_s)
+    await server.start()
+    return server, drive
+
+
+class RawClient:
+    """A master (or monitor) built from the sans-IO session and a real socket."""
+
+    def __init__(self, session_id: int = 0x1234) -> None:
+        self.session = MasterSession(session_id)
+
+    async def connect(self, port: int, role: Role = Role.MASTER) -> HelloAck | Error:
+        self.reader, self.writer = await asyncio.open_connection("127.0.0.1", port)
+        if role is Role.MASTER:
+            self.writer.write(self.session.connect())
+        else:
+            self.session.connect()
+            self.writer.write(encode_frame(Hello(role=role), session_id=self.session.session_id))
+        return (await self.frames())[0].message
+
+    async def frames(self, timeout: float = 5.0):
+        while True:
+            data = await asyncio.wait_for(self.reader.read(65536), timeout)
+            if not data:
+                raise ConnectionError("closed")
+            frames = self.session.receive_data(data)
+            if frames:
+                return frames
+
+    async def step(self, delta: float, target: float, v: float = 10.0) -> StepAck:
+        s = Step(axis=Axis.TRANSLATION, delta_mu=delta, target_mu=target, master_v_mu_s=v)
+        self.writer.write(self.session.send_action(s))
+        while True:
+            for f in await self.frames():
+                if isinstance(f.message, StepAck):
+                    return f.message
+
+    async def request(self, msg, kind):
+        self.writer.write(self.session.send(msg))
+        while True:
+            for f in await self.frames():
+                if isinstance(f.message, kind):
+                    return f.message
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+async def test_step_executes_and_acks_with_the_measured_position() -> None:
+    server, drive = await make_server()
+    c = RawClient()
+    hello = await c.connect(server.port)
+    assert isinstance(hello, HelloAck) and hello.translation_mm == 15.0
+    ack = await c.step(5.0, 20.0)
+    assert ack.status is AckStatus.DONE
+    assert ack.slave_before_mu == 15.0 and ack.slave_after_mu == pytest.approx(20.0)
+    assert ack.sent_delta_mu == 5.0 and drive.moves == 1
+    c.close()
+    await server.close()
+
+
+async def test_second_master_is_refused_and_the_first_is_untouched() -> None:
+    server, _drive = await make_server()
+    first = RawClient(1)
+    await first.connect(server.port)
+    second = RawClient(2)
+    reply = await second.connect(server.port)
+    assert isinstance(reply, Error) and reply.reason is Reason.BUSY
+    with pytest.raises(ConnectionError):
+        await second.frames(timeout=2.0)
+    ack = await first.step(2.0, 17.0)
+    assert ack.status is AckStatus.DONE
+    assert server.stats.refused_busy == 1
+    first.close()
+    await server.close()
+
+
+async def test_monitor_reads_status_while_a_master_is_connected() -> None:
+    server, _ = await make_server()
+    master = RawClient(1)
+    await master.connect(server.port)
+    await master.step(1.0, 16.0)
+    mon = RawClient(99)
+    assert isinstance(await mon.connect(server.port, Role.MONITOR), HelloAck)
+    status = await mon.request(StatusRequest(), Status)
+    assert status.master_connected and status.steps_done == 1
+    assert status.translation_mm == pytest.approx(16.0)
+    master.close()
+    mon.close()
+    await server.close()
+
+
+@pytest.mark.parametrize("garbage", [b"GET / HTTP/1.1\r\n\r\n", b"\xca\x7e\x01" + bytes(40)],
+                         ids=["http", "bad-crc"])
+async def test_malformed_frame_gets_error_and_close_and_server_goes_on(garbage: bytes) -> None:
+    server, drive = await make_server()
+    r, w = await asyncio.open_connection("127.0.0.1", server.port)
+    w.write(garbage)
+    data = await asyncio.wait_for(r.read(65536), 5)
+    dec = FrameDecoder()
+    dec.feed(data)
+    (frame,) = dec.frames()
+    assert isinstance(frame.message, Error)
+    assert await asyncio.wait_for(r.read(65536), 5) == b""  # closed
+    assert drive.moves == 0 and server.stats.frames_rejected == 1
+    c = RawClient()
+    await c.connect(server.port)  # still serving
+    assert (await c.step(1.0, 16.0)).status is AckStatus.DONE
+    c.close()
+    await server.close()
+
+
+async def test_step_out_of_range_is_rejected_and_nothing_moves() -> None:
+    server, drive = await make_server()
+    c = RawClient()
+    await c.connect(server.port)
+    ack = await c.step(-5.0, 10.0)  # below the 15 mm soft limit
+    assert ack.status is AckStatus.REJECTED and ack.reason is AckReason.OUT_OF_LIMITS
+    ack = await c.step(1.0, 16.0, v=400.0)  # absurd speed
+    assert ack.reason is AckReason.SPEED_OUT_OF_RANGE
+    assert drive.moves == 0
+    c.close()
+    await server.close()
+
+
+async def test_deadman_halts_the_drive_when_the_master_falls_silent() -> None:
+    server, drive = await make_server(link_timeout_s=0.2)
+    c = RawClient()
+    await c.connect(server.port)
+    stops_before = drive.stops
+    for _ in range(5):  # heartbeats keep it alive
+        await c.request(Heartbeat(sent_ns=1), HeartbeatAck)
+        await asyncio.sleep(0.05)
+    assert drive.stops == stops_before
+    await asyncio.sleep(0.4)  # silence
+    assert drive.stops > stops_before and server.stats.deadman_trips == 1
+    c.close()
+    await server.close()
+
+
+async def test_deadman_stops_a_move_in_progress_and_latches_a_fault() -> None:
+    server, _drive = await make_server(link_timeout_s=0.15, time_scale=1.0)
+    c = RawClient()
+    await c.connect(server.port)
+    s = Step(axis=Axis.TRANSLATION, delta_mu=10.0, target_mu=25.0, master_v_mu_s=2.0)
+    c.writer.write(c.session.send_action(s))  # a 5 s move, then silence
+    ack = None
+    while ack is None:
+        for f in await c.frames():
+            if isinstance(f.message, StepAck):
+                ack = f.message
+    assert ack.status is AckStatus.FAULT and ack.reason is AckReason.STOPPED
+    assert 15.0 < ack.slave_after_mu < 25.0  # stopped part-way
+    rs = await c.request(Reset(), ResetAck)
+    assert rs.ok
+    c.close()
+    await server.close()
+
+
+async def test_replay_after_reconnect_never_moves_twice() -> None:
+    server, drive = await make_server()
+    c = RawClient(7)
+    await c.connect(server.port)
+    await c.step(1.0, 16.0)
+    s = Step(axis=Axis.TRANSLATION, delta_mu=2.0, target_mu=18.0, master_v_mu_s=10.0)
+    c.writer.write(c.session.send_action(s))
+    await asyncio.sleep(0.3)  # executed; pretend the ack is lost with the connection
+    c.writer.close()
+    c.session.connection_lost()
+    hello = await c.connect(server.port)
+    assert isinstance(hello, HelloAck) and hello.resumed and hello.last_executed_seq == 2
+    c.writer.write(c.session.resend_outstanding())
+    (frame,) = await c.frames()
+    assert frame.replay and isinstance(frame.message, StepAck)
+    assert frame.message.slave_after_mu == pytest.approx(18.0)
+    assert drive.moves == 2 and server.stats.steps_replayed == 1
+    c.close()
+    await server.close()
+
+
+async def test_drive_fault_is_latched_until_reset() -> None:
+    server, drive = await make_server()
+    c = RawClient()
+    await c.connect(server.port)
+    drive.fail_next = DriveFault(AckReason.DRIVE_TIMEOUT, "no answer from device 1",
+                                 hint="check RS485 wiring")
+    ack = await c.step(1.0, 16.0)
+    assert ack.status is AckStatus.FAULT and ack.reason is AckReason.DRIVE_TIMEOUT
+    assert "RS485" in ack.detail
+    ack = await c.step(1.0, 16.0)
+    assert ack.status is AckStatus.REJECTED and ack.reason is AckReason.FAULT_LATCHED
+    status = await c.request(StatusRequest(), Status)
+    assert status.state == "fault" and status.fault_reason is AckReason.DRIVE_TIMEOUT
+    assert (await c.request(Reset(), ResetAck)).ok
+    ack = await c.step(1.0, 16.0)
+    assert ack.status is AckStatus.DONE
+    c.close()
+    await server.close()
+
+
+async def test_stop_halts_the_drives() -> None:
+    server, drive = await make_server()
+    c = RawClient()
+    await c.connect(server.port)
+    before = drive.stops
+    c.writer.write(c.session.send(Stop(reason="operator")))
+    await c.request(Heartbeat(sent_ns=1), HeartbeatAck)
+    assert drive.stops == before + 1
+    assert not math.isnan(server.executor.axes[Axis.TRANSLATION].position_mu)
+    c.close()
+    await server.close()

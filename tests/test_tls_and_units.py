@@ -1,0 +1,149 @@
+"""Mutual TLS on the link (trustme CA), the plaintext-off-loopback refusal, the monitor CLI
+against a real slave process, and the systemd units checked offline."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import trustme
+from test_slave_server import RawClient
+
+from firmware_shims.config import LinkConfig, TlsConfig
+from firmware_shims.link import client_ssl_context, require_tls_off_loopback
+from protocol.messages import AckStatus
+from slave_daemon.app import SlaveApp
+from slave_daemon.config import SlaveConfig
+
+REPO = Path(__file__).resolve().parents[1]
+RCS = str(Path(sys.executable).with_name("rcs"))
+
+
+def _tls(tmp: Path, ca: trustme.CA, name: str, peer: str) -> TlsConfig:
+    cert = ca.issue_cert(name)
+    cert.private_key_and_cert_chain_pem.write_to_path(str(tmp / f"{name}.pem"))
+    ca.cert_pem.write_to_path(str(tmp / "ca.pem"))
+    return TlsConfig(cert_file=str(tmp / f"{name}.pem"), key_file=str(tmp / f"{name}.pem"),
+                     ca_file=str(tmp / "ca.pem"), peer_name=peer)
+
+
+async def _slave(tls: TlsConfig) -> SlaveApp:
+    cfg = SlaveConfig(link=LinkConfig(port=0, tls=tls), time_scale=100.0)
+    app = SlaveApp(cfg)
+    await app.start()
+    return app
+
+
+async def test_mutual_tls_link_carries_steps(tmp_path: Path) -> None:
+    ca = trustme.CA()
+    slave = await _slave(_tls(tmp_path, ca, "rcs-slave", peer="rcs-master"))
+    master_tls = _tls(tmp_path, ca, "rcs-master", peer="rcs-slave")
+    c = RawClient()
+    c.reader, c.writer = await asyncio.open_connection(
+        "127.0.0.1", slave.server.port, ssl=client_ssl_context(master_tls),
+        server_hostname="rcs-slave")
+    c.writer.write(c.session.connect())
+    await c.frames()
+    ack = await c.step(1.0, 16.0)
+    assert ack.status is AckStatus.DONE
+    c.close()
+    await slave.close()
+
+
+async def test_tls_refuses_a_stranger_and_a_wrong_name(tmp_path: Path) -> None:
+    ca = trustme.CA()
+    slave = await _slave(_tls(tmp_path, ca, "rcs-slave", peer="rcs-master"))
+    port = slave.server.port
+    # a certificate from another CA
+    (tmp_path / "other").mkdir()
+    other = _tls(tmp_path / "other", trustme.CA(), "rcs-master", peer="rcs-slave")
+    ctx = client_ssl_context(other)
+    ctx.load_verify_locations(str(tmp_path / "ca.pem"))  # it trusts the slave, not vice versa
+    r, w = await asyncio.open_connection("127.0.0.1", port, ssl=ctx, server_hostname="rcs-slave")
+    # TLS 1.3: the refusal shows as EOF (or a reset) on the first read, never as a HelloAck
+    try:
+        data = await asyncio.wait_for(r.read(100), 5)
+    except (ConnectionError, OSError):
+        data = b""
+    assert data == b""
+    w.close()
+    # right CA, but the certificate names someone else: refused at the application level
+    wrong = _tls(tmp_path, ca, "intruder", peer="rcs-slave")
+    c = RawClient()
+    c.reader, c.writer = await asyncio.open_connection(
+        "127.0.0.1", port, ssl=client_ssl_context(wrong), server_hostname="rcs-slave")
+    c.writer.write(c.session.connect())
+    (frame,) = await c.frames()
+    assert frame.message.reason.name == "BAD_SESSION"
+    c.close()
+    assert slave.server.stats.frames_rejected == 1
+    await slave.close()
+
+
+def test_plaintext_is_refused_off_loopback() -> None:
+    require_tls_off_loopback("127.0.0.1", None)
+    require_tls_off_loopback("localhost", None)
+    with pytest.raises(ValueError, match="mutual TLS"):
+        require_tls_off_loopback("192.0.2.10", None)
+    with pytest.raises(ValueError):
+        SlaveApp(SlaveConfig(link=LinkConfig(host="0.0.0.0")))
+
+
+def test_rcs_status_reset_stop_against_a_slave_process(tmp_path: Path) -> None:
+    ready = tmp_path / "port"
+    slave = subprocess.Popen([sys.executable, "-m", "slave_daemon", "--ready-file", str(ready),
+                              "--set", "link.port=0"], stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 20
+        while not ready.exists():
+            assert slave.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
+        port = ready.read_text().strip()
+        out = subprocess.run([RCS, "status", "--port", port, "--json"], capture_output=True,
+                             text=True, timeout=30, check=True)
+        status = json.loads(out.stdout)
+        assert status["state"] == "ready" and status["translation_mm"] == 15.0
+        assert "drives" in status["extra"]
+        out = subprocess.run([RCS, "reset", "--port", port], capture_output=True, text=True,
+                             timeout=30)
+        assert out.returncode == 0 and "no fault latched" in out.stdout
+        out = subprocess.run([RCS, "stop", "--port", port], capture_output=True, text=True,
+                             timeout=30)
+        assert out.returncode == 0
+    finally:
+        slave.terminate()
+        assert slave.wait(10) == 0  # clean shutdown on SIGTERM
+    out = subprocess.run([RCS, "status", "--port", port], capture_output=True, text=True,
+                         timeout=30)
+    assert out.returncode == 1 and "cannot reach the slave" in out.stderr
+
+
+def test_bad_config_is_a_clear_startup_error(tmp_path: Path) -> None:
+    bad = tmp_path / "slave.toml"
+    bad.write_text("[translation]\nmin_mm = 200\nmax_mm = 100\n[link]\nprot = 1\n")
+    out = subprocess.run([sys.executable, "-m", "slave_daemon", "--config", str(bad)],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2
+    assert "translation" in out.stderr and "link.prot" in out.stderr
+
+
+@pytest.mark.parametrize("unit", ["rcs-slave.service", "rcs-master.service"])
+def test_systemd_units_verify_offline(tmp_path: Path, unit: str) -> None:
+    analyze = shutil.which("systemd-analyze")
+    assert analyze, "systemd-analyze is needed (.ci/run installs systemd)"
+    text = (REPO / "systemd" / unit).read_text()
+    bindir = str(Path(sys.executable).parent)
+    (tmp_path / unit).write_text(text.replace("/opt/rcs/venv/bin", bindir))
+    out = subprocess.run([analyze, "verify", "--recursive-errors=no", str(tmp_path / unit)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "Unknown key" not in out.stderr and "Invalid" not in out.stderr, out.stderr
+    sec = subprocess.run([analyze, "security", "--offline=true", "--threshold=50",
+                          str(tmp_path / unit)], capture_output=True, text=True, timeout=60)
+    assert sec.returncode == 0, sec.stdout[-2000:]
