@@ -1,46 +1,142 @@
 """Drive backends, chosen by configuration: one place that turns a `[drive]` section into
-`Drive` objects for both axes."""
+`Drive` objects for both axes.
+
+- "sim": in-process `SimDrive` (no bus at all; the fast path for unit tests).
+- "azd_kd": the real AZD-KD drivers on an RS485 port (8E1 by default), translation and
+  rotation as two device ids on one bus.
+- "azd_kd_sim": the same client code, talking real Modbus RTU bytes over a pty pair to the
+  register-level simulated driver started in-process (parity N: a pty refuses even parity).
+
+The bus (and, for "azd_kd_sim", the pty and the simulated server) is opened by the first
+drive's `open()` and closed by the last one's `close()`, so the executor's start/close own it.
+"""
 
 from __future__ import annotations
 
-from typing import Literal
+import math
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
+from firmware_shims.azd_kd.bus import Line, ModbusBus, PortLine
+from firmware_shims.azd_kd.drive import AzdKdAxisConfig, AzdKdDrive
+from firmware_shims.azd_kd.registers import BitTable
+from firmware_shims.azd_kd.sim import SimAxis, SimLine
 from firmware_shims.clock import Clock
 from firmware_shims.drive import Drive
-from firmware_shims.plant import PlantSpec, default_plant, load_plant
+from firmware_shims.plant import PlantSpec, baseline_plant, default_plant, load_plant
 from firmware_shims.sim_drive import SimDrive
 from protocol.messages import Axis
 
+#: the backend assumed when a `[drive]` section (or a --set override) names none, and the
+#: slave's default. "azd_kd_sim" (real Modbus RTU bytes in loopback) works end to end but is
+#: not the default yet: it exposes a replay race in the slave server (a step resent while
+#: still executing runs twice; tests/test_reconnect.py) and makes loopback ~40 % slower.
+DEFAULT_BACKEND = "sim"
 
-class SimDriveConfig(BaseModel):
-    """In-process simulated carriage following a plant model (no bus at all)."""
+
+class _PlantChoice(BaseModel):
+    """The simulated translation carriage: which plant model, where it starts."""
 
     model_config = ConfigDict(extra="forbid")
-    backend: Literal["sim"] = "sim"
     plant_file: str | None = None  # JSON plant file; None = the default reference robot
     sigma_mm: float | None = Field(default=None, ge=0.0)  # override: paper Eq. 5 with this sigma
     seed: int = 0
-    accel_mm_s2: float = Field(default=200.0, gt=0.0)
     start_mm: float = 15.0  # where the carriage sits at start-up (inside the 15 mm limit zone)
     stroke_mm: tuple[float, float] = (0.0, 150.0)
 
     def plant(self) -> PlantSpec:
-        from firmware_shims.plant import baseline_plant
-
         if self.sigma_mm is not None:
             return baseline_plant(self.sigma_mm)
         return load_plant(self.plant_file) if self.plant_file else default_plant()
 
 
-DriveConfig = SimDriveConfig  # becomes a discriminated union as backends are added
+class SimDriveConfig(_PlantChoice):
+    """In-process simulated carriage following a plant model (no bus at all)."""
+
+    backend: Literal["sim"] = "sim"
+    accel_mm_s2: float = Field(default=200.0, gt=0.0)
 
 
-def build_drives(config: SimDriveConfig, clock: Clock) -> dict[Axis, Drive]:
-    """Both axes. The rotation axis is simulated ideal (no compensation is ever applied)."""
-    from firmware_shims.plant import baseline_plant
+def _translation() -> AzdKdAxisConfig:
+    return AzdKdAxisConfig(device_id=1)
 
+
+def _rotation() -> AzdKdAxisConfig:
+    # degrees of the tool per output turn; the belt is taken as 1:1 (set `gear` otherwise)
+    return AzdKdAxisConfig(device_id=2, lead_mu=360.0, accel_mu_s2=3600.0, decel_mu_s2=3600.0,
+                           tolerance_mu=10.0)
+
+
+class _AzdKdBus(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    baudrate: int = Field(default=115200, ge=1200, le=921600)  # the driver's BAUD switch
+    stopbits: Literal[1, 2] = 1
+    timeout_s: float = Field(default=0.1, gt=0.0, le=5.0)  # per request
+    read_retries: int = Field(default=2, ge=0, le=10)  # writes of a move are never resent
+    frame_gap_s: float | None = Field(default=None, ge=0.0, le=0.1)  # None: 3.5 characters
+    bits: BitTable = BitTable()
+    translation: AzdKdAxisConfig = Field(default_factory=_translation)
+    rotation: AzdKdAxisConfig = Field(default_factory=_rotation)
+
+    def _bus(self, line: Line, parity: str) -> ModbusBus:
+        return ModbusBus(line, baudrate=self.baudrate, parity=parity, stopbits=self.stopbits,
+                         timeout_s=self.timeout_s, read_retries=self.read_retries,
+                         frame_gap_s=self.frame_gap_s)
+
+
+class AzdKdConfig(_AzdKdBus):
+    """Real AZD-KD drivers on an RS485 port."""
+
+    backend: Literal["azd_kd"] = "azd_kd"
+    port: str = "/dev/ttyAMA0"
+    parity: Literal["N", "E", "O"] = "E"  # the drivers' default framing is 8E1
+
+
+class AzdKdSimConfig(_AzdKdBus, _PlantChoice):
+    """The real client against the register-level simulated driver on a pty pair."""
+
+    backend: Literal["azd_kd_sim"] = "azd_kd_sim"
+    parity: Literal["N"] = "N"  # a pty refuses even/odd parity
+    byte_timing: bool = False  # emulate 115200 8E1 character times on the line
+    pty: Literal["relay", "socat"] = "relay"
+    link: str | None = None  # also name the client end (symlink), e.g. for mbpoll
+
+
+def _backend_of(value: Any) -> str:
+    if isinstance(value, dict):
+        return str(value.get("backend", DEFAULT_BACKEND))
+    return str(getattr(value, "backend", DEFAULT_BACKEND))
+
+
+DriveConfig = Annotated[
+    Annotated[SimDriveConfig, Tag("sim")]
+    | Annotated[AzdKdConfig, Tag("azd_kd")]
+    | Annotated[AzdKdSimConfig, Tag("azd_kd_sim")],
+    Discriminator(_backend_of),
+]
+AnyDriveConfig = SimDriveConfig | AzdKdConfig | AzdKdSimConfig
+
+
+def default_drive_config() -> AnyDriveConfig:
+    return {"sim": SimDriveConfig, "azd_kd": AzdKdConfig,
+            "azd_kd_sim": AzdKdSimConfig}[DEFAULT_BACKEND]()
+
+
+def sim_axes(config: AzdKdSimConfig) -> list[SimAxis]:
+    """The simulated drivers behind an "azd_kd_sim" bus: translation with the configured plant
+    and stroke, rotation ideal and unbounded (it is never compensated)."""
+    t, r = config.translation, config.rotation
+    return [
+        SimAxis(t.device_id, units=t, plant=config.plant(), seed=config.seed,
+                start_mu=config.start_mm, stroke_mu=config.stroke_mm, bits=config.bits),
+        SimAxis(r.device_id, units=r, plant=baseline_plant(0.0), seed=config.seed + 1,
+                start_mu=0.0, stroke_mu=(-math.inf, math.inf), bits=config.bits),
+    ]
+
+
+def build_drives(config: AnyDriveConfig, clock: Clock) -> dict[Axis, Drive]:
+    """Both axes. The rotation axis is never compensated (same code path otherwise)."""
     if isinstance(config, SimDriveConfig):
         return {
             Axis.TRANSLATION: SimDrive(
@@ -53,4 +149,18 @@ def build_drives(config: SimDriveConfig, clock: Clock) -> dict[Axis, Drive]:
                 accel_mu_s2=3600.0,
             ),
         }
-    raise ValueError(f"unknown drive backend {config!r}")
+    if isinstance(config, AzdKdConfig):
+        bus = config._bus(PortLine(config.port), config.parity)
+    elif isinstance(config, AzdKdSimConfig):
+        line = SimLine(sim_axes(config), clock, baudrate=config.baudrate,
+                       byte_timing=config.byte_timing, pty_kind=config.pty,
+                       links=(config.link, None))
+        bus = config._bus(line, config.parity)
+    else:
+        raise ValueError(f"unknown drive backend {config!r}")
+    return {
+        Axis.TRANSLATION: AzdKdDrive(Axis.TRANSLATION, bus, config.translation, clock=clock,
+                                     bits=config.bits),
+        Axis.ROTATION: AzdKdDrive(Axis.ROTATION, bus, config.rotation, clock=clock,
+                                  bits=config.bits),
+    }

@@ -8,7 +8,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from firmware_shims.config import LinkConfig
-from firmware_shims.drives import DriveConfig, SimDriveConfig
+from firmware_shims.drives import DriveConfig, default_drive_config
 from firmware_shims.force import ForceConfig
 from slave_daemon.compensation import CompensationConfig
 
@@ -48,7 +48,7 @@ class SlaveConfig(BaseModel):
     time_scale: float = Field(default=1.0, gt=0.0, le=1000.0)  # simulated backends only
     translation: TranslationLimits = TranslationLimits()
     rotation: RotationLimits = RotationLimits()
-    drive: DriveConfig = SimDriveConfig()
+    drive: DriveConfig = Field(default_factory=default_drive_config)
     compensation: CompensationConfig = CompensationConfig()
     force: ForceConfig = ForceConfig()
     max_monitors: int = Field(default=4, ge=0, le=32)

@@ -173,7 +173,10 @@ class SlaveServer:
         finally:
             if self.master is conn:
                 self.master = None
-                conn.log.info("master_disconnected")
+                idle = self.ledger.running is None
+                if idle:  # nothing moving: nothing for the deadman to stop
+                    self.deadman.disarm()
+                conn.log.info("master_disconnected", moving=not idle)
             self.monitors.discard(conn)
             writer.close()
 

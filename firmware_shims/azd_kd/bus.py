@@ -1,0 +1,227 @@
+"""One RS485 bus: a shared `AsyncModbusSerialClient` behind a lock, since the translation and
+rotation drivers are two device ids on the same pair of wires and RTU allows one transaction
+on the line at a time.
+
+The client runs with `retries=0`: this class retries reads itself (and counts them), and never
+retries a write unless asked, so a move trigger whose answer was lost is never sent twice. It
+also keeps the 3.5-character silence between frames, which pymodbus does not, and tells a lost
+answer (timeout) from a garbled one (bytes arrived but no frame passed its CRC).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import termios
+import time
+from collections.abc import Awaitable, Callable
+from typing import Protocol
+
+import structlog
+from pymodbus import FramerType
+from pymodbus.client import AsyncModbusSerialClient
+from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
+from pymodbus.pdu import ModbusPDU
+
+from firmware_shims.azd_kd.pty import char_time_s
+from firmware_shims.drive import DriveFault, DriveStats
+from protocol.messages import AckReason
+
+log = structlog.get_logger("azd_kd.bus")
+
+EXCEPTION_NAMES = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
+                   4: "device failure", 5: "acknowledge", 6: "device busy"}
+
+
+class Line(Protocol):
+    """What the bus connects to: a real port, or a simulated driver on a pty."""
+
+    async def open(self) -> str:
+        """Make the port available; return its path."""
+        ...
+
+    async def close(self) -> None: ...
+
+
+class PortLine:
+    """A real serial port: nothing to start."""
+
+    def __init__(self, port: str) -> None:
+        self.port = port
+
+    async def open(self) -> str:
+        return self.port
+
+    async def close(self) -> None:
+        return None
+
+
+class ModbusBus:
+    def __init__(self, line: Line, *, baudrate: int = 115200, parity: str = "E",
+                 stopbits: int = 1, timeout_s: float = 0.1, read_retries: int = 2,
+                 frame_gap_s: float | None = None) -> None:
+        self.line = line
+        self.baudrate = baudrate
+        self.parity = parity
+        self.stopbits = stopbits
+        self.timeout_s = timeout_s
+        self.read_retries = read_retries
+        self.char_s = char_time_s(baudrate, parity, stopbits)
+        self.frame_gap_s = 3.5 * self.char_s if frame_gap_s is None else frame_gap_s
+        self.port = ""
+        self._client: AsyncModbusSerialClient | None = None
+        self._lock = asyncio.Lock()
+        self._users = 0
+        self._free_at = 0.0
+        self._rx_seen = False
+
+    # -- lifetime: shared by the drives on this bus ---------------------------------------------
+    async def acquire(self) -> None:
+        """First user opens the line and connects; later users share it."""
+        async with self._lock:
+            if self._users == 0:
+                await self._connect()
+            self._users += 1
+
+    async def release(self) -> None:
+        async with self._lock:
+            self._users = max(0, self._users - 1)
+            if self._users == 0:
+                if self._client is not None:
+                    self._client.close()
+                    self._client = None
+                await self.line.close()
+
+    async def _connect(self) -> None:
+        self.port = await self.line.open()
+        client = AsyncModbusSerialClient(
+            self.port, framer=FramerType.RTU, baudrate=self.baudrate, bytesize=8,
+            parity=self.parity, stopbits=self.stopbits, timeout=self.timeout_s, retries=0,
+            reconnect_delay=0.1, trace_packet=self._trace,
+        )
+        try:
+            ok = await client.connect()
+        except (termios.error, OSError) as exc:  # pymodbus may raise instead of returning False
+            ok = False
+            detail = str(exc)
+        else:
+            detail = "connect() returned False"
+        if not ok:
+            client.close()
+            await self.line.close()
+            hint = ("check the port exists and is ours (dialout group); on a pty use parity N"
+                    if self.parity != "N" else "check the port exists and is ours (dialout)")
+            raise DriveFault(AckReason.DRIVE_NOT_READY, f"cannot open {self.port}: {detail}",
+                             hint=hint)
+        self._client = client
+        log.info("bus_open", port=self.port, baudrate=self.baudrate, parity=self.parity,
+                 gap_us=round(self.frame_gap_s * 1e6))
+
+    def _trace(self, sending: bool, data: bytes) -> bytes:
+        if not sending and data:
+            self._rx_seen = True
+        return data
+
+    # -- transactions ---------------------------------------------------------------------------
+    async def read(self, device_id: int, address: int, count: int, stats: DriveStats) -> list[int]:
+        """FC03, retried up to `read_retries` times on a lost or garbled answer."""
+        client = self._need_client()
+        rr = await self._transact(
+            lambda: client.read_holding_registers(address, count=count, device_id=device_id),
+            stats, retries=self.read_retries, what=f"read 0x{address:04X}x{count}",
+            device_id=device_id)
+        return list(rr.registers)
+
+    async def write(self, device_id: int, address: int, values: list[int], stats: DriveStats,
+                    *, retries: int = 0) -> None:
+        """FC16; by default never resent (a lost answer is a fault, not a second move)."""
+        client = self._need_client()
+        await self._transact(
+            lambda: client.write_registers(address, values, device_id=device_id),
+            stats, retries=retries, what=f"write 0x{address:04X}x{len(values)}",
+            device_id=device_id)
+
+    def _need_client(self) -> AsyncModbusSerialClient:
+        if self._client is None:
+            raise DriveFault(AckReason.DRIVE_NOT_READY, "bus not open",
+                             hint="the drive was not opened (or was closed)")
+        return self._client
+
+    async def _gap(self) -> None:
+        """Keep the inter-frame silence; sub-ms waits spin briefly since loop timers are 1 ms."""
+        remaining = self._free_at + self.frame_gap_s - time.monotonic()
+        if remaining > 0.002:
+            await asyncio.sleep(remaining)
+        while time.monotonic() < self._free_at + self.frame_gap_s:
+            time.sleep(min(50e-6, max(0.0, self._free_at + self.frame_gap_s - time.monotonic())))
+
+    async def _transact(self, call: Callable[[], Awaitable[ModbusPDU]], stats: DriveStats, *,
+                        retries: int, what: str, device_id: int) -> ModbusPDU:
+        async with self._lock:
+            attempt = 0
+            while True:
+                await self._gap()
+                self._rx_seen = False
+                stats.requests += 1
+                t0 = time.perf_counter()
+                try:
+                    rr = await call()
+                    error: tuple[AckReason, str] | None = None
+                except ModbusIOException as exc:
+                    error = self._lost(stats, str(exc))
+                except ConnectionException as exc:
+                    stats.timeouts += 1
+                    error = (AckReason.DRIVE_TIMEOUT, f"not connected: {exc}")
+                except ModbusException as exc:
+                    stats.crc_errors += 1
+                    error = (AckReason.DRIVE_CRC, f"bad reply: {exc}")
+                finally:
+                    self._free_at = time.monotonic()
+                latency_s = time.perf_counter() - t0
+                _record_latency(stats, latency_s)
+                if error is None:
+                    if rr.isError():
+                        stats.exceptions += 1
+                        code = int(getattr(rr, "exception_code", 0))
+                        raise DriveFault(
+                            AckReason.DRIVE_EXCEPTION,
+                            f"{what} on id {device_id}: exception {code} "
+                            f"({EXCEPTION_NAMES.get(code, 'unknown')})",
+                            hint="the driver refused the request: check the register map, "
+                                 "the device id and the values written")
+                    return rr
+                reason, detail = error
+                if attempt >= retries:
+                    hint = ("check the RS485 wiring, termination, baud rate and parity"
+                            if reason is AckReason.DRIVE_CRC else
+                            "check the driver's power, its device id and the RS485 cable")
+                    raise DriveFault(reason, f"{what} on id {device_id}: {detail}", hint=hint)
+                attempt += 1
+                stats.retries += 1
+                log.warning("bus_retry", what=what, device_id=device_id, reason=reason.name,
+                            attempt=attempt)
+
+    def _lost(self, stats: DriveStats, detail: str) -> tuple[AckReason, str]:
+        if self._rx_seen:
+            stats.crc_errors += 1
+            return AckReason.DRIVE_CRC, "answer failed its CRC (garbled frame)"
+        stats.timeouts += 1
+        return AckReason.DRIVE_TIMEOUT, f"no answer within {self.timeout_s * 1e3:.0f} ms"
+
+    async def close(self) -> None:
+        """Force-close regardless of users (tools, tests)."""
+        self._users = 1
+        with contextlib.suppress(Exception):
+            await self.release()
+
+
+def _record_latency(stats: DriveStats, latency_s: float) -> None:
+    ms = latency_s * 1e3
+    extra = stats.extra
+    n = extra.get("latency_n", 0) + 1
+    extra["latency_n"] = n
+    extra["latency_ms_last"] = round(ms, 3)
+    extra["latency_ms_max"] = round(max(ms, extra.get("latency_ms_max", 0.0)), 3)
+    mean = extra.get("latency_ms_mean", 0.0)
+    extra["latency_ms_mean"] = round(mean + (ms - mean) / n, 4)
+    extra["bus_s"] = extra.get("bus_s", 0.0) + latency_s

@@ -1,0 +1,221 @@
+"""`AzdKdDrive`: one axis of the slave on an Oriental Motor AZD-KD, over Modbus RTU.
+
+A move is ONE FC16 write of the direct-data block (absolute position, never resent: a lost
+answer becomes a fault, never a second move), then status polls until IN-POS and READY and not
+MOVE, then one read of the feedback position, which is the measured position in the ack. The
+drive sleeps through most of the expected motion before polling, so the shared bus stays free
+for the other axis and for STOP. Every failure becomes a `DriveFault` naming its reason.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import structlog
+from pydantic import Field
+
+from firmware_shims.azd_kd import registers as R
+from firmware_shims.azd_kd.bus import ModbusBus
+from firmware_shims.azd_kd.units import AxisUnits, Trapezoid, current_permille
+from firmware_shims.clock import Clock
+from firmware_shims.drive import Drive, DriveFault, DriveStats, MoveResult
+from protocol.messages import AckReason, Axis
+
+log = structlog.get_logger("azd_kd.drive")
+
+
+class AzdKdAxisConfig(AxisUnits):
+    """One axis on the bus: its device id, mechanics (lead, steps, gear), rates and limits."""
+
+    device_id: int = Field(default=1, ge=1, le=247)
+    accel_mu_s2: float = Field(default=200.0, gt=0.0, le=1e6)
+    decel_mu_s2: float = Field(default=200.0, gt=0.0, le=1e6)
+    current_pct: float = Field(default=100.0, gt=0.0, le=100.0)
+    # per-step disagreement that faults: catches lost steps and slips, not the plant error that
+    # compensation is for (the default robot's sigma is 0.05 mm, tests run up to 0.5 mm)
+    tolerance_mu: float = Field(default=5.0, gt=0.0)
+    timeout_factor: float = Field(default=2.0, ge=1.0)  # move timeout = expected × factor
+    timeout_margin_s: float = Field(default=0.25, ge=0.0)  # ... + margin
+    poll_interval_s: float = Field(default=0.002, ge=0.0, le=1.0)
+
+
+class AzdKdDrive(Drive):
+    def __init__(self, axis: Axis, bus: ModbusBus, config: AzdKdAxisConfig, *, clock: Clock,
+                 bits: R.BitTable | None = None) -> None:
+        self.axis = axis
+        self.bus = bus
+        self.cfg = config
+        self.device_id = config.device_id
+        self.bits = bits or R.BitTable()
+        self.clock = clock
+        self.stats = DriveStats(extra={"device_id": config.device_id})
+        self._open = False
+        self._command_steps: int | None = None  # None: unknown (start-up, after stop/fault)
+        self._feedback_steps: int | None = None
+        self._stop_requested = False
+
+    # -- lifetime -------------------------------------------------------------------------------
+    async def open(self) -> None:
+        await self.bus.acquire()
+        self._open = True
+        self.stats.extra["port"] = self.bus.port
+        try:
+            word = await self._status()
+            await self._sync_command()
+        except DriveFault:
+            await self.close()
+            raise
+        state = self.bits.status(word)
+        if state["alm_a"]:
+            code = await self._alarm_code()
+            log.warning("drive_alarm_at_open", axis=self.axis.name, code=f"0x{code:02X}",
+                        name=R.alarm_name(code))
+        log.info("drive_open", axis=self.axis.name, device_id=self.device_id, **state)
+
+    async def close(self) -> None:
+        if self._open:
+            self._open = False
+            await self.bus.release()
+
+    # -- registers ------------------------------------------------------------------------------
+    async def _read32(self, address: int) -> int:
+        return R.from_registers(await self.bus.read(self.device_id, address, 2, self.stats))
+
+    async def _status(self) -> int:
+        return await self._read32(R.OUTPUT_STATUS) & 0xFFFFFFFF
+
+    async def _alarm_code(self) -> int:
+        return await self._read32(R.ALARM_CODE)
+
+    async def _sync_command(self) -> None:
+        self._command_steps = await self._read32(R.COMMAND_POSITION)
+        self._feedback_steps = await self._read32(R.FEEDBACK_POSITION)
+
+    async def _pulse_input(self, bit: int) -> None:
+        """An input bit on, then off (STOP, ALM-RST). Idempotent, so it may be resent."""
+        await self.bus.write(self.device_id, R.INPUT_COMMAND, [0, 1 << bit], self.stats,
+                             retries=1)
+        await self.bus.write(self.device_id, R.INPUT_COMMAND, [0, 0], self.stats, retries=1)
+
+    async def read_state(self) -> dict[str, object]:
+        """Status bits by name, the alarm named, both positions: for `rcs drive status`."""
+        state: dict[str, object] = dict(self.bits.status(await self._status()))
+        code = await self._alarm_code()
+        await self._sync_command()
+        assert self._command_steps is not None and self._feedback_steps is not None
+        state.update(
+            alarm_code=code, alarm=R.alarm_name(code),
+            command_steps=self._command_steps, feedback_steps=self._feedback_steps,
+            command_mu=self.cfg.to_mu(self._command_steps),
+            feedback_mu=self.cfg.to_mu(self._feedback_steps),
+        )
+        if code:
+            state["hint"] = R.alarm_hint(code)
+        return state
+
+    # -- Drive ----------------------------------------------------------------------------------
+    async def read_position_mu(self) -> float:
+        self._feedback_steps = await self._read32(R.FEEDBACK_POSITION)
+        return self.cfg.to_mu(self._feedback_steps)
+
+    async def _position_or_none(self) -> float | None:
+        try:
+            return await self.read_position_mu()
+        except DriveFault:
+            return None
+
+    async def move_absolute(self, target_mu: float, speed_mu_s: float) -> MoveResult:
+        cfg = self.cfg
+        if not speed_mu_s > 0:
+            raise DriveFault(AckReason.SPEED_OUT_OF_RANGE, f"speed {speed_mu_s}")
+        if self._command_steps is None or self._feedback_steps is None:
+            await self._sync_command()
+        assert self._command_steps is not None and self._feedback_steps is not None
+        target_steps = cfg.to_steps(target_mu)
+        u_steps = target_steps - self._command_steps
+        expected_feedback = self._feedback_steps + u_steps
+        speed_hz, rate, stop_rate = (cfg.speed_hz(speed_mu_s), cfg.rate_hz_s(cfg.accel_mu_s2),
+                                     cfg.rate_hz_s(cfg.decel_mu_s2))
+        # the profile the driver will run: from the values as written (whole Hz), in steps
+        expected_s = Trapezoid(u_steps, speed_hz, rate, stop_rate).duration
+        block = R.direct_block(
+            op_type=R.OP_ABSOLUTE, position_steps=target_steps, speed_hz=speed_hz,
+            rate_hz_s=rate, stop_rate_hz_s=stop_rate,
+            current_permille=current_permille(cfg.current_pct),
+        )
+        bus_s0 = self.stats.extra.get("bus_s", 0.0)
+        self.stats.moves += 1
+        self._stop_requested = False
+        t0 = self.clock.now()
+        self._command_steps = None  # unknown until the drive confirms the move
+        await self.bus.write(self.device_id, R.DIRECT_BLOCK, block, self.stats, retries=0)
+        self._command_steps = target_steps
+        timeout_s = expected_s * cfg.timeout_factor + cfg.timeout_margin_s
+        if expected_s > 0:  # no point polling while it surely moves
+            await self.clock.sleep(expected_s)
+        seen_move = False
+        while True:
+            state = self.bits.status(await self._status())
+            elapsed = self.clock.now() - t0
+            if self._stop_requested:
+                self._command_steps = None
+                raise DriveFault(AckReason.STOPPED, "stopped during the move",
+                                 position_mu=await self._position_or_none())
+            if state["alm_a"]:
+                await self._raise_alarm(target_mu)
+            if state["move"]:
+                seen_move = True
+            elif state["in_pos"] and state["ready"] and (seen_move or elapsed >= expected_s):
+                break
+            elif not state["ready"] and not seen_move and elapsed >= expected_s:
+                self._command_steps = None
+                raise DriveFault(
+                    AckReason.DRIVE_NOT_READY,
+                    f"drive {self.device_id} not READY and did not move ({_flags(state)})",
+                    hint="check the STOP input, motor excitation (C-ON) and SYS-BSY",
+                    position_mu=await self._position_or_none())
+            if elapsed > timeout_s:
+                self._command_steps = None
+                raise DriveFault(
+                    AckReason.MOVE_TIMEOUT,
+                    f"move to {target_mu:.4f} not complete after {elapsed:.3f} s "
+                    f"(expected {expected_s:.3f} s; {_flags(state)})",
+                    hint="the carriage is blocked or the rates are wrong; stop and check",
+                    position_mu=await self._position_or_none())
+            await asyncio.sleep(cfg.poll_interval_s)
+        feedback_mu = await self.read_position_mu()
+        error_mu = cfg.to_mu(self._feedback_steps - expected_feedback)  # type: ignore[operator]
+        if abs(error_mu) > cfg.tolerance_mu:
+            raise DriveFault(
+                AckReason.POSITION_MISMATCH,
+                f"feedback {feedback_mu:.4f} is {error_mu:+.4f} off the move's expected end "
+                f"(tolerance {cfg.tolerance_mu})",
+                hint="steps lost or the carriage slipped: re-home before continuing",
+                position_mu=feedback_mu)
+        return MoveResult(feedback_mu, self.clock.now() - t0,
+                          self.stats.extra.get("bus_s", 0.0) - bus_s0)
+
+    async def _raise_alarm(self, target_mu: float) -> None:
+        code = await self._alarm_code()
+        self.stats.alarms += 1
+        self.stats.extra["last_alarm"] = f"0x{code:02X} {R.alarm_name(code)}"
+        self._command_steps = None
+        raise DriveFault(
+            AckReason.DRIVE_ALARM,
+            f"alarm 0x{code:02X} ({R.alarm_name(code)}) during the move to {target_mu:.4f}",
+            alarm_code=code, hint=R.alarm_hint(code), position_mu=await self._position_or_none())
+
+    async def stop(self) -> None:
+        self._stop_requested = True
+        if not self._open:
+            return
+        self._command_steps = None
+        await self._pulse_input(self.bits.stop)
+
+    async def reset_alarm(self) -> None:
+        self._command_steps = None
+        await self._pulse_input(self.bits.alm_rst)
+
+
+def _flags(state: dict[str, bool]) -> str:
+    return " ".join(name.upper().replace("_", "-") for name, on in state.items() if on) or "none"

@@ -1,0 +1,214 @@
+"""A pseudo-terminal pair with two named ends, standing in for an RS485 line in tests, loopback
+and `rcs drive sim`.
+
+`os.openpty()` names only one end, so either socat joins two ptys, or `RelayPty` does it
+in-process (two ptys, a thread copying bytes between their master sides). The relay can also
+emulate the line's byte timing: RS485 is half duplex, so each chunk occupies the one line for
+`len × char_s` after the line is free, and is delivered when its last byte would have arrived.
+A thread with `select` timeouts keeps that timing to tens of µs (the asyncio loop rounds timers
+to 1 ms). A pty refuses even/odd parity (tcsetattr EINVAL): pty setups use parity N.
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import contextlib
+import heapq
+import os
+import select
+import shutil
+import subprocess
+import threading
+import time
+import tty
+from pathlib import Path
+
+import structlog
+
+log = structlog.get_logger("azd_kd.pty")
+
+
+def char_time_s(baudrate: int, parity: str = "N", stopbits: int = 1, bytesize: int = 8) -> float:
+    """Seconds per character: start bit + data + parity + stop bits (11 bits for 8E1)."""
+    bits = 1 + bytesize + (0 if parity.upper() == "N" else 1) + stopbits
+    return bits / baudrate
+
+
+class PtyPair(abc.ABC):
+    """Two connected serial ports: `end_a` (the master's side) and `end_b` (the device's)."""
+
+    end_a: str
+    end_b: str
+
+    @abc.abstractmethod
+    async def start(self) -> tuple[str, str]: ...
+
+    @abc.abstractmethod
+    async def close(self) -> None: ...
+
+    @property
+    def bytes_relayed(self) -> int:
+        return 0
+
+
+def _link(target: str, link: str | None) -> str:
+    if link is None:
+        return target
+    path = Path(link)
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()
+    path.symlink_to(target)
+    return str(path)
+
+
+class RelayPty(PtyPair):
+    """Two ptys joined by an in-process relay thread, optionally with line byte timing."""
+
+    def __init__(self, *, char_s: float = 0.0, links: tuple[str | None, str | None] = (None, None)
+                 ) -> None:
+        self.char_s = char_s
+        self.links = links
+        self._fds: list[int] = []
+        self._thread: threading.Thread | None = None
+        self._wake_r, self._wake_w = -1, -1
+        self._running = False
+        self._relayed = 0
+
+    async def start(self) -> tuple[str, str]:
+        m_a, s_a = os.openpty()
+        m_b, s_b = os.openpty()
+        for fd in (s_a, s_b):
+            tty.setraw(fd)  # no echo, no line discipline, before anyone opens the ends
+        for fd in (m_a, m_b):
+            os.set_blocking(fd, False)
+        self._wake_r, self._wake_w = os.pipe()
+        # the slave fds stay open here so that a client closing its end never hangs up the pty
+        self._fds = [m_a, s_a, m_b, s_b, self._wake_r, self._wake_w]
+        self._peer = {m_a: m_b, m_b: m_a}
+        self.end_a = _link(os.ttyname(s_a), self.links[0])
+        self.end_b = _link(os.ttyname(s_b), self.links[1])
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name="pty-relay", daemon=True)
+        self._thread.start()
+        log.debug("pty_relay_started", end_a=self.end_a, end_b=self.end_b,
+                  char_us=self.char_s * 1e6)
+        return self.end_a, self.end_b
+
+    @property
+    def bytes_relayed(self) -> int:
+        return self._relayed
+
+    def _run(self) -> None:
+        masters = list(self._peer)
+        queue: list[tuple[float, int, int, bytes]] = []  # (deliver_at, seq, dst, data)
+        seq = 0
+        line_free_at = 0.0
+        while self._running:
+            timeout = None
+            if queue:
+                timeout = max(0.0, queue[0][0] - time.monotonic())
+            try:
+                readable, _, _ = select.select([*masters, self._wake_r], [], [], timeout)
+            except (OSError, ValueError):
+                return
+            now = time.monotonic()
+            for fd in readable:
+                if fd == self._wake_r:
+                    continue
+                try:
+                    data = os.read(fd, 4096)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                except OSError:  # EIO: nobody has the end open right now
+                    continue
+                if not data:
+                    continue
+                start = max(now, line_free_at)
+                line_free_at = start + len(data) * self.char_s
+                seq += 1
+                heapq.heappush(queue, (line_free_at, seq, self._peer[fd], data))
+            now = time.monotonic()
+            while queue and queue[0][0] <= now:
+                _, _, dst, data = heapq.heappop(queue)
+                self._write_all(dst, data)
+
+    def _write_all(self, fd: int, data: bytes) -> None:
+        view = memoryview(data)
+        deadline = time.monotonic() + 1.0
+        while view and time.monotonic() < deadline:
+            try:
+                n = os.write(fd, view)
+                view = view[n:]
+                self._relayed += n
+            except BlockingIOError:
+                select.select([], [fd], [], 0.01)
+            except OSError:
+                return
+
+    async def close(self) -> None:
+        self._running = False
+        if self._wake_w >= 0:
+            with contextlib.suppress(OSError):
+                os.write(self._wake_w, b"x")
+        if self._thread is not None:
+            await asyncio.to_thread(self._thread.join, 2.0)
+            self._thread = None
+        for fd in self._fds:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        self._fds = []
+        for link in self.links:
+            if link:
+                with contextlib.suppress(FileNotFoundError):
+                    Path(link).unlink()
+
+
+class SocatPty(PtyPair):
+    """`socat pty,raw,echo=0,link=A pty,raw,echo=0,link=B` (no byte timing)."""
+
+    def __init__(self, links: tuple[str, str]) -> None:
+        self.links = links
+        self._proc: subprocess.Popen[bytes] | None = None
+
+    async def start(self) -> tuple[str, str]:
+        exe = shutil.which("socat")
+        if exe is None:
+            raise FileNotFoundError("socat is not installed (apt-get install socat)")
+        for link in self.links:
+            with contextlib.suppress(FileNotFoundError):
+                Path(link).unlink()
+        self._proc = subprocess.Popen(
+            [exe, f"pty,raw,echo=0,link={self.links[0]}", f"pty,raw,echo=0,link={self.links[1]}"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )
+        deadline = time.monotonic() + 5.0
+        while not all(Path(link).exists() for link in self.links):
+            if self._proc.poll() is not None or time.monotonic() > deadline:
+                await self.close()
+                raise RuntimeError("socat did not create the pty pair")
+            await asyncio.sleep(0.01)
+        self.end_a, self.end_b = self.links
+        return self.end_a, self.end_b
+
+    async def close(self) -> None:
+        if self._proc is not None:
+            self._proc.terminate()
+            try:
+                await asyncio.to_thread(self._proc.wait, 2.0)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+            self._proc = None
+
+
+def make_pty_pair(kind: str = "relay", *, char_s: float = 0.0,
+                  links: tuple[str | None, str | None] = (None, None)) -> PtyPair:
+    if kind == "relay":
+        return RelayPty(char_s=char_s, links=links)
+    if kind == "socat":
+        if char_s:
+            raise ValueError("byte timing needs the in-process relay, not socat")
+        if links[0] is None or links[1] is None:
+            raise ValueError("socat needs two link paths")
+        return SocatPty((links[0], links[1]))
+    raise ValueError(f"unknown pty kind {kind!r}")

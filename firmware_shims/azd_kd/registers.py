@@ -1,0 +1,160 @@
+"""The AZD-KD register map and the configurable I/O bit table: the one place that knows
+addresses and bit positions, shared by the real client, the simulated driver, `rcs drive` and
+the docs.
+
+Every value is 32 bits over two holding registers, upper word at the lower address. Addresses
+are PDU (0-based) addresses; mbpoll's default 1-based references are one higher.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+# Direct data operation block: one FC16 write of DIRECT_COUNT registers from DIRECT_BLOCK.
+DIRECT_BLOCK = 0x0058
+DIRECT_DATA_NO = 0x0058  # operation data No. (0 here)
+DIRECT_TYPE = 0x005A  # operation type
+DIRECT_POSITION = 0x005C  # target, steps (signed)
+DIRECT_SPEED = 0x005E  # Hz (steps/s)
+DIRECT_RATE = 0x0060  # starting/changing rate, 1 = 0.001 kHz/s (= 1 Hz/s)
+DIRECT_STOP_RATE = 0x0062  # stopping deceleration, same unit
+DIRECT_CURRENT = 0x0064  # operating current, 1 = 0.1 %
+DIRECT_TRIGGER = 0x0066  # 1 = reflect all data and start
+DIRECT_COUNT = 16
+
+OP_ABSOLUTE = 1
+OP_INCREMENTAL_COMMAND = 2
+OP_INCREMENTAL_FEEDBACK = 3
+TRIGGER_ALL = 1
+
+INPUT_COMMAND = 0x007C  # driver input command (bits in the lower word, 0x007D)
+OUTPUT_STATUS = 0x007E  # driver output status (bits in the lower word, 0x007F)
+ALARM_CODE = 0x0080  # present alarm code
+COMMAND_POSITION = 0x00C6  # steps, signed
+FEEDBACK_POSITION = 0x00CC  # steps, signed
+ALARM_RESET = 0x0180  # maintenance command: 0 then 1 resets the alarm
+
+#: every register block the simulated driver implements: (start, register count)
+SIM_BLOCKS: tuple[tuple[int, int], ...] = (
+    (DIRECT_BLOCK, DIRECT_COUNT),
+    (INPUT_COMMAND, 2),
+    (OUTPUT_STATUS, 2),
+    (ALARM_CODE, 2),
+    (COMMAND_POSITION, 2),
+    (FEEDBACK_POSITION, 2),
+    (ALARM_RESET, 2),
+)
+#: blocks a master may only read
+READ_ONLY = frozenset({OUTPUT_STATUS, ALARM_CODE, COMMAND_POSITION, FEEDBACK_POSITION})
+
+
+class BitTable(BaseModel):
+    """Bit positions in the lower words of 0x007D (inputs) and 0x007F (outputs). They are driver
+    parameters on the AZ series; these are the factory defaults."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    ready: int = Field(default=5, ge=0, le=31)
+    alm_a: int = Field(default=7, ge=0, le=31)
+    sys_bsy: int = Field(default=8, ge=0, le=31)
+    move: int = Field(default=13, ge=0, le=31)
+    in_pos: int = Field(default=14, ge=0, le=31)
+    stop: int = Field(default=5, ge=0, le=31)  # input
+    alm_rst: int = Field(default=7, ge=0, le=31)  # input
+
+    def status(self, word: int) -> dict[str, bool]:
+        """Output status by name."""
+        return {name: bool(word >> getattr(self, name) & 1)
+                for name in ("ready", "alm_a", "sys_bsy", "move", "in_pos")}
+
+    def word(self, **bits: bool) -> int:
+        return sum(1 << getattr(self, name) for name, on in bits.items() if on)
+
+
+def to_registers(value: int) -> list[int]:
+    """Signed 32-bit → [upper, lower]."""
+    if not -(1 << 31) <= value < (1 << 31):
+        raise ValueError(f"{value} does not fit in 32 bits")
+    v = value & 0xFFFFFFFF
+    return [v >> 16, v & 0xFFFF]
+
+
+def from_registers(regs: list[int], index: int = 0) -> int:
+    """[upper, lower] at `index` → signed 32-bit."""
+    v = (regs[index] << 16) | regs[index + 1]
+    return v - (1 << 32) if v & 0x80000000 else v
+
+
+def direct_block(*, op_type: int, position_steps: int, speed_hz: int, rate_hz_s: int,
+                 stop_rate_hz_s: int, current_permille: int, trigger: int = TRIGGER_ALL,
+                 data_no: int = 0) -> list[int]:
+    """The 16 registers of one direct-data move, written with one FC16."""
+    words: list[int] = []
+    for value in (data_no, op_type, position_steps, speed_hz, rate_hz_s, stop_rate_hz_s,
+                  current_permille, trigger):
+        words += to_registers(value)
+    return words
+
+
+#: AZ-series alarm codes (HM-60262E alarm list; check a code against the manual before
+#: acting on its name).
+ALARM_NAMES: dict[int, str] = {
+    0x10: "excessive position deviation",
+    0x20: "overcurrent",
+    0x21: "main circuit overheat",
+    0x22: "overvoltage",
+    0x23: "main power off",
+    0x25: "undervoltage",
+    0x26: "motor overheat",
+    0x28: "sensor error",
+    0x2A: "ABZO sensor communication error",
+    0x30: "overload",
+    0x31: "overspeed",
+    0x33: "absolute position error",
+    0x34: "command pulse error",
+    0x41: "EEPROM error",
+    0x42: "sensor error at power on",
+    0x43: "rotation error at power on",
+    0x44: "encoder EEPROM error",
+    0x45: "motor combination error",
+    0x4A: "return-to-home incomplete",
+    0x60: "±LS both sides active",
+    0x61: "reverse ±LS connection",
+    0x62: "return-to-home operation error",
+    0x63: "no HOMES",
+    0x64: "TIM, Z, SLIT signal error",
+    0x66: "hardware overtravel",
+    0x67: "software overtravel",
+    0x68: "HWTO input detection",
+    0x6A: "return-to-home operation offset error",
+    0x6D: "mechanical overtravel",
+    0x70: "operation data error",
+    0x71: "electronic gear setting error",
+    0x72: "wrap setting error",
+    0x81: "network bus error",
+    0x83: "communication switch setting error",
+    0x84: "RS-485 communication error",
+    0x85: "RS-485 communication timeout",
+    0x8E: "network converter error",
+    0xF0: "CPU error",
+}
+
+#: what to do about an alarm, where there is something specific to say
+ALARM_HINTS: dict[int, str] = {
+    0x10: "the load blocked the carriage: check for a jam, then reset the alarm",
+    0x30: "overload (often at an end stop): free the carriage, check the stroke, reset",
+    0x66: "the carriage reached a limit sensor: move it back inside the stroke, then reset",
+    0x67: "target beyond the software limits: check the stroke configuration, then reset",
+    0x70: "the driver refused the operation data: check speed/rate/type written",
+    0x84: "RS-485 framing/parity errors: check wiring, termination, baud and parity",
+    0x85: "the driver saw no master traffic: check the cable and the master daemon",
+}
+
+
+def alarm_name(code: int) -> str:
+    if code == 0:
+        return "no alarm"
+    return ALARM_NAMES.get(code, f"unknown alarm 0x{code:02X}")
+
+
+def alarm_hint(code: int) -> str:
+    return ALARM_HINTS.get(code, "see the AZ manual (HM-60262E) alarm list, then reset the alarm")

@@ -1,0 +1,388 @@
+"""A register-level simulated AZD-KD: a pymodbus serial server on one end of a pty pair, so
+the real client code (and mbpoll) talk to it byte for byte.
+
+Each device id is one `SimAzdKd`: the registers of `registers.SIM_BLOCKS`, served by a pymodbus
+`SimDevice` whose `action` hook runs on every access (overriding `setValues` on a datablock is
+never called in pymodbus 3.16). The carriage moves over simulated time (`firmware_shims.clock`):
+state is brought up to date lazily at each access, so no task ticks in the background. A
+direct-data trigger asks the plant model how far the carriage really goes (pluggable: the
+default robot for translation, ideal for rotation) and moves it along a trapezoidal profile at
+the written speed and rates. Travel beyond the stroke stops at the end and raises hardware
+overtravel (0x66). Faults are injected on demand per device: no answer, a corrupted CRC, an
+exception code, an alarm in the middle of the next move.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import structlog
+from pymodbus import FramerType
+from pymodbus.constants import ExcCodes
+from pymodbus.pdu import ModbusPDU
+from pymodbus.server import ModbusSerialServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from firmware_shims.azd_kd import registers as R
+from firmware_shims.azd_kd.pty import PtyPair, char_time_s, make_pty_pair
+from firmware_shims.azd_kd.units import AxisUnits, Trapezoid
+from firmware_shims.clock import Clock
+from firmware_shims.plant import PlantSpec, baseline_plant
+
+log = structlog.get_logger("azd_kd.sim")
+
+ALARM_OVERTRAVEL = 0x66
+ALARM_OPERATION_DATA = 0x70
+ALARM_OVERLOAD = 0x30
+
+
+class Fault(enum.Enum):
+    NO_ANSWER = "no_answer"  # the request is executed, the answer never sent
+    BAD_CRC = "bad_crc"  # the answer is sent with its CRC corrupted
+    EXCEPTION = "exception"  # the request is refused with an exception code
+    ALARM_MID_MOVE = "alarm_mid_move"  # the next move stops half-way with an alarm
+    STALL = "stall"  # the next move crawls (a blocked carriage that raises no alarm)
+
+
+@dataclass
+class _Injection:
+    fault: Fault
+    count: int
+    skip: int
+    code: int
+
+
+@dataclass
+class SimAxis:
+    """One simulated driver on the bus."""
+
+    device_id: int
+    units: AxisUnits = field(default_factory=AxisUnits)
+    plant: PlantSpec = field(default_factory=lambda: baseline_plant(0.0))
+    seed: int | None = 0
+    start_mu: float = 0.0
+    stroke_mu: tuple[float, float] = (-math.inf, math.inf)
+    bits: R.BitTable = field(default_factory=R.BitTable)
+
+
+@dataclass
+class _Move:
+    t0: float
+    start_mu: float
+    travel_mu: float  # what the carriage really covers (plant, clamped to the stroke)
+    profile: Trapezoid  # the commanded move's timing, in machine units
+    alarm_at: float | None  # absolute time of an alarm that stops the move, if any
+    alarm_code: int = 0
+
+    @property
+    def t_end(self) -> float:
+        return self.t0 + self.profile.duration
+
+    def position(self, t: float) -> float:
+        commanded = self.profile.distance
+        frac = self.profile.travelled(t - self.t0) / commanded if commanded else 1.0
+        return self.start_mu + self.travel_mu * frac
+
+
+class SimAzdKd:
+    """The driver behind one device id."""
+
+    def __init__(self, axis: SimAxis, clock: Clock) -> None:
+        self.axis = axis
+        self.clock = clock
+        self.k = axis.units.steps_per_mu
+        self.plant = axis.plant.simulator(axis.seed)
+        self.plant.reset(axis.start_mu)
+        self.carriage_mu = axis.start_mu
+        self.command_steps = axis.units.to_steps(axis.start_mu)
+        self.alarm_code = 0
+        self.move: _Move | None = None
+        self.inputs = 0
+        self.alarm_reset_reg = 0
+        self.moves_n = 0
+        self.pending_alarm: int = 0  # injected: next move alarms half-way with this code
+        self.pending_stall = False  # injected: next move runs 1000 times slower
+        self.device = SimDevice(
+            id=axis.device_id,
+            simdata=[SimData(start, count=n, datatype=DataType.REGISTERS,
+                             readonly=start in R.READ_ONLY) for start, n in R.SIM_BLOCKS],
+            action=self._action,
+        )
+        self.exception_code: int = 0  # set by the server for the current request
+
+    # -- state ----------------------------------------------------------------------------------
+    @property
+    def feedback_steps(self) -> int:
+        return round(self.carriage_mu * self.k)
+
+    def update(self, now: float) -> None:
+        """Advance the carriage to `now`."""
+        move = self.move
+        if move is None:
+            return
+        if move.alarm_at is not None and now >= move.alarm_at:
+            self.carriage_mu = move.position(move.alarm_at)
+            self._halt(alarm=move.alarm_code)
+        elif now >= move.t_end:
+            self.carriage_mu = move.start_mu + move.travel_mu
+            self.move = None
+        else:
+            self.carriage_mu = move.position(now)
+
+    def _halt(self, alarm: int = 0) -> None:
+        """Stop where the carriage is; the command follows it (as after STOP or an alarm)."""
+        self.move = None
+        self.command_steps = self.feedback_steps
+        self.plant.reset(self.carriage_mu)
+        if alarm:
+            self.alarm_code = alarm
+            log.info("sim_alarm", device_id=self.axis.device_id, code=f"0x{alarm:02X}",
+                     name=R.alarm_name(alarm), position_mu=round(self.carriage_mu, 4))
+
+    def status_word(self) -> int:
+        moving = self.move is not None
+        stop_held = bool(self.inputs >> self.axis.bits.stop & 1)
+        return self.axis.bits.word(ready=not moving and not self.alarm_code and not stop_held,
+                                   alm_a=bool(self.alarm_code), move=moving, in_pos=not moving)
+
+    def _start_move(self, block: list[int]) -> None:
+        op_type = R.from_registers(block, 2)
+        position = R.from_registers(block, 4)
+        speed_hz = R.from_registers(block, 6)
+        rate = R.from_registers(block, 8)
+        stop_rate = R.from_registers(block, 10)
+        now = self.clock.now()
+        if self.move is not None:  # a new trigger mid-move starts from where the carriage is
+            self.carriage_mu = self.move.position(now)
+            self._halt()
+        if self.alarm_code or self.inputs >> self.axis.bits.stop & 1:
+            log.info("sim_move_refused", device_id=self.axis.device_id, alarm=self.alarm_code,
+                     inputs=self.inputs)
+            return
+        if speed_hz <= 0 or rate <= 0 or stop_rate <= 0 or op_type not in (
+                R.OP_ABSOLUTE, R.OP_INCREMENTAL_COMMAND, R.OP_INCREMENTAL_FEEDBACK):
+            self._halt(alarm=ALARM_OPERATION_DATA)
+            return
+        target = {R.OP_ABSOLUTE: position,
+                  R.OP_INCREMENTAL_COMMAND: self.command_steps + position,
+                  R.OP_INCREMENTAL_FEEDBACK: self.feedback_steps + position}[op_type]
+        u_mu = (target - self.command_steps) / self.k
+        v_mu_s = speed_hz / self.k
+        slow = 1000.0 if self.pending_stall else 1.0
+        self.pending_stall = False
+        profile = Trapezoid(u_mu, v_mu_s / slow, rate / self.k / slow, stop_rate / self.k / slow)
+        self.moves_n += 1
+        self.command_steps = target
+        travel = self.plant.step(u_mu, math.copysign(v_mu_s, u_mu) if u_mu else 0.0)
+        alarm_at: float | None = None
+        alarm_code = 0
+        lo, hi = self.axis.stroke_mu
+        end = self.carriage_mu + travel
+        if not lo <= end <= hi:  # stops at the stroke end, then overtravel
+            bound = min(max(end, lo), hi)
+            frac = max(0.0, (bound - self.carriage_mu) / travel) if travel else 0.0
+            alarm_at = now + profile.time_at(frac * u_mu)
+            alarm_code = ALARM_OVERTRAVEL
+        if self.pending_alarm and profile.duration > 0:
+            at = now + profile.duration / 2.0
+            if alarm_at is None or at < alarm_at:
+                alarm_at, alarm_code = at, self.pending_alarm
+            self.pending_alarm = 0
+        self.move = _Move(now, self.carriage_mu, travel, profile, alarm_at, alarm_code)
+        if profile.duration == 0.0 and alarm_at is None:
+            self.carriage_mu += travel
+            self.move = None
+
+    def _inputs(self, word: int) -> None:
+        bits = self.axis.bits
+        rising = word & ~self.inputs
+        self.inputs = word
+        if rising >> bits.stop & 1 and self.move is not None:
+            self.update(self.clock.now())
+            if self.move is not None:
+                self._halt()
+                log.info("sim_stopped", device_id=self.axis.device_id,
+                         position_mu=round(self.carriage_mu, 4))
+        if rising >> bits.alm_rst & 1:
+            self.reset_alarm()
+
+    def reset_alarm(self) -> None:
+        if self.alarm_code and self.move is None:
+            log.info("sim_alarm_reset", device_id=self.axis.device_id, code=self.alarm_code)
+            self.alarm_code = 0
+
+    # -- the Modbus side ------------------------------------------------------------------------
+    def _refresh(self, regs: list[int], base: int) -> None:
+        def put(address: int, value: int) -> None:
+            regs[address - base: address - base + 2] = R.to_registers(value)
+
+        put(R.OUTPUT_STATUS, self.status_word())
+        put(R.ALARM_CODE, self.alarm_code)
+        put(R.COMMAND_POSITION, self.command_steps)
+        put(R.FEEDBACK_POSITION, self.feedback_steps)
+
+    async def _action(self, function_code: int, start_address: int, address: int, count: int,
+                      registers: list[int], values: list[int] | list[bool] | None
+                      ) -> ExcCodes | None:
+        if self.exception_code:
+            code, self.exception_code = self.exception_code, 0
+            return ExcCodes(code)
+        self.update(self.clock.now())
+        if values is not None:
+            new = [int(v) for v in values]
+            end = address + len(new)
+
+            def written(reg: int) -> bool:
+                return address <= reg < end
+
+            if written(R.DIRECT_TRIGGER) or written(R.DIRECT_TRIGGER + 1):
+                lo = R.DIRECT_BLOCK - start_address
+                block = registers[lo: lo + R.DIRECT_COUNT]
+                for i, v in enumerate(new):
+                    if R.DIRECT_BLOCK <= address + i < R.DIRECT_BLOCK + R.DIRECT_COUNT:
+                        block[address + i - R.DIRECT_BLOCK] = v
+                if R.from_registers(block, 14):
+                    self._start_move(block)
+                    for reg in (R.DIRECT_TRIGGER, R.DIRECT_TRIGGER + 1):
+                        if written(reg):  # the trigger reads back 0 once reflected
+                            values[reg - address] = 0
+            if written(R.INPUT_COMMAND + 1) or written(R.INPUT_COMMAND):
+                current = R.from_registers(registers, R.INPUT_COMMAND - start_address) & 0xFFFFFFFF
+                word = [current >> 16, current & 0xFFFF]
+                for reg in (R.INPUT_COMMAND, R.INPUT_COMMAND + 1):
+                    if written(reg):
+                        word[reg - R.INPUT_COMMAND] = new[reg - address]
+                self._inputs((word[0] << 16) | word[1])
+            if written(R.ALARM_RESET + 1):
+                value = new[R.ALARM_RESET + 1 - address]
+                if value == 1 and self.alarm_reset_reg == 0:
+                    self.reset_alarm()
+                self.alarm_reset_reg = value
+        self._refresh(registers, start_address)
+        return None
+
+
+class SimAzdKdServer:
+    """Simulated drivers on one serial port (one RS485 bus), with fault injection and request
+    counts (so tests can prove that nothing reached the bus)."""
+
+    def __init__(self, axes: list[SimAxis], clock: Clock, *, port: str, baudrate: int = 115200,
+                 parity: str = "N", stopbits: int = 1) -> None:
+        self.clock = clock
+        self.drivers = {a.device_id: SimAzdKd(a, clock) for a in axes}
+        self.port = port
+        self.baudrate = baudrate
+        self.parity = parity
+        self.stopbits = stopbits
+        self.requests: Counter[int] = Counter()  # per device id
+        self.writes: Counter[int] = Counter()
+        self._injections: dict[int, list[_Injection]] = {}
+        self._current: dict[int, Fault] = {}
+        self._server: ModbusSerialServer | None = None
+
+    def driver(self, device_id: int) -> SimAzdKd:
+        return self.drivers[device_id]
+
+    def inject(self, device_id: int, fault: Fault, *, count: int = 1, skip: int = 0,
+               code: int | None = None) -> None:
+        """Apply `fault` to `count` requests (moves, for ALARM_MID_MOVE) after `skip` of them
+        for this device; `code` is the exception code (default: device failure) or the alarm
+        code (default: overload)."""
+        if fault is Fault.ALARM_MID_MOVE:
+            self.drivers[device_id].pending_alarm = ALARM_OVERLOAD if code is None else code
+            return
+        if fault is Fault.STALL:
+            self.drivers[device_id].pending_stall = True
+            return
+        exc = int(ExcCodes.DEVICE_FAILURE) if code is None else code
+        self._injections.setdefault(device_id, []).append(_Injection(fault, count, skip, exc))
+
+    def clear_faults(self) -> None:
+        self._injections.clear()
+        self._current.clear()
+        for d in self.drivers.values():
+            d.pending_alarm = 0
+            d.pending_stall = False
+            d.exception_code = 0
+
+    def _trace_pdu(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU:
+        if sending:
+            return pdu
+        dev = pdu.dev_id
+        self.requests[dev] += 1
+        if pdu.function_code in (5, 6, 15, 16, 22, 23):
+            self.writes[dev] += 1
+        self._current.pop(dev, None)
+        for inj in self._injections.get(dev, []):
+            if inj.skip:
+                inj.skip -= 1
+                continue
+            if inj.count:
+                inj.count -= 1
+                if inj.fault is Fault.EXCEPTION and dev in self.drivers:
+                    self.drivers[dev].exception_code = inj.code
+                else:
+                    self._current[dev] = inj.fault
+                break
+        return pdu
+
+    def _trace_packet(self, sending: bool, data: bytes) -> bytes:
+        if not sending or not data:
+            return data
+        fault = self._current.pop(data[0], None)
+        if fault is Fault.NO_ANSWER:
+            log.info("sim_fault_no_answer", device_id=data[0])
+            return b""
+        if fault is Fault.BAD_CRC:
+            log.info("sim_fault_bad_crc", device_id=data[0])
+            return data[:-1] + bytes([data[-1] ^ 0xFF])
+        return data
+
+    async def start(self) -> None:
+        self._server = ModbusSerialServer(
+            [d.device for d in self.drivers.values()], framer=FramerType.RTU, port=self.port,
+            baudrate=self.baudrate, parity=self.parity, stopbits=self.stopbits, bytesize=8,
+            trace_packet=self._trace_packet, trace_pdu=self._trace_pdu,
+        )
+        await self._server.serve_forever(background=True)
+        log.info("sim_azd_kd_listening", port=self.port, device_ids=sorted(self.drivers))
+
+    async def close(self) -> None:
+        if self._server is not None:
+            await self._server.shutdown()
+            self._server = None
+
+
+class SimLine:
+    """A `bus.Line` that is a simulated bus: starts a pty pair and the simulated drivers on its
+    device end, and hands the other end to the client."""
+
+    def __init__(self, axes: list[SimAxis], clock: Clock, *, baudrate: int = 115200,
+                 byte_timing: bool = False, pty_kind: str = "relay",
+                 links: tuple[str | None, str | None] = (None, None)) -> None:
+        self.axes = axes
+        self.clock = clock
+        self.baudrate = baudrate
+        # emulate the real 8E1 line (11 bits a character), though the pty itself runs 8N1
+        char_s = char_time_s(baudrate, "E") if byte_timing else 0.0
+        self.pty: PtyPair = make_pty_pair(pty_kind, char_s=char_s, links=links)
+        self.server: SimAzdKdServer | None = None
+
+    async def open(self) -> str:
+        client_end, device_end = await self.pty.start()
+        self.server = SimAzdKdServer(self.axes, self.clock, port=device_end,
+                                     baudrate=self.baudrate)
+        try:
+            await self.server.start()
+        except Exception:
+            await self.pty.close()
+            raise
+        return client_end
+
+    async def close(self) -> None:
+        if self.server is not None:
+            await self.server.close()
+        await self.pty.close()

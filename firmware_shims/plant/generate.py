@@ -1,0 +1,74 @@
+"""Synthetic step logs: realistic motion through a known plant, for tests and benchmarks.
+
+Step sizes and speeds are drawn independently (so that step saturation and velocity lag are
+separable, as they must be on a well-designed calibration log), runs mostly advance with
+occasional retractions (so that backlash shows), and start at random places along the stroke
+(so that a periodic lead error is sampled at all phases).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_shims.plant import PlantSpec, RunLayout, simulate_runs
+
+
+@dataclass(frozen=True)
+class MotionProfile:
+    step_mm: tuple[float, float] = (0.5, 8.0)  # |u| uniform in this range
+    speed_mm_s: tuple[float, float] = (2.0, 50.0)  # |v| uniform in this range, independent
+    reversal_prob: float = 0.15  # chance that a step retracts (changes direction)
+    stroke_mm: tuple[float, float] = (0.0, 120.0)  # the active stroke (carriage stays inside)
+    overhead_s: float = 0.02  # per-step ack/processing time
+
+
+def generate_motion(n_runs: int, steps_per_run: int, rng: np.random.Generator,
+                    motion: MotionProfile = MotionProfile()) -> dict[str, np.ndarray]:
+    """Commanded steps `u`, speeds `v` and start positions for `n_runs` runs."""
+    lo, hi = motion.stroke_mm
+    margin = 0.1 * (hi - lo)
+    start = rng.uniform(lo + margin, hi - margin, n_runs)
+    size = rng.uniform(*motion.step_mm, (n_runs, steps_per_run))
+    speed = rng.uniform(*motion.speed_mm_s, (n_runs, steps_per_run))
+    flip = rng.random((n_runs, steps_per_run)) < motion.reversal_prob
+    direction = np.where(rng.random(n_runs) < 0.8, 1.0, -1.0)
+    x = start.copy()
+    u = np.empty((n_runs, steps_per_run))
+    for k in range(steps_per_run):
+        direction = np.where(flip[:, k], -direction, direction)
+        nxt = x + direction * size[:, k]
+        out = (nxt > hi - 1.0) | (nxt < lo + 1.0)
+        direction = np.where(out, -direction, direction)
+        u[:, k] = direction * size[:, k]
+        x = x + u[:, k]
+    v = np.sign(u) * speed
+    return {"u_mm": u.ravel(), "v_mm_s": v.ravel(), "start_mm": start,
+            "run": np.repeat(np.arange(n_runs), steps_per_run),
+            "step": np.tile(np.arange(steps_per_run), n_runs)}
+
+
+def generate_steplog(
+    spec: PlantSpec,
+    n_runs: int,
+    steps_per_run: int,
+    seed: int,
+    motion: MotionProfile = MotionProfile(),
+) -> dict[str, np.ndarray]:
+    """Columns of a step log (for `protocol.steplog.write_steplog`) recorded on plant `spec`."""
+    rng = np.random.default_rng(seed)
+    m = generate_motion(n_runs, steps_per_run, rng, motion)
+    layout = RunLayout.from_runs(m["run"])
+    d = simulate_runs(spec, m["u_mm"], m["v_mm_s"], m["start_mm"], layout, rng)
+    start = m["start_mm"][layout.run_of]
+    slave_after = start + layout.cumsum(d)
+    slave_before = layout.before(slave_after, m["start_mm"])
+    master = start + layout.cumsum(m["u_mm"])
+    dt = np.abs(m["u_mm"]) / np.maximum(np.abs(m["v_mm_s"]), 1e-9) + motion.overhead_s
+    t_after = layout.cumsum(dt)
+    return {
+        "run": m["run"], "step": m["step"], "t_s": t_after - dt, "master_mm": master,
+        "cmd_mm": m["u_mm"], "master_v_mm_s": m["v_mm_s"], "sent_mm": m["u_mm"],
+        "slave_before_mm": slave_before, "slave_after_mm": slave_after,
+    }

@@ -1,0 +1,203 @@
+"""The plant library: effect definitions, composition, file format, simulators, generator."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from firmware_shims.clock import ScaledClock
+from firmware_shims.plant import (
+    PlantSpec,
+    RunLayout,
+    baseline_plant,
+    default_plant,
+    deterministic_response,
+    load_plant,
+    make_effect,
+    reference_robot_path,
+    simulate_runs,
+)
+from firmware_shims.plant.generate import generate_motion, generate_steplog
+from firmware_shims.sim_drive import SimDrive
+from protocol.messages import Axis
+from protocol.steplog import read_steplog, write_steplog
+
+U = np.array([1.0, 2.0, 4.0, 6.0, -3.0, -0.5, 8.0])
+V = np.array([5.0, 10.0, 20.0, 40.0, -30.0, -5.0, 60.0])
+
+
+def one_run(effects: list, u: np.ndarray = U, v: np.ndarray = V, start: float = 50.0):
+    layout = RunLayout.from_runs(np.zeros(u.size, dtype=int))
+    return deterministic_response(u, v, np.array([start]), effects, layout)
+
+
+@pytest.mark.parametrize(("effect", "expected"), [
+    (make_effect("scale", ratio=0.05), 1.05 * U),
+    (make_effect("stiction", loss_mm=0.7), np.sign(U) * np.maximum(0, np.abs(U) - 0.7)),
+    (make_effect("step_saturation", knee_mm=3.0, slope=0.25),
+     np.sign(U) * (np.abs(U) - 0.25 * np.maximum(0, np.abs(U) - 3.0))),
+    (make_effect("velocity_lag", knee_mm_s=16.0, slope_s=0.05),
+     np.sign(U) * np.maximum(0, np.abs(U) - 0.05 * np.maximum(0, np.abs(V) - 16.0))),
+])
+def test_per_step_effects_follow_the_table(effect, expected) -> None:
+    np.testing.assert_allclose(one_run([effect]), expected, atol=1e-12)
+
+
+def test_backlash_loses_the_gap_on_reversal_only() -> None:
+    u = np.array([2.0, 2.0, -1.0, -1.0, 3.0, 0.1])
+    det = one_run([make_effect("backlash", gap_mm=0.4)], u, np.sign(u) * 10)
+    # engaged in the first direction: forward steps move fully; each reversal loses the gap
+    np.testing.assert_allclose(det, [2.0, 2.0, -0.6, -1.0, 2.6, 0.1], atol=1e-12)
+    # a run that starts backwards is engaged backwards
+    det = one_run([make_effect("backlash", gap_mm=0.4)], -u, -np.sign(u) * 10)
+    np.testing.assert_allclose(det, [-2.0, -2.0, 0.6, 1.0, -2.6, -0.1], atol=1e-12)
+
+
+def test_periodic_is_a_difference_of_s_and_canonical() -> None:
+    p = make_effect("periodic", amplitude_mm=-0.1, period_mm=8.0, phase_rad=7.0)
+    assert p.amplitude_mm == pytest.approx(0.1)
+    assert 0 <= p.phase_rad < 2 * math.pi
+    assert p.phase_rad == pytest.approx((7.0 + math.pi) % (2 * math.pi))
+    x = 50.0 + np.concatenate([[0.0], np.cumsum(U)])
+    s = x + p.amplitude_mm * np.sin(2 * np.pi * x / 8.0 + p.phase_rad)
+    np.testing.assert_allclose(one_run([p]), np.diff(s), atol=1e-12)
+
+
+def test_composition_order_per_step_then_backlash_then_periodic() -> None:
+    effects = [make_effect("periodic", amplitude_mm=0.2, period_mm=10, phase_rad=1.0),
+               make_effect("backlash", gap_mm=0.5), make_effect("stiction", loss_mm=0.3)]
+    spec = PlantSpec(effects=effects)
+    assert [e.name for e in spec.effects] == ["stiction", "backlash", "periodic"]
+    u = np.array([2.0, -1.0, 3.0])
+    y = 50.0 + np.cumsum(np.sign(u) * np.maximum(0, np.abs(u) - 0.3))  # per-step first
+    z = [49.75]  # engaged forward: the play's output sits gap/2 behind
+    for yi in y:
+        z.append(min(max(z[-1], yi - 0.25), yi + 0.25))
+    z = np.array(z)
+    s = z + 0.2 * np.sin(2 * np.pi * z / 10 + 1.0)
+    np.testing.assert_allclose(one_run(spec.effects, u, u * 10), np.diff(s), atol=1e-12)
+
+
+def all_effects_spec(sigma: float = 0.0) -> PlantSpec:
+    return PlantSpec(sigma_mm=sigma, effects=[
+        make_effect("scale", ratio=0.03), make_effect("stiction", loss_mm=0.1),
+        make_effect("step_saturation", knee_mm=3, slope=0.3),
+        make_effect("velocity_lag", knee_mm_s=20, slope_s=0.02),
+        make_effect("backlash", gap_mm=0.4),
+        make_effect("periodic", amplitude_mm=0.1, period_mm=8, phase_rad=2.0)])
+
+
+@pytest.mark.parametrize("n_runs", [30, 1])  # numpy-over-runs and plain-Python play loops
+def test_stateful_and_vectorised_simulators_agree(n_runs: int) -> None:
+    spec = all_effects_spec()
+    m = generate_motion(n_runs, 40 if n_runs > 1 else 600, np.random.default_rng(3))
+    layout = RunLayout.from_runs(m["run"])
+    det = deterministic_response(m["u_mm"], m["v_mm_s"], m["start_mm"], spec.effects, layout)
+    sim = spec.simulator(0)
+    out = []
+    for r in range(layout.n_runs):
+        sim.reset(float(m["start_mm"][r]))
+        a = layout.first[r]
+        for i in range(a, a + layout.length[r]):
+            out.append(sim.step(float(m["u_mm"][i]), float(m["v_mm_s"][i])))
+        assert sim.command_mm == pytest.approx(m["start_mm"][r] + m["u_mm"][a:i + 1].sum())
+        assert sim.position_mm == pytest.approx(m["start_mm"][r] + sum(out[a:i + 1]))
+    np.testing.assert_allclose(out, det, atol=1e-9)
+
+
+def test_noise_sigma_heavy_tails_and_ar1() -> None:
+    rng = np.random.default_rng(0)
+    n_runs, steps = 400, 50
+    run = np.repeat(np.arange(n_runs), steps)
+    layout = RunLayout.from_runs(run)
+    u = np.full(run.size, 2.0)
+    start = np.zeros(n_runs)
+    e = simulate_runs(baseline_plant(0.05), u, u * 5, start, layout, rng) - u
+    assert np.std(e) == pytest.approx(0.05, rel=0.03)
+    spec = PlantSpec(sigma_mm=0.05, effects=[make_effect("ar1", phi=0.6)])
+    e = simulate_runs(spec, u, u * 5, start, layout, rng) - u
+    ok = layout.prev >= 0
+    assert np.corrcoef(e[ok], e[layout.prev[ok]])[0, 1] == pytest.approx(0.6, abs=0.03)
+    t = PlantSpec(sigma_mm=0.05, noise_df=3.0)
+    e = simulate_runs(t, u, u * 5, start, layout, rng) - u
+    from scipy import stats
+    assert stats.kurtosis(e) > 3.0  # a Gaussian has 0
+
+
+def test_plant_file_round_trip_and_validation(tmp_path) -> None:
+    spec = all_effects_spec(0.01).model_copy(update={"noise_df": 5.0})
+    spec.dump(tmp_path / "p.json")
+    back = load_plant(tmp_path / "p.json")
+    assert back == spec
+    raw = json.loads((tmp_path / "p.json").read_text())
+    raw["effects"].append({"name": "friction", "mu": 1.0})
+    with pytest.raises(ValidationError):
+        PlantSpec.model_validate(raw)
+    with pytest.raises(ValidationError):
+        PlantSpec.model_validate({"sigma_mm": 0.1, "colour": "red"})
+    with pytest.raises(ValidationError):
+        make_effect("stiction", loss_mm=-0.1)
+    with pytest.raises(ValidationError):  # one of each effect
+        PlantSpec(effects=[make_effect("scale", ratio=0.1), make_effect("scale", ratio=0.2)])
+    with pytest.raises(ValueError):
+        load_plant(tmp_path / "missing.json")
+
+
+def test_external_rewrite_of_command_keeps_plant_consistent() -> None:
+    """SimDrive rewrites command/position after an interrupted move; the next step follows."""
+    spec = PlantSpec(effects=[make_effect("backlash", gap_mm=0.4)])
+    sim = spec.simulator(0)
+    sim.reset(10.0)
+    sim.step(2.0, 10.0)
+    d = sim.step(2.0, 10.0)
+    # the drive stopped half-way through the second step
+    sim.command_mm -= 1.0
+    sim.position_mm -= 0.5 * d
+    assert sim.step(1.0, 10.0) == pytest.approx(1.0)  # still engaged forward
+    assert sim.step(-1.0, -10.0) == pytest.approx(-0.6)  # reversal loses the gap
+
+
+def test_sim_drive_moves_through_the_plant_and_stops() -> None:
+    async def main() -> tuple[float, float]:
+        plant = PlantSpec(effects=[make_effect("stiction", loss_mm=0.25)])
+        drive = SimDrive(Axis.TRANSLATION, plant, clock=ScaledClock(1000.0), start_mu=5.0)
+        res = await drive.move_absolute(7.0, 20.0)
+        return res.position_mu, drive.sim.command_mm
+
+    pos, cmd = asyncio.run(main())
+    assert pos == pytest.approx(6.75)
+    assert cmd == pytest.approx(7.0)
+
+
+def test_default_plant_is_the_reference_robot() -> None:
+    ref = load_plant(reference_robot_path())
+    assert default_plant() == ref
+    names = {e.name for e in ref.effects}
+    assert {"step_saturation", "velocity_lag"} <= names
+    assert ref.sigma_mm <= 0.01  # irreducible noise small enough for a 0.04 mm compensator
+    # the paper's in-RCS regime (3–5 mm steps) falls short deterministically
+    det = one_run(ref.effects, np.array([3.0, 4.0, 5.0]), np.array([15.0, 20.0, 25.0]))
+    assert det[0] == pytest.approx(3.0)
+    assert 5.0 - det[2] > 0.2
+
+
+def test_generator_independent_steps_speeds_retractions(tmp_path) -> None:
+    cols = generate_steplog(all_effects_spec(0.05), 50, 40, seed=1)
+    write_steplog(tmp_path / "g.csv", cols)
+    back = read_steplog(tmp_path / "g.csv")
+    np.testing.assert_allclose(back["slave_after_mm"], cols["slave_after_mm"], atol=1e-8)
+    u, v = back["sent_mm"], back["master_v_mm_s"]
+    assert abs(np.corrcoef(np.abs(u), np.abs(v))[0, 1]) < 0.1
+    assert np.all(np.sign(u) == np.sign(v))
+    s = np.sign(u).reshape(50, 40)
+    assert (s[:, 1:] != s[:, :-1]).mean() > 0.05  # retractions
+    assert back["slave_after_mm"].min() > -1 and back["slave_after_mm"].max() < 121
+    # slave_before of a step is slave_after of the previous one
+    a, b = back["slave_after_mm"].reshape(50, 40), back["slave_before_mm"].reshape(50, 40)
+    np.testing.assert_allclose(a[:, :-1], b[:, 1:])
+    assert np.all(np.diff(back["t_s"].reshape(50, 40), axis=1) > 0)

@@ -1,0 +1,97 @@
+"""The master survives a broken link: a proxy between the daemons swallows an acknowledgement
+and cuts the connection; the master reconnects with backoff, resends the outstanding step under
+its own number, the slave replays the cached ack, and nothing moves twice or is lost."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from firmware_shims.clock import ScaledClock
+from firmware_shims.config import LinkConfig
+from firmware_shims.sim_motion import ProfileMotionSource, UniformProfile
+from master_daemon.client import MasterDaemon
+from master_daemon.config import MasterConfig, ReconnectConfig
+from protocol import FrameDecoder
+from protocol.messages import StepAck
+from protocol.steplog import StepLogWriter, read_steplog
+from slave_daemon.app import SlaveApp
+from slave_daemon.config import SlaveConfig
+
+SCALE = 20.0
+
+
+class AckEatingProxy:
+    """Forwards TCP both ways; swallows the `eat`-th StepAck and then cuts the connection."""
+
+    def __init__(self, upstream_port: int, eat: int) -> None:
+        self.upstream_port = upstream_port
+        self.eat = eat
+        self.acks_seen = 0
+        self.cuts = 0
+
+    async def start(self) -> int:
+        self.server = await asyncio.start_server(self._handle, "127.0.0.1", 0)
+        return self.server.sockets[0].getsockname()[1]
+
+    async def _handle(self, cr: asyncio.StreamReader, cw: asyncio.StreamWriter) -> None:
+        sr, sw = await asyncio.open_connection("127.0.0.1", self.upstream_port)
+
+        async def up() -> None:
+            while data := await cr.read(65536):
+                sw.write(data)
+            sw.close()
+
+        async def down() -> None:
+            dec = FrameDecoder()
+            while data := await sr.read(65536):
+                dec.feed(data)
+                frames = dec.frames()
+                if any(isinstance(f.message, StepAck) for f in frames):
+                    self.acks_seen += 1
+                    if self.acks_seen == self.eat:
+                        self.cuts += 1
+                        cw.close()
+                        sw.close()
+                        return
+                cw.write(data)
+            cw.close()
+
+        await asyncio.gather(up(), down(), return_exceptions=True)
+
+
+@pytest.mark.parametrize("eat", [3, 10])
+async def test_lost_ack_is_replayed_after_reconnect(tmp_path, eat: int) -> None:
+    slave = SlaveApp(SlaveConfig(link=LinkConfig(port=0, link_timeout_s=2.0),
+                                 time_scale=SCALE))
+    port = await slave.start()
+    proxy = AckEatingProxy(port, eat)
+    proxy_port = await proxy.start()
+    cfg = MasterConfig(link=LinkConfig(port=proxy_port, link_timeout_s=2.0),
+                       reconnect=ReconnectConfig(initial_s=0.02, give_up_after_s=10.0),
+                       time_scale=SCALE, exit_when_done=True)
+    clock = ScaledClock(SCALE)
+    log_path = tmp_path / "steps.csv"
+    master = MasterDaemon(cfg, ProfileMotionSource(UniformProfile(60.0, 10.0), clock), clock,
+                          step_log=StepLogWriter(log_path))
+    assert await asyncio.wait_for(master.run(), 60) == 0
+    cols = read_steplog(log_path)
+    assert proxy.cuts == 1 and master.stats.connects == 2
+    assert master.stats.resent == 1 and master.stats.replays == 1
+    assert slave.server.stats.steps_replayed == 1
+    # executed exactly once each: the slave's count equals the master's, no jump in positions
+    assert slave.executor.steps_done == 12 == cols["run"].size
+    assert np.allclose(cols["slave_before_mm"][1:], cols["slave_after_mm"][:-1])
+    assert cols["cmd_mm"].sum() == pytest.approx(60.0, abs=1e-3)
+    assert list(cols["seq"]) == list(range(1, 13))
+    await slave.close()
+
+
+async def test_master_gives_up_after_the_configured_time() -> None:
+    cfg = MasterConfig(link=LinkConfig(port=1), reconnect=ReconnectConfig(
+        initial_s=0.01, max_s=0.05, give_up_after_s=0.3))
+    clock = ScaledClock(1.0)
+    master = MasterDaemon(cfg, ProfileMotionSource(UniformProfile(10.0), clock), clock)
+    assert await asyncio.wait_for(master.run(), 10) == 1

@@ -1,0 +1,53 @@
+"""OUT.json of `rcs analyze`: validated at the boundary so consumers can rely on its shape."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _M(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class EffectReport(_M):
+    name: str
+    params: dict[str, float]
+    ci95: dict[str, tuple[float, float]]
+
+
+class Metrics(_M):
+    """Held-out (blocked by run) figures of one model."""
+
+    rmse_mm: float = Field(description="RMS of measured minus predicted per-step displacement")
+    mae_mm: float
+    nll_per_step: float = Field(description="negative log-likelihood per step, nats")
+    wasserstein_mm: float = Field(description="W1 between simulated and measured d − u")
+    ks: float = Field(description="Kolmogorov–Smirnov statistic, same samples")
+    end_error_rmse_mm: float = Field(description="RMS end-of-run position error, open loop")
+    n_steps: int
+    n_runs: int
+
+
+class Noise(_M):
+    sigma_mm: float
+    df: float | None
+
+
+class AnalysisOut(_M):
+    steplog: str
+    n_steps: int
+    n_runs: int
+    effects: list[EffectReport]
+    noise: Noise
+    baseline: Metrics
+    extended: Metrics
+    gain: dict[str, float]
+    unexplained: bool
+    unexplained_by: list[str]
+    diagnostics_baseline: dict[str, float]
+    diagnostics_extended: dict[str, float]
+    selection: list[dict[str, Any]]
+    plant_file: str | None = None
+    settings: dict[str, Any] = Field(default_factory=dict)

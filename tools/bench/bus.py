@@ -1,0 +1,98 @@
+"""`rcs bench bus`: per-step Modbus overhead of the AZD-KD client at 115200 baud.
+
+One step = the direct-data write, the status poll(s) to completion, the feedback read, through
+the real client, a pty and the simulated driver, with the line's byte timing emulated (11 bits
+a character, 8E1). Simulated time runs a million times faster, so motion takes no wall time and
+what is measured is the bus: compared with the wire-time limit of the bytes that crossed the
+line (counted at the relay), the least any master could spend on the same transactions.
+Target: overhead ≤ 1.5 × that limit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import time
+from typing import Any
+
+from firmware_shims.azd_kd.drive import AzdKdDrive
+from firmware_shims.azd_kd.pty import char_time_s
+from firmware_shims.clock import ScaledClock
+from firmware_shims.drives import AzdKdSimConfig, build_drives
+from firmware_shims.logs import configure_logging
+from protocol.messages import Axis
+from tools.bench import BenchResult, percentiles
+
+NAME = "bus"
+DESCRIPTION = "per-step Modbus RTU overhead at 115200 baud vs the wire-time limit"
+TARGET_RATIO = 1.5
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--baudrate", type=int, default=115200)
+    parser.add_argument("--step-mm", type=float, default=1.0)
+    parser.add_argument("--no-timing-row", action="store_true",
+                        help="skip the row without byte timing (pure software overhead)")
+
+
+async def _measure(steps: int, baudrate: int, step_mm: float, byte_timing: bool
+                   ) -> dict[str, Any]:
+    cfg = AzdKdSimConfig(sigma_mm=0.0, baudrate=baudrate, byte_timing=byte_timing)
+    drives = build_drives(cfg, ScaledClock(1e6))
+    drive = drives[Axis.TRANSLATION]
+    assert isinstance(drive, AzdKdDrive)
+    await drive.open()
+    pty = drive.bus.line.pty  # type: ignore[attr-defined]
+    walls: list[float] = []
+    limits: list[float] = []
+    requests: list[int] = []
+    char_s = char_time_s(baudrate, "E")
+    try:
+        position = await drive.read_position_mu()
+        for i in range(steps + 5):
+            target = position + (step_mm if i % 2 == 0 else -step_mm)
+            b0, r0 = pty.bytes_relayed, drive.stats.requests
+            t0 = time.perf_counter()
+            await drive.move_absolute(target, 10.0)
+            wall = time.perf_counter() - t0
+            if i >= 5:  # warm-up
+                walls.append(wall)
+                limits.append((pty.bytes_relayed - b0) * char_s)
+                requests.append(drive.stats.requests - r0)
+            position = target
+    finally:
+        await drive.close()
+    wall_p = percentiles(walls, 1e3)
+    limit_p = percentiles(limits, 1e3)
+    return {
+        "byte_timing": byte_timing,
+        "p50_ms": wall_p["p50"], "p99_ms": wall_p["p99"], "max_ms": wall_p["max"],
+        "wire_limit_ms": limit_p["p50"],
+        "ratio_p50": wall_p["p50"] / limit_p["p50"], "ratio_p99": wall_p["p99"] / limit_p["p50"],
+        "requests_per_step": sum(requests) / len(requests),
+        "bytes_per_step": limit_p["p50"] / 1e3 / char_s,
+        "steps": len(walls),
+    }
+
+
+def run(args: argparse.Namespace) -> BenchResult:
+    configure_logging("console", "warning")  # keep stdout for the table / JSON
+    rows = [asyncio.run(_measure(args.steps, args.baudrate, args.step_mm, True))]
+    if not args.no_timing_row:
+        rows.append(asyncio.run(_measure(args.steps, args.baudrate, args.step_mm, False)))
+    main = rows[0]
+    verdict = "meets" if main["ratio_p50"] <= TARGET_RATIO else "misses"
+    notes = [
+        f"wire limit = bytes on the line × 11 bits / {args.baudrate} baud (8E1), per step",
+        f"target: overhead ≤ {TARGET_RATIO} × limit; p50 {main['ratio_p50']:.2f}× ({verdict}), "
+        f"p99 {main['ratio_p99']:.2f}×",
+        "row byte_timing=False: the same on a bare pty (software only, no line time)",
+    ]
+    figures = {k: main[k] for k in ("p50_ms", "p99_ms", "wire_limit_ms", "ratio_p50",
+                                    "ratio_p99", "requests_per_step", "bytes_per_step")}
+    figures["target_ratio"] = TARGET_RATIO
+    if len(rows) > 1:
+        figures["software_p50_ms"] = rows[1]["p50_ms"]
+        figures["software_p99_ms"] = rows[1]["p99_ms"]
+    return BenchResult(NAME, rows, figures, notes)

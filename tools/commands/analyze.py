@@ -1,0 +1,94 @@
+"""`rcs analyze STEPLOG.csv [--baseline PLANT.json] --json OUT.json --report DIR`, and
+`rcs analyze --paper`: the discrepancy analysis of issue 5 (see docs/analysis.md)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("analyze", help="find what the plant model gets wrong and extend it")
+    p.add_argument("steplog", nargs="?", help="step log CSV (omit with --paper)")
+    p.add_argument("--baseline", help="plant file to analyse against (default: paper Eq. 5, "
+                   "sigma fitted)")
+    p.add_argument("--json", dest="json_out", help="write the machine-readable result here")
+    p.add_argument("--report", help="directory for report.md, PNG plots and the plant file")
+    p.add_argument("--plant-out", help="where to write the extended (or calibrated) plant file "
+                   "(default: REPORT/extended_plant.json)")
+    p.add_argument("--paper", action="store_true",
+                   help="calibrate against the paper's measurements (tools/data)")
+    p.add_argument("--folds", type=int, default=5, help="blocked CV folds (by run)")
+    p.add_argument("--bootstrap", type=int, default=60, help="bootstrap replicates for CIs")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-plots", action="store_true", help="markdown report only")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.paper:
+        from tools.analysis.paper import run_paper
+
+        return run_paper(args)
+    if not args.steplog:
+        print("rcs analyze: a STEPLOG.csv is needed (or --paper)", file=sys.stderr)
+        return 2
+    if not (args.json_out or args.report):
+        print("rcs analyze: give --json OUT.json and/or --report DIR", file=sys.stderr)
+        return 2
+    from tqdm import tqdm
+
+    from firmware_shims.plant import load_plant
+    from protocol.steplog import StepLogError, read_steplog
+    from tools.analysis.core import analyze
+    from tools.analysis.data import StepData
+    from tools.analysis.report import to_out, write_report
+
+    try:
+        data = StepData.from_columns(read_steplog(args.steplog))
+        baseline = load_plant(args.baseline) if args.baseline else None
+    except (StepLogError, ValueError) as exc:
+        print(f"rcs analyze: {exc}", file=sys.stderr)
+        return 2
+    bar = tqdm(total=None, desc="analyze", unit="fit", file=sys.stderr,
+               disable=args.no_progress, leave=False)
+
+    def progress(msg: str) -> None:
+        bar.set_postfix_str(msg, refresh=False)
+        bar.update(1)
+
+    try:
+        res = analyze(data, baseline, k_folds=args.folds, n_boot=args.bootstrap,
+                      seed=args.seed, progress=progress)
+    except ValueError as exc:
+        print(f"rcs analyze: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        bar.close()
+    report_dir = Path(args.report) if args.report else None
+    plant_out = Path(args.plant_out) if args.plant_out else (
+        report_dir / "extended_plant.json" if report_dir else None)
+    plant = res.extended_plant.model_copy(update={
+        "description": f"extended by rcs analyze from {args.steplog}",
+        "provenance": {"steplog": str(args.steplog), "n_runs": data.n_runs,
+                       "n_steps": data.n_steps,
+                       "effects": [e.name for e in res.effects]}})
+    if plant_out:
+        plant_out.parent.mkdir(parents=True, exist_ok=True)
+        plant.dump(plant_out)
+    settings = {"folds": args.folds, "bootstrap": args.bootstrap, "seed": args.seed,
+                "baseline": args.baseline}
+    out = to_out(res, str(args.steplog), str(plant_out) if plant_out else None, settings)
+    if args.json_out:
+        Path(args.json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json_out).write_text(out.model_dump_json(indent=2) + "\n", encoding="utf-8")
+    if report_dir:
+        write_report(res, out, report_dir, plots=not args.no_plots)
+    names = ", ".join(f"{e.name} {e.params}" for e in out.effects) or "none"
+    print(f"effects: {names}")
+    print(f"held-out RMSE {out.baseline.rmse_mm:.4g} → {out.extended.rmse_mm:.4g} mm, "
+          f"NLL/step {out.baseline.nll_per_step:.4g} → {out.extended.nll_per_step:.4g}; "
+          f"unexplained: {str(out.unexplained).lower()}")
+    return 0
