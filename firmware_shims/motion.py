@@ -32,6 +32,9 @@ class MotionSource(abc.ABC):
     async def read(self) -> KnobSample:
         """Sample the handle now."""
 
+    def show_force(self, force_n: float) -> None:  # noqa: B027 - optional hook
+        """Show the slave's force reading to the operator (the handle's force indicator)."""
+
     @property
     def finished(self) -> bool:
         """A scripted (simulated) source has played its whole profile."""

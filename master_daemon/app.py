@@ -8,25 +8,15 @@ import signal
 
 import structlog
 
-from firmware_shims.clock import Clock, make_clock
+from firmware_shims.clock import make_clock
 from firmware_shims.link import client_ssl_context, require_tls_off_loopback
-from firmware_shims.motion import MotionSource
-from firmware_shims.sim_motion import ProfileMotionSource, UniformProfile, VaryingProfile
+from firmware_shims.motions import build_motion_source
 from firmware_shims.systemd import notify, watchdog_loop
 from master_daemon.client import MasterDaemon
-from master_daemon.config import MasterConfig, MotionConfig
+from master_daemon.config import MasterConfig
 from protocol.steplog import StepLogWriter
 
 log = structlog.get_logger("master")
-
-
-def build_motion_source(config: MotionConfig, clock: Clock) -> MotionSource:
-    if config.profile == "uniform":
-        profile = UniformProfile(config.distance_mm, config.velocity_mm_s)
-    else:
-        profile = VaryingProfile(config.distance_mm, config.steps_mm, config.velocity_mm_s,
-                                 config.pause_s, config.seed)
-    return ProfileMotionSource(profile, clock)
 
 
 def build_master(config: MasterConfig) -> MasterDaemon:

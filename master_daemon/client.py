@@ -204,6 +204,7 @@ class MasterDaemon:
     # -- sampling ------------------------------------------------------------------------------
     async def _sample_loop(self) -> None:
         period = 1.0 / self.config.sample_rate_hz
+        next_t = self.clock.now()
         while True:
             sample = await self.motion.read()
             self.last_sample = sample
@@ -211,7 +212,13 @@ class MasterDaemon:
                 self.segmenters[Axis.TRANSLATION].update(sample.t_s, sample.translation_mm)
                 self.segmenters[Axis.ROTATION].update(sample.t_s, sample.rotation_deg)
             self._sample_event.set()
-            await self.clock.sleep(period)
+            # a fixed-rate schedule (sleep to the next deadline, not a period after the work),
+            # restarted rather than bursting if the loop fell far behind
+            next_t += period
+            now = self.clock.now()
+            if next_t < now - 10 * period:
+                next_t = now
+            await self.clock.sleep(next_t - now)
 
     # -- one connection ------------------------------------------------------------------------
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -344,6 +351,8 @@ class MasterDaemon:
                      rtt: float) -> None:
         ack = frame.message
         assert isinstance(ack, StepAck)
+        if ack.force_n is not None:
+            self.motion.show_force(ack.force_n)  # the operator's force indicator (DAC)
         seg = self.segmenters[axis]
         self.stats.rtt_ms.append(rtt)
         self.stats.overhead_ms.append(max(0.0, rtt - ack.move_ms))
@@ -411,12 +420,7 @@ class MasterDaemon:
             return False
         if self.session.outstanding is not None:
             return False
-        for seg in self.segmenters.values():
-            floor = seg.config.resolution_mm if seg.config.mode == "uniform" else \
-                seg.config.min_step_mm
-            if abs(seg.pending_mu) >= floor:
-                return False
-        return True
+        return all(seg.drained() for seg in self.segmenters.values())
 
     def travel_mm(self) -> float:
         return self.segmenters[Axis.TRANSLATION].travel_mu()

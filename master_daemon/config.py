@@ -8,23 +8,10 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_shims.config import LinkConfig
+from firmware_shims.motions import MotionConfig, ProfileMotionConfig
 from master_daemon.segmenter import SegmenterConfig
 
-
-class ProfileConfig(BaseModel):
-    """The scripted (simulated) operator of loopback mode."""
-
-    model_config = ConfigDict(extra="forbid")
-    backend: Literal["profile"] = "profile"
-    profile: Literal["uniform", "varying"] = "uniform"
-    distance_mm: float = Field(default=120.0, ge=-1000.0, le=1000.0)
-    velocity_mm_s: float = Field(default=10.0, gt=0.0, le=200.0)
-    steps_mm: tuple[float, float] = (3.0, 5.0)  # varying profile increments
-    pause_s: float = Field(default=0.4, ge=0.0)
-    seed: int = 0
-
-
-MotionConfig = ProfileConfig  # becomes a discriminated union as backends are added
+ProfileConfig = ProfileMotionConfig  # the scripted operator of loopback mode
 
 
 class ReconnectConfig(BaseModel):

@@ -3,7 +3,12 @@
 `uniform`: fixed steps of `step_mm` (the paper's experiments, 1–10 mm); a remainder smaller
 than a step is sent once the knob has rested `rest_s`, so the slave always ends where the master
 is. `varying`: the operator's own increments — whatever the knob travelled is sent when it comes
-to rest (at least `min_step_mm`), capped at `max_step_mm` per step while it keeps moving.
+to rest (at least `min_step_mm`), capped at `max_step_mm` per step while it keeps moving; a
+remainder below `min_step_mm` is sent once the knob has settled for `settle_s`.
+
+Conservation: once the knob has settled, the sum of sent steps equals the knob's travel (outside
+the clutch, which the motion source applies) to `resolution_mm` — set it to the encoder's count
+size — for any motion (tests/test_segmenter.py checks it with hypothesis).
 
 Nothing is ever dropped: motion that arrives while a step is outstanding stays *pending* (knob
 travel minus what was sent) and is carried into the next step. Motion the slave refused
@@ -34,6 +39,7 @@ class SegmenterConfig(BaseModel):
     rest_s: float = Field(default=0.15, gt=0.0)  # the knob is at rest after this long still
     resolution_mm: float = Field(default=0.001, gt=0.0)  # smaller motion is encoder noise
     speed_limit_mm_s: float = Field(default=16.0, gt=0.0)
+    settle_s: float = Field(default=1.0, gt=0.0)  # varying: then send a sub-min_step remainder
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,7 +95,9 @@ class Segmenter:
         self._t = t_s
 
     def at_rest(self, now_s: float) -> bool:
-        return now_s - self._last_move_t >= self.config.rest_s
+        """Rest must be *observed*: a sample taken `rest_s` after the last motion. A stalled
+        sampler (a starved process) must not look like a hand at rest."""
+        return min(now_s, self._t) - self._last_move_t >= self.config.rest_s
 
     def next_step(self, now_s: float) -> PlannedStep | None:
         cfg = self.config
@@ -106,7 +114,9 @@ class Segmenter:
         else:
             if size >= cfg.max_step_mm:
                 delta = math.copysign(cfg.max_step_mm, pending)
-            elif resting and size >= cfg.min_step_mm:
+            elif (resting and size >= cfg.min_step_mm) or (
+                size >= cfg.resolution_mm and now_s - self._last_move_t >= cfg.settle_s
+            ):
                 delta = pending
             else:
                 return None
@@ -121,6 +131,10 @@ class Segmenter:
             t_s=now_s,
             measured_v_mu_s=math.copysign(measured, delta),
         )
+
+    def drained(self) -> bool:
+        """Nothing left to send (less than the resolution pending)."""
+        return abs(self.pending_mu) < self.config.resolution_mm
 
     def _speed_over(self, distance_mu: float) -> float:
         """Mean knob speed over the last `distance_mu` of travel (from the sample timestamps)."""

@@ -84,11 +84,15 @@ def master_overrides(spec: LoopbackRun, port: int, run: int, log_path: Path) -> 
         "exit_when_done=true", f"run_id={run}", f'step_log="{log_path}"',
         "reconnect.give_up_after_s=10.0",
         f"translation.mode={mode}", f"translation.step_mm={spec.step_mm}",
+        f"motion.seed={spec.seed * 1000 + run}",
+    ]
+    if spec.profile == "operator":  # the operator model: its own targets, there and back
+        return [*sets, 'motion.backend="operator"', *spec.master_set]
+    sets += [
         f"motion.profile={'uniform' if spec.profile == 'uniform' else 'varying'}",
         f"motion.distance_mm={direction * spec.distance_mm}",
         f"motion.velocity_mm_s={spec.velocity_mm_s}",
         f"motion.steps_mm=[{spec.steps_mm[0]}, {spec.steps_mm[1]}]",
-        f"motion.seed={spec.seed * 1000 + run}",
     ]
     return sets + spec.master_set
 

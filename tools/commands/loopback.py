@@ -10,7 +10,7 @@ from pathlib import Path
 
 from tools.loopback import LoopbackError, LoopbackRun, run_loopback
 
-PROFILES = ["uniform", "varying"]
+PROFILES = ["uniform", "varying", "operator"]  # operator: firmware_shims/operator.py
 
 
 def _range(text: str) -> tuple[float, float]:

@@ -1,0 +1,269 @@
+"""A simulated operator hand on the master handle, for loopback runs and the analysis.
+
+Behaviour from the paper (§3.1): the operator moves the knob from the start to a target (30,
+45, 70, 100, 120 mm); a novice moves faster over short distances than long ones; the hand moves
+in sub-movements (minimum-jerk strokes) with pauses between them and occasional small
+reversals. When the knob would run off the 120 mm handle the operator presses the remote switch
+(clutch), returns the knob and releases it — travel is unlimited.
+
+`build_script` turns parameters and a seed into an `OperatorScript`: the *physical* knob
+position as a `MotionProfile` (what the encoders see, clutch returns included), the rotary
+collector's angle, the clutch and clamp-lever schedules. The same script drives the simulated
+encoders, switch and ADC (`sim_hardware`) or, without any hardware model, `OperatorMotionSource`.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from firmware_shims.clock import Clock
+from firmware_shims.motion import KnobSample, MotionSource
+from firmware_shims.sim_motion import MotionProfile, PiecewiseProfile
+
+
+class Timeline:
+    """Time since the run started (the source's `open()`); 0 before. Maps clock times to script
+    times for every simulated device of one run."""
+
+    def __init__(self, clock: Clock) -> None:
+        self.clock = clock
+        self.t0: float | None = None
+
+    def start(self) -> None:
+        if self.t0 is None:
+            self.t0 = self.clock.now()
+
+    def elapsed(self, t_clock: float | None = None) -> float:
+        if self.t0 is None:
+            return 0.0
+        return max(0.0, (self.clock.now() if t_clock is None else t_clock) - self.t0)
+
+    def now(self) -> float:
+        """Script time now (so a `Timeline` can stand in for a clock in the simulations)."""
+        return self.elapsed()
+
+
+class OperatorParams(BaseModel):
+    """The operator's task and habits. Velocities are mean speeds of a sub-movement."""
+
+    model_config = ConfigDict(extra="forbid")
+    seed: int = 0
+    targets_mm: list[float] = Field(default_factory=lambda: [30.0, 45.0, 70.0, 100.0, 120.0])
+    repeats_n: int = Field(default=1, ge=1, le=50)  # the paper ran each distance five times
+    retract: bool = True  # pull back to the start after each target (else keep advancing)
+    stroke_mm: float = Field(default=120.0, gt=10.0)  # the handle
+    knob_start_mm: float = Field(default=5.0, ge=0.0)
+    margin_mm: float = Field(default=3.0, ge=0.0)  # the hand re-grips this far from the ends
+    v_short_mm_s: float = Field(default=22.0, gt=0.0)  # mean speed over a 30 mm target
+    v_long_mm_s: float = Field(default=11.0, gt=0.0)  # mean speed over a 120 mm target
+    velocity_jitter: float = Field(default=0.15, ge=0.0, le=1.0)  # lognormal sigma
+    submove_mm: tuple[float, float] = (8.0, 30.0)
+    pause_s: tuple[float, float] = (0.1, 0.6)
+    reversal_prob: float = Field(default=0.15, ge=0.0, le=1.0)
+    reversal_mm: tuple[float, float] = (0.3, 1.5)
+    twist_prob: float = Field(default=0.0, ge=0.0, le=1.0)  # a rotary twist in a pause
+    twist_deg: tuple[float, float] = (5.0, 30.0)
+    return_speed_mm_s: float = Field(default=60.0, gt=0.0)  # clutch returns (not sent)
+    start_delay_s: float = Field(default=0.5, ge=0.0)
+    rest_between_s: float = Field(default=1.0, ge=0.0)
+    clamp_open_s: list[tuple[float, float]] = Field(default_factory=list)  # lever open spans
+    knot_dt_s: float = Field(default=0.01, gt=0.0, le=0.1)
+
+    @model_validator(mode="after")
+    def _check(self) -> OperatorParams:
+        for name in ("submove_mm", "pause_s", "reversal_mm", "twist_deg"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must satisfy 0 <= lo <= hi")
+        if not self.margin_mm <= self.knob_start_mm <= self.stroke_mm - self.margin_mm:
+            raise ValueError("knob_start_mm must lie on the handle, inside the margins")
+        return self
+
+
+@dataclass
+class OperatorScript:
+    knob: PiecewiseProfile  # physical knob position on the handle, mm, vs script time
+    rotation: PiecewiseProfile  # rotary collector, degrees
+    clutch: list[tuple[float, bool]] = field(default_factory=list)  # (t, pressed)
+    clamp: list[tuple[float, bool]] = field(default_factory=list)  # (t, closed)
+    trials: list[tuple[float, float, float]] = field(default_factory=list)  # (t0, t1, target)
+    effective_travel_mm: float = 0.0  # net travel outside the clutch (what the slave must do)
+    duration_s: float = 0.0
+
+    @staticmethod
+    def _state_at(events: list[tuple[float, bool]], t_s: float, default: bool) -> bool:
+        i = bisect.bisect_right([t for t, _ in events], t_s) - 1
+        return default if i < 0 else events[i][1]
+
+    def clutch_at(self, t_s: float) -> bool:
+        return self._state_at(self.clutch, t_s, False)
+
+    def clamp_at(self, t_s: float) -> bool:
+        return self._state_at(self.clamp, t_s, True)
+
+
+def min_jerk(t: np.ndarray) -> np.ndarray:
+    """Normalised minimum-jerk position for normalised time in [0, 1] (peak speed 1.875×)."""
+    return 10 * t**3 - 15 * t**4 + 6 * t**5
+
+
+class _Planner:
+    def __init__(self, p: OperatorParams) -> None:
+        self.p = p
+        self.rng = np.random.default_rng(p.seed)
+        self.t = p.start_delay_s
+        self.knob = p.knob_start_mm
+        self.angle = 0.0
+        self.times = [0.0, self.t]
+        self.xs = [self.knob, self.knob]
+        self.rot_t = [0.0]
+        self.rot = [0.0]
+        self.clutch: list[tuple[float, bool]] = []
+        self.effective = 0.0
+
+    def speed_for(self, distance_mm: float) -> float:
+        p = self.p
+        frac = min(1.0, max(0.0, (abs(distance_mm) - 30.0) / 90.0))
+        v = p.v_short_mm_s + (p.v_long_mm_s - p.v_short_mm_s) * frac
+        return v * float(self.rng.lognormal(0.0, p.velocity_jitter)) if p.velocity_jitter else v
+
+    def stroke(self, delta: float, speed: float, sent: bool = True) -> None:
+        """One minimum-jerk knob movement of `delta` at mean `speed`."""
+        if abs(delta) < 1e-12:
+            return
+        dur = abs(delta) / speed
+        n = max(2, math.ceil(dur / self.p.knot_dt_s))
+        tau = np.linspace(0.0, 1.0, n + 1)[1:]
+        self.times.extend((self.t + tau * dur).tolist())
+        self.xs.extend((self.knob + delta * min_jerk(tau)).tolist())
+        self.t += dur
+        self.knob += delta
+        self.xs[-1] = self.knob
+        if sent:
+            self.effective += delta
+
+    def hold(self, seconds: float) -> None:
+        if seconds > 0:
+            self.t += seconds
+            self.times.append(self.t)
+            self.xs.append(self.knob)
+
+    def move(self, delta: float, speed: float) -> None:
+        """Effective travel `delta`, with clutch returns whenever the handle runs out."""
+        p = self.p
+        lo, hi = p.margin_mm, p.stroke_mm - p.margin_mm
+        remaining = delta
+        while abs(remaining) > 1e-9:
+            room = (hi - self.knob) if remaining > 0 else (self.knob - lo)
+            part = math.copysign(min(abs(remaining), room), remaining)
+            self.stroke(part, speed)
+            remaining -= part
+            if abs(remaining) > 1e-9:  # out of handle: clutch, return the knob, release
+                self.hold(0.15)
+                self.clutch.append((self.t, True))
+                self.hold(0.1)
+                back = (lo - self.knob) if remaining > 0 else (hi - self.knob)
+                self.stroke(back, p.return_speed_mm_s, sent=False)
+                self.hold(0.1)
+                self.clutch.append((self.t, False))
+                self.hold(0.15)
+
+    def pause(self) -> None:
+        p = self.p
+        dur = float(self.rng.uniform(*p.pause_s))
+        if p.twist_prob and self.rng.random() < p.twist_prob:
+            twist = float(self.rng.uniform(*p.twist_deg)) * float(self.rng.choice([-1.0, 1.0]))
+            self.rot_t += [self.t, self.t + dur]
+            self.rot += [self.angle, self.angle + twist]
+            self.angle += twist
+        self.hold(dur)
+
+    def reach(self, distance: float) -> None:
+        """Travel `distance` (signed) in sub-movements, pauses and small reversals."""
+        p = self.p
+        speed = self.speed_for(distance)
+        done = 0.0
+        sign = math.copysign(1.0, distance)
+        while abs(distance) - abs(done) > 1e-9:
+            left = abs(distance) - abs(done)
+            size = min(left, float(self.rng.uniform(*p.submove_mm)))
+            if left - size < p.submove_mm[0] * 0.5:
+                size = left  # no sliver of a last sub-movement
+            self.move(sign * size, speed)
+            done += sign * size
+            if abs(distance) - abs(done) > 1e-9:
+                if self.rng.random() < p.reversal_prob:
+                    back = float(self.rng.uniform(*p.reversal_mm))
+                    self.move(-sign * back, speed * 0.5)
+                    self.hold(0.05)
+                    self.move(sign * back, speed * 0.5)
+                self.pause()
+
+
+def build_script(p: OperatorParams) -> OperatorScript:
+    plan = _Planner(p)
+    trials = []
+    for _ in range(p.repeats_n):
+        for target in p.targets_mm:
+            t0 = plan.t
+            plan.reach(target)
+            trials.append((t0, plan.t, target))
+            plan.hold(p.rest_between_s)
+            if p.retract:
+                plan.reach(-target)
+                plan.hold(p.rest_between_s)
+    plan.hold(0.5)
+    duration = plan.t
+    plan.rot_t.append(max(duration, plan.rot_t[-1]))
+    plan.rot.append(plan.angle)
+    clamp: list[tuple[float, bool]] = []
+    for a, b in p.clamp_open_s:
+        clamp += [(a, False), (b, True)]
+    clamp.sort()
+    return OperatorScript(
+        knob=PiecewiseProfile(plan.times, plan.xs),
+        rotation=PiecewiseProfile(plan.rot_t, plan.rot),
+        clutch=plan.clutch, clamp=clamp, trials=trials,
+        effective_travel_mm=plan.effective, duration_s=max(duration, *(b for _, b in
+                                                                         p.clamp_open_s), 0.0),
+    )
+
+
+def profile_position(profile: MotionProfile, timeline: Timeline):
+    """The profile as a function of the *clock's* time (what the simulated devices take)."""
+    return lambda t_clock: float(profile.position_at(timeline.elapsed(t_clock)))
+
+
+class OperatorMotionSource(MotionSource):
+    """The operator model played directly, no hardware model: the clutch applied as the handle
+    applies it."""
+
+    def __init__(self, script: OperatorScript, clock: Clock) -> None:
+        from firmware_shims.handle import ClutchGate
+
+        self.script = script
+        self.clock = clock
+        self.timeline = Timeline(clock)
+        self._gates = (ClutchGate(), ClutchGate())
+
+    async def open(self) -> None:
+        self.timeline.start()
+
+    async def read(self) -> KnobSample:
+        self.timeline.start()
+        now = self.clock.now()
+        t = self.timeline.elapsed(now)
+        held = self.script.clutch_at(t)
+        x = self._gates[0].update(float(self.script.knob.position_at(t)), held)
+        r = self._gates[1].update(float(self.script.rotation.position_at(t)), held)
+        return KnobSample(t_s=now, translation_mm=x, rotation_deg=r, clutch_engaged=held,
+                          clamp_closed=self.script.clamp_at(t))
+
+    @property
+    def finished(self) -> bool:
+        return self.timeline.t0 is not None and self.timeline.elapsed() >= self.script.duration_s
