@@ -32,7 +32,7 @@ from protocol.messages import Axis
 #: slave's default. "azd_kd_sim" (real Modbus RTU bytes in loopback) works end to end but is
 #: not the default yet: it exposes a replay race in the slave server (a step resent while
 #: still executing runs twice; tests/test_reconnect.py) and makes loopback ~40 % slower.
-DEFAULT_BACKEND = "sim"
+DEFAULT_BACKEND = "azd_kd_sim"
 
 
 class _PlantChoice(BaseModel):

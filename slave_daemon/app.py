@@ -58,9 +58,13 @@ class SlaveApp:
             ssl_context=server_ssl_context(link.tls) if link.tls else None,
             peer_name=link.tls.peer_name if link.tls else None,
             max_monitors=config.max_monitors,
+            extra_status=lambda: {"force": self.force.stats()},
         )
 
     async def start(self) -> int:
+        if self.config.drive.backend != "azd_kd":
+            log.warning("simulated_drive", backend=self.config.drive.backend,
+                        hint="set [drive] backend = \"azd_kd\" to drive the real motors")
         await self.force.start()
         try:
             await self.executor.start()

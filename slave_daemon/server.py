@@ -8,6 +8,7 @@ import asyncio
 import json
 import ssl
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import structlog
@@ -91,8 +92,7 @@ class SlaveServer:
         ssl_context: ssl.SSLContext | None = None,
         peer_name: str | None = None,
         max_monitors: int = 4,
-        limits: dict[str, float] | None = None,
-        extra_status: dict | None = None,
+        extra_status: Callable[[], dict] | None = None,
     ) -> None:
         self.executor = executor
         self.host = host
@@ -100,8 +100,7 @@ class SlaveServer:
         self.ssl_context = ssl_context
         self.peer_name = peer_name
         self.max_monitors = max_monitors
-        self.limits = limits or {}
-        self.extra_status = extra_status if extra_status is not None else {}
+        self.extra_status = extra_status or dict  # more sections for Status (force sensor)
         self.ledger = StepLedger()
         self.deadman = Deadman(link_timeout_s)
         self.stats = LinkStats()
@@ -292,7 +291,7 @@ class SlaveServer:
         extra = {
             "link": {k: v for k, v in vars(self.stats).items()},
             "drives": {a.name.lower(): vars(r.drive.stats) for a, r in ex.axes.items()},
-            **self.extra_status,
+            **self.extra_status(),
         }
         return Status(
             translation_mm=tr.position_mu,

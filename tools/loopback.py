@@ -68,7 +68,7 @@ def _wait_ready(path: Path, proc: subprocess.Popen, timeout_s: float) -> int:
 
 def slave_overrides(spec: LoopbackRun) -> list[str]:
     sets = ["link.host=127.0.0.1", "link.port=0", f"time_scale={spec.time_scale}",
-            f"drive.seed={spec.seed}"]
+            f"drive.seed={spec.seed}", 'force.backend="sim"']
     if spec.sigma_mm is not None:
         sets.append(f"drive.sigma_mm={spec.sigma_mm}")
     if spec.plant_file is not None:
