@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import os
 
-from hypothesis import HealthCheck, settings
+# as in tools/cli.py: small numerical problems run faster on a single-threaded BLAS
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from firmware_shims.logs import configure_logging
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+from firmware_shims.logs import configure_logging  # noqa: E402
 
 settings.register_profile(
     "ci",

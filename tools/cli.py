@@ -4,12 +4,20 @@ command never touches this file."""
 
 from __future__ import annotations
 
-import argparse
-import importlib
-import pkgutil
-import sys
+import os
 
-import tools.commands
+# The offline tools solve many small problems (fits of a few parameters, 3-step windows): a
+# multi-threaded BLAS spends more on waking threads than it saves (rcs analyze: 16 s → 9 s on
+# 2 cores). Set before numpy is first imported; an explicit setting in the environment wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import pkgutil  # noqa: E402
+import sys  # noqa: E402
+
+import tools.commands  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
