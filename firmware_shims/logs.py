@@ -10,10 +10,20 @@ from typing import Literal
 import structlog
 
 
+class _CurrentStderr:
+    """Writes to whatever `sys.stderr` is at the time of writing (test runners swap it)."""
+
+    def write(self, text: str) -> int:
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+
 def configure_logging(
     fmt: Literal["json", "console"] = "json", level: str = "info", stream=None
 ) -> None:
-    stream = stream or sys.stderr
+    stream = stream or _CurrentStderr()
     renderer = (
         structlog.processors.JSONRenderer()
         if fmt == "json"
@@ -35,4 +45,4 @@ def configure_logging(
         cache_logger_on_first_use=False,
     )
     # libraries (pymodbus, asyncio) log through stdlib logging: route warnings to stderr
-    logging.basicConfig(level=logging.WARNING, stream=stream, format="%(name)s %(message)s")
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s %(message)s")

@@ -163,10 +163,13 @@ class StepExecutor:
         sent = runner.compensator.compensate(ctx)
         comp_ms = (time.perf_counter() - tc) * 1e3
         drive_target = runner.command_mu + sent
-        if not lim.min_mu - LIMIT_SLACK_MU <= drive_target <= lim.max_mu + LIMIT_SLACK_MU:
+        # the soft limits guard the carriage: where it is expected to end up, from where it
+        # really is (the drive's command runs ahead of it on a robot that falls short)
+        expected = runner.position_mu + step.delta_mu
+        if not lim.min_mu - LIMIT_SLACK_MU <= expected <= lim.max_mu + LIMIT_SLACK_MU:
             return self._reject(step, AckReason.OUT_OF_LIMITS, runner,
-                                f"target {drive_target:.4f} outside [{lim.min_mu}, {lim.max_mu}]",
-                                t0)
+                                f"step would end at {expected:.4f}, outside "
+                                f"[{lim.min_mu}, {lim.max_mu}]", t0)
         before = runner.position_mu
         tm = time.perf_counter()
         try:

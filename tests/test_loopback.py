@@ -54,12 +54,14 @@ def test_varying_profile_sends_the_operators_increments(tmp_path: Path) -> None:
 
 
 def test_errors_match_the_in_silico_model(tmp_path: Path) -> None:
-    """Paper Eq. 5 with sigma = 0.5 mm: the per-step errors must be N(0, 0.5^2)."""
+    """Paper Eq. 5 with sigma = 0.5 mm: the per-step errors must be N(0, 0.5^2). The strokes
+    stay 10 mm clear of the soft limits, so the random walk of the carriage never meets them."""
     sigma = 0.5
     summary, cols = loopback(tmp_path, "--sigma-mm", str(sigma), "--runs", "4", "--seed", "3",
-                             "--time-scale", "20")
+                             "--time-scale", "20", "--distance-mm", "100",
+                             "--slave-set", "drive.start_mm=25")
     n = summary["steps"]
-    assert n == 4 * 24 and summary["runs"] == 4
+    assert n == 4 * 20 and summary["runs"] == 4
     err = (cols["slave_after_mm"] - cols["slave_before_mm"]) - cols["cmd_mm"]
     assert abs(err.mean()) < 4 * sigma / math.sqrt(n)
     lo, hi = stats.chi2.ppf([0.0005, 0.9995], n - 1) / (n - 1)
@@ -72,7 +74,7 @@ def test_errors_match_the_in_silico_model(tmp_path: Path) -> None:
         expected = cols["master_mm"][m][-1] - cols["slave_after_mm"][m][-1]
         assert summary["final_error_mm"][run] == pytest.approx(expected)
     # odd runs retract: commanded sums alternate in sign
-    assert summary["commanded_sum_mm"] == pytest.approx([120.0, -120.0, 120.0, -120.0],
+    assert summary["commanded_sum_mm"] == pytest.approx([100.0, -100.0, 100.0, -100.0],
                                                         abs=1e-3)
 
 

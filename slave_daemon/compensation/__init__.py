@@ -1,8 +1,18 @@
 """Compensators: turn a commanded step into the displacement sent to the drive.
 
 The slave asks `compensate(ctx)` before each move and tells `observe(...)` what happened after
-it. The identity compensator (`none`) sends the command unchanged. Learned and model-based
-compensators live in sibling modules and are chosen by `CompensationConfig.kind`.
+it. Kinds (`CompensationConfig.kind`):
+
+    none      send the command unchanged
+    paper     the paper's rule: command + (command − the learned model's prediction)
+    inverse   solve for the sent step whose predicted response equals the command (secant
+              iterations on the learned model)
+    model     the same inversion on the physics plant model of a plant file (no network)
+
+`feedback = true` adds a trim on top of any kind: the measured position error before the step
+is added to what the step must achieve, so error does not accumulate along the stroke. Every
+sent step stays within `max_correction_mm` of the command. The learned and physics models are
+in sibling modules (`onnx.py`, `plant_model.py`); nothing heavy is imported for `none`.
 """
 
 from __future__ import annotations
@@ -11,7 +21,7 @@ import abc
 from dataclasses import dataclass
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from protocol.messages import Axis
 
@@ -50,12 +60,40 @@ class IdentityCompensator(Compensator):
         return ctx.cmd_delta_mu
 
 
+CompensatorKind = Literal["none", "paper", "inverse", "model"]
+
+
 class CompensationConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    kind: Literal["none"] = "none"
+    kind: CompensatorKind = "none"
+    #: paper/inverse: the ONNX artefact (None = the shipped models/default.onnx)
+    model_file: str | None = None
+    #: model: the plant file whose physics is inverted (required for kind = "model")
+    plant_file: str | None = None
+    feedback: bool = False
     max_correction_mm: float = Field(default=1.0, ge=0.0, le=10.0)
+    iterations_n: int = Field(default=4, ge=1, le=20)  # inverse/model: solver iterations
+
+    @model_validator(mode="after")
+    def _needs(self) -> CompensationConfig:
+        if self.kind == "model" and not self.plant_file:
+            raise ValueError("kind = 'model' needs plant_file (the plant model to invert)")
+        if self.model_file and self.kind not in ("paper", "inverse"):
+            raise ValueError(f"model_file is used by kinds paper/inverse, not {self.kind!r}")
+        return self
 
 
 def build_compensator(config: CompensationConfig) -> Compensator:
-    """The translation axis's compensator (the rotation axis is never compensated)."""
-    return IdentityCompensator()
+    """The translation axis's compensator (the rotation axis is never compensated). A model
+    that cannot be used raises ValueError naming the file and the reason."""
+    if config.kind == "none" and not config.feedback:
+        return IdentityCompensator()
+    from slave_daemon.compensation.compensators import build
+
+    return build(config)
+
+
+__all__ = [
+    "CompensationConfig", "Compensator", "CompensatorKind", "IdentityCompensator",
+    "StepContext", "build_compensator",
+]

@@ -1,0 +1,181 @@
+"""The predictive compensators: a predictor (learned or physics) plus a rule (the paper's or
+the inversion), an optional feedback trim, and the bound on every correction."""
+
+from __future__ import annotations
+
+import abc
+import math
+from pathlib import Path
+
+import numpy as np
+import structlog
+
+from slave_daemon.compensation import CompensationConfig, Compensator, StepContext
+from slave_daemon.compensation.features import FeatureWindow
+
+log = structlog.get_logger("slave.compensation")
+
+
+class Predictor(abc.ABC):
+    """Predicts the slave's displacement for candidate sent steps, given the run so far."""
+
+    model_id: str = ""
+
+    @abc.abstractmethod
+    def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray: ...
+
+    def applies(self, ctx: StepContext, u_mm: float) -> bool:
+        return True
+
+    def observe(self, ctx: StepContext, sent_mm: float, measured_mm: float) -> None:  # noqa: B027
+        pass
+
+    def reset(self) -> None:  # noqa: B027
+        pass
+
+
+class IdentityPredictor(Predictor):
+    """The slave does what it is told: both rules then send the (trimmed) command."""
+
+    def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
+        return np.asarray(u_mm, dtype=float)
+
+
+class OnnxPredictor(Predictor):
+    def __init__(self, path: str | Path) -> None:
+        from slave_daemon.compensation.onnx import OnnxModel
+
+        self.model = OnnxModel(path)
+        self.model_id = self.model.model_id
+        self.window = FeatureWindow()
+        self.out_of_domain_n = 0
+
+    def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
+        return self.model.predict(self.window.windows(np.asarray(u_mm), ctx.master_v_mu_s))
+
+    def applies(self, ctx: StepContext, u_mm: float) -> bool:
+        if self.model.in_domain(u_mm, ctx.master_v_mu_s):
+            return True
+        self.out_of_domain_n += 1
+        if self.out_of_domain_n == 1 or self.out_of_domain_n % 100 == 0:
+            log.warning("step_outside_model_domain", u_mm=u_mm, v_mm_s=ctx.master_v_mu_s,
+                        count=self.out_of_domain_n, domain=self.model.domain,
+                        hint="the step is sent uncompensated; train on data that covers it")
+        return False
+
+    def observe(self, ctx: StepContext, sent_mm: float, measured_mm: float) -> None:
+        self.window.push(sent_mm, ctx.master_v_mu_s, measured_mm)
+
+    def reset(self) -> None:
+        self.window.reset()
+
+
+class PhysicsPredictor(Predictor):
+    def __init__(self, spec) -> None:  # spec: firmware_shims.plant.PlantSpec
+        from slave_daemon.compensation.plant_model import PlantPredictor
+
+        self.plant = PlantPredictor(spec)
+        self.model_id = self.plant.model_id
+
+    def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
+        return self.plant.predict(ctx.drive_command_mu, u_mm, ctx.master_v_mu_s)
+
+    def observe(self, ctx: StepContext, sent_mm: float, measured_mm: float) -> None:
+        self.plant.observe(ctx.drive_command_mu, sent_mm, ctx.master_v_mu_s, measured_mm)
+
+    def reset(self) -> None:
+        self.plant.reset()
+
+
+class PredictiveCompensator(Compensator):
+    """`rule` is "paper" (one correction by the prediction's shortfall) or "inverse" (solve
+    prediction(u) = desired by secant iterations, starting from the paper's step)."""
+
+    def __init__(self, predictor: Predictor, *, rule: str, feedback: bool,
+                 max_correction_mm: float, iterations_n: int = 4, tol_mm: float = 1e-4) -> None:
+        if rule not in ("paper", "inverse"):
+            raise ValueError(f"unknown rule {rule!r}")
+        self.predictor = predictor
+        self.rule = rule
+        self.feedback = feedback
+        self.max_correction_mm = max_correction_mm
+        self.iterations_n = iterations_n
+        self.tol_mm = tol_mm
+        parts = [p for p in (predictor.model_id, "fb" if feedback else "") if p]
+        self.model_id = "+".join(parts)
+        self.bounded_n = 0  # steps whose correction hit the bound (visible in tests/status)
+
+    def desired_mm(self, ctx: StepContext) -> float:
+        """What this step must achieve: the command, plus (with feedback) the position error
+        measured before it (the master's target before the step minus where the slave is)."""
+        if not self.feedback or math.isnan(ctx.slave_position_mu) or math.isnan(ctx.target_mu):
+            return ctx.cmd_delta_mu
+        return ctx.target_mu - ctx.slave_position_mu
+
+    def solve(self, ctx: StepContext, desired: float) -> float:
+        p = self.predictor
+        p0 = float(p.predict(ctx, np.array([desired]))[0])
+        u1 = desired + (desired - p0)  # the paper's rule
+        if self.rule == "paper":
+            return u1
+        u0 = desired
+        if abs(p0 - desired) < self.tol_mm:
+            return u0
+        for _ in range(self.iterations_n):
+            p1 = float(p.predict(ctx, np.array([u1]))[0])
+            if abs(p1 - desired) < self.tol_mm:
+                break
+            slope = (p1 - p0) / (u1 - u0) if u1 != u0 else 1.0
+            if not 0.1 <= slope <= 10.0:  # flat or inverted model: fall back to a unit slope
+                slope = 1.0
+            u0, p0, u1 = u1, p1, u1 + (desired - p1) / slope
+        return u1
+
+    def compensate(self, ctx: StepContext) -> float:
+        cmd = ctx.cmd_delta_mu
+        if cmd == 0.0:
+            return 0.0  # a pause is never turned into a move
+        desired = self.desired_mm(ctx)
+        u = self.solve(ctx, desired) if self.predictor.applies(ctx, desired) else desired
+        if not math.isfinite(u) or (u != 0.0 and math.copysign(1.0, u) != math.copysign(1.0, cmd)):
+            u = cmd  # never reverse a commanded direction
+        bound = self.max_correction_mm
+        clamped = min(max(u, cmd - bound), cmd + bound)
+        if clamped != u:
+            self.bounded_n += 1
+            log.debug("correction_bounded", cmd_mm=cmd, wanted_mm=u, sent_mm=clamped)
+        return clamped
+
+    def observe(self, ctx: StepContext, sent_mu: float, measured_delta_mu: float) -> None:
+        self.predictor.observe(ctx, sent_mu, measured_delta_mu)
+
+    def reset(self) -> None:
+        self.predictor.reset()
+
+
+def build(config: CompensationConfig, plant=None) -> PredictiveCompensator:
+    """From configuration; `plant` (a PlantSpec) replaces `plant_file` for kind "model"."""
+    if config.kind == "none":
+        predictor: Predictor = IdentityPredictor()
+        rule = "paper"
+    elif config.kind == "model":
+        from firmware_shims.plant import load_plant
+
+        if plant is None:
+            try:
+                plant = load_plant(config.plant_file)
+            except Exception as exc:  # a bad file is a start-up error naming it
+                raise ValueError(f"compensation plant file {config.plant_file}: {exc}") from exc
+        predictor = PhysicsPredictor(plant)
+        rule = "inverse"
+    else:
+        from slave_daemon.compensation.onnx import DEFAULT_MODEL
+
+        predictor = OnnxPredictor(config.model_file or DEFAULT_MODEL)
+        rule = config.kind
+    comp = PredictiveCompensator(predictor, rule=rule, feedback=config.feedback,
+                                 max_correction_mm=config.max_correction_mm,
+                                 iterations_n=config.iterations_n)
+    log.info("compensator", kind=config.kind, feedback=config.feedback,
+             model_id=comp.model_id, max_correction_mm=config.max_correction_mm)
+    return comp

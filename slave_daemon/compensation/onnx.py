@@ -1,0 +1,175 @@
+"""The learned-model artefact: one ONNX file that carries everything needed to use it.
+
+The graph takes the raw feature windows (`features.py`) and returns the predicted slave
+displacement in mm: the feature and target scaling are nodes of the graph, never re-typed here.
+`metadata_props` carries:
+
+    rcs_format     ARTEFACT_FORMAT
+    model_id       "<arch>-<12 hex>": the first 12 hex digits of the sha256 of the file as it
+                   was with the id's digits written as zeros (same length, same bytes
+                   otherwise), so any change to the weights, graph or metadata changes the id,
+                   and a damaged file no longer matches its own id
+    input_spec     JSON: name, shape, dtype, features, feature_version, window_n, rest_row,
+                   ratio_clip, and the training domain (per-feature min/max)
+    output_spec    JSON: name, shape, units
+    training       JSON: configuration, data, metrics (written by `rcs train`)
+
+Loading refuses, with the path and the reason, anything that does not match what the slave
+computes: a missing or unreadable file, another format, a wrong id, other features or window.
+onnxruntime runs with one intra-op thread (the Pi has four cores and the drive loop needs one)
+and full graph optimisation. The slave needs onnxruntime only (not the `onnx` package, which
+would cost another ~17 MiB): metadata and the content check work on the file's bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from slave_daemon.compensation.features import (
+    FEATURE_VERSION,
+    FEATURES,
+    RATIO_CLIP,
+    REST_ROW,
+    WINDOW_N,
+)
+
+ARTEFACT_FORMAT = "rcs-compensator/1"
+INPUT_NAME = "x"
+OUTPUT_NAME = "y"
+DEFAULT_MODEL = Path(__file__).with_name("models") / "default.onnx"
+
+
+MODEL_ID_RE = re.compile(r"^(gru|lstm)-[0-9a-f]{12}$")
+
+
+def placeholder_id(arch: str) -> str:
+    """The id written while the content hash is taken (same length as the real one)."""
+    return f"{arch}-{'0' * 12}"
+
+
+def content_digest(data: bytes, model_id: str) -> str:
+    """sha256 of an artefact's bytes with its id's digits zeroed (what the id was made of)."""
+    own, blank = model_id.encode(), placeholder_id(model_id.split("-")[0]).encode()
+    if data.count(own) != 1:
+        raise ValueError(f"model id {model_id!r} occurs {data.count(own)} times in the file")
+    return hashlib.sha256(data.replace(own, blank)).hexdigest()
+
+
+def input_spec(domain: dict[str, list[float]] | None = None) -> dict[str, Any]:
+    """What the slave feeds the graph: written by the exporter, checked by the loader."""
+    return {
+        "name": INPUT_NAME,
+        "shape": ["batch", WINDOW_N, len(FEATURES)],
+        "dtype": "float32",
+        "features": list(FEATURES),
+        "feature_version": FEATURE_VERSION,
+        "window_n": WINDOW_N,
+        "rest_row": list(REST_ROW),
+        "ratio_clip": list(RATIO_CLIP),
+        "domain": domain or {},
+    }
+
+
+OUTPUT_SPEC = {"name": OUTPUT_NAME, "shape": ["batch"], "units": "mm",
+               "meaning": "predicted slave displacement of the window's last step"}
+
+
+class OnnxModel:
+    """A loaded, checked artefact: `predict(windows)` → predicted displacements (mm)."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise self._error("no such file")
+        try:
+            data = self.path.read_bytes()
+        except OSError as exc:
+            raise self._error(f"cannot read it: {exc.strerror}") from exc
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        opts.inter_op_num_threads = 1
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.log_severity_level = 3  # its own errors are raised to us; no stderr chatter
+        try:
+            self.session = ort.InferenceSession(data, sess_options=opts,
+                                                providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise self._error(f"not a valid ONNX model ({type(exc).__name__}: "
+                              f"{str(exc)[:200]})") from exc
+        meta = dict(self.session.get_modelmeta().custom_metadata_map)
+        self._check_meta(meta, data)
+        self.metadata = meta
+        self.model_id: str = meta["model_id"]
+        try:
+            self.input_spec: dict[str, Any] = json.loads(meta["input_spec"])
+            self.training: dict[str, Any] = json.loads(meta.get("training", "{}"))
+        except json.JSONDecodeError as exc:
+            raise self._error(f"metadata is not JSON: {exc}") from exc
+        self._check_spec()
+        inputs = self.session.get_inputs()
+        if len(inputs) != 1 or inputs[0].name != INPUT_NAME or list(inputs[0].shape[1:]) != [
+            WINDOW_N, len(FEATURES)
+        ]:
+            got = [(i.name, i.shape) for i in inputs]
+            raise self._error(f"graph input {got} is not {INPUT_NAME}[batch, {WINDOW_N}, "
+                              f"{len(FEATURES)}]")
+        domain = self.input_spec.get("domain") or {}
+        self.domain = {k: (float(v[0]), float(v[1])) for k, v in domain.items()}
+        # one inference proves the graph runs and returns one value per window
+        probe = self.predict(np.asarray([[REST_ROW] * WINDOW_N] * 2, dtype=np.float32))
+        if probe.shape != (2,) or not np.all(np.isfinite(probe)):
+            raise self._error(f"graph output has shape {probe.shape} (or is not finite)")
+
+    def _error(self, reason: str) -> ValueError:
+        return ValueError(f"compensation model {self.path}: {reason}")
+
+    def _check_meta(self, meta: dict[str, str], data: bytes) -> None:
+        if meta.get("rcs_format") != ARTEFACT_FORMAT:
+            raise self._error(f"format {meta.get('rcs_format')!r} is not {ARTEFACT_FORMAT!r} "
+                              "(export it with `rcs train`)")
+        for key in ("model_id", "input_spec"):
+            if key not in meta:
+                raise self._error(f"metadata has no {key!r}")
+        model_id = meta["model_id"]
+        if not MODEL_ID_RE.match(model_id):
+            raise self._error(f"model id {model_id!r} is not <gru|lstm>-<12 hex digits>")
+        try:
+            digest = content_digest(data, model_id)
+        except ValueError as exc:
+            raise self._error(str(exc)) from exc
+        if not model_id.endswith("-" + digest[:12]):
+            raise self._error(f"model id {model_id!r} does not match the file's content "
+                              f"hash {digest[:12]} (the file was modified or damaged)")
+
+    def _check_spec(self) -> None:
+        spec = self.input_spec
+        want = input_spec()
+        for key in ("features", "feature_version", "window_n", "rest_row", "ratio_clip"):
+            if spec.get(key) != want[key]:
+                raise self._error(f"input spec {key}={spec.get(key)!r}, the slave computes "
+                                  f"{want[key]!r}")
+
+    def predict(self, windows: np.ndarray) -> np.ndarray:
+        out = self.session.run(None, {INPUT_NAME: np.ascontiguousarray(windows, np.float32)})[0]
+        return np.asarray(out, dtype=float).reshape(-1)
+
+    def in_domain(self, u_mm: float, v_mm_s: float) -> bool:
+        """Whether a step lies inside what the model was trained on (a learned model says
+        nothing outside it: the compensator passes such a step through unchanged)."""
+        for name, value in (("displacement_mm", u_mm), ("master_v_mm_s", v_mm_s)):
+            lo_hi = self.domain.get(name)
+            if lo_hi is not None:
+                lo, hi = lo_hi
+                margin = 0.05 * (hi - lo)
+                if not lo - margin <= value <= hi + margin:
+                    return False
+        return True

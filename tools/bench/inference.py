@@ -1,0 +1,101 @@
+"""onnxruntime single-step inference as the slave runs it (one window, batch 1, one thread),
+the whole compensation per step (window + inversion), and the slave's resident memory with the
+model loaded (measured in a fresh process that imports the slave daemon and builds it)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+from tools.bench import BenchResult, percentiles
+
+NAME = "inference"
+DESCRIPTION = "onnxruntime single-step inference p50/p99 and slave RSS with the model loaded"
+TARGET_P99_US = 100.0
+
+_RSS_CODE = """
+import json, sys
+def rss_mib():
+    for line in open('/proc/self/status'):
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1]) / 1024
+out = {'python_mib': rss_mib()}
+from slave_daemon.app import SlaveApp
+from slave_daemon.config import SlaveConfig
+out['slave_imported_mib'] = rss_mib()
+cfg = {'link': {'port': 0}, 'compensation': {'kind': sys.argv[1]}}
+if sys.argv[2]:
+    cfg['compensation']['model_file'] = sys.argv[2]
+app = SlaveApp(SlaveConfig.model_validate(cfg))
+out['slave_with_model_mib'] = rss_mib()
+out['torch_loaded'] = 'torch' in sys.modules
+print(json.dumps(out))
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", help="ONNX artefact (default: the shipped default model)")
+    parser.add_argument("--n", type=int, default=5000, help="inferences to time")
+
+
+def _time(fn, n: int) -> list[float]:
+    for _ in range(min(200, n)):
+        fn()
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter_ns()
+        fn()
+        out.append((time.perf_counter_ns() - t0) / 1e3)
+    return out
+
+
+def run(args: argparse.Namespace) -> BenchResult:
+    from protocol.messages import Axis
+    from slave_daemon.compensation import CompensationConfig, StepContext, build_compensator
+    from slave_daemon.compensation.features import FeatureWindow
+    from slave_daemon.compensation.onnx import DEFAULT_MODEL, OnnxModel
+
+    path = args.model or str(DEFAULT_MODEL)
+    model = OnnxModel(path)
+    win = FeatureWindow()
+    for _ in range(3):
+        win.push(4.0, 10.0, 3.9)
+    x = win.window(4.0, 10.0)
+    rows = [{"what": "onnxruntime run, 1 window", **percentiles(_time(lambda: model.predict(x),
+                                                                        args.n))}]
+    ctx = StepContext(Axis.TRANSLATION, 4.0, 60.0, 10.0, 56.0, 56.0)
+    for kind in ("paper", "inverse"):
+        comp = build_compensator(CompensationConfig(kind=kind, model_file=path, feedback=True))
+        rows.append({"what": f"compensate() {kind}+feedback",
+                     **percentiles(_time(lambda c=comp: c.compensate(ctx), args.n))})
+    for r in rows:
+        r.update({k: round(v, 2) for k, v in r.items() if isinstance(v, float)})
+    rss = {}
+    for kind, model_file in (("none", ""), ("inverse", path)):
+        proc = subprocess.run([sys.executable, "-c", _RSS_CODE, kind, model_file],
+                              capture_output=True, text=True, timeout=60, check=True)
+        rss[kind] = json.loads(proc.stdout.strip().splitlines()[-1])
+    p99 = rows[0]["p99"]
+    figures = {
+        "model_id": model.model_id,
+        "inference_p50_us": rows[0]["p50"], "inference_p99_us": p99,
+        "compensate_inverse_p99_us": rows[2]["p99"],
+        "target_p99_us": TARGET_P99_US, "meets_target": bool(p99 <= TARGET_P99_US),
+        "rss_python_mib": round(rss["none"]["python_mib"], 1),
+        "rss_slave_no_model_mib": round(rss["none"]["slave_with_model_mib"], 1),
+        "rss_slave_with_model_mib": round(rss["inverse"]["slave_with_model_mib"], 1),
+        "torch_in_slave": rss["inverse"]["torch_loaded"],
+    }
+    notes = [
+        f"model {model.model_id}; times in µs; target p99 ≤ {TARGET_P99_US:.0f} µs "
+        f"({'met' if figures['meets_target'] else 'NOT met'})",
+        f"slave RSS: bare python {figures['rss_python_mib']} MiB, slave without a model "
+        f"{figures['rss_slave_no_model_mib']} MiB, with the model loaded "
+        f"{figures['rss_slave_with_model_mib']} MiB (torch loaded: {figures['torch_in_slave']})",
+    ]
+    return BenchResult(NAME, rows, figures, notes)
+
+

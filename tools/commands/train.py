@@ -1,0 +1,94 @@
+"""`rcs train STEPLOG.csv... -o model.onnx`: train the paper's GRU (or LSTM) on step logs,
+export it to the slave's ONNX artefact, and check onnxruntime against torch on the test set.
+
+`--record FILE` first records a data design (7500 steps: the paper's 1–5 mm uniform runs, by
+default half of them replaced by varying steps; tools/training/record.py) from the
+simulated robot (`--plant`, default: the reference robot) through the slave's executor into
+FILE, and trains on it; the recording plant is then also the oracle of the noise floor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a learned compensator and export it to ONNX",
+                       description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("steplogs", nargs="*", metavar="STEPLOG.csv", help="recorded step logs")
+    p.add_argument("-o", "--output", required=True, help="the ONNX artefact to write")
+    p.add_argument("--arch", choices=("gru", "lstm"), default="gru",
+                   help="the paper's reference configuration to start from (default gru)")
+    p.add_argument("--epochs", type=int, help="override the configuration's epochs")
+    p.add_argument("--lr", type=float, help="override the learning rate")
+    p.add_argument("--batch", type=int, help="override the batch size")
+    p.add_argument("--hidden", type=int, help="override the units per layer")
+    p.add_argument("--residual", action="store_true",
+                   help="predict the step's error d − u instead of d (not the paper's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--oracle-plant", metavar="PLANT.json",
+                   help="the true plant, for the noise floor (an oracle's test MAE)")
+    p.add_argument("--record", metavar="STEPLOG.csv",
+                   help="record the paper's data design from the simulated robot first")
+    p.add_argument("--plant", metavar="PLANT.json",
+                   help="with --record: the plant to record from (default: reference robot)")
+    p.add_argument("--per-value", type=int, default=1500,
+                   help="with --record: steps per step value 1..5 mm (default 1500)")
+    p.add_argument("--design", choices=("mixed", "paper"), default="mixed",
+                   help="with --record: the paper's uniform runs only, or half uniform and "
+                        "half varying steps (default mixed; see tools/training/record.py)")
+    p.add_argument("--displacement-column", choices=("cmd_mm", "sent_mm"), default="cmd_mm")
+    p.add_argument("--json", metavar="OUT", help="write the training report as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from firmware_shims.plant import default_plant, load_plant
+    from tools.training.models import PAPER_CONFIGS
+
+    overrides = {k: v for k, v in (("epochs_n", args.epochs), ("lr", args.lr),
+                                   ("batch_n", args.batch), ("hidden_n", args.hidden)) if v}
+    if args.residual:
+        overrides["residual"] = True
+    config = PAPER_CONFIGS[args.arch].model_copy(update=overrides)
+    config = type(config).model_validate(config.model_dump())  # validate the overrides
+    logs = list(args.steplogs)
+    oracle = load_plant(args.oracle_plant) if args.oracle_plant else None
+    extra: dict = {}
+    if args.record:
+        from tools.training.record import record
+
+        plant = load_plant(args.plant) if args.plant else default_plant()
+        rows = record(plant, args.record, per_value_n=args.per_value, seed=args.seed,
+                      design=args.design,
+                      progress=not args.no_progress)
+        print(f"recorded {rows} steps from {args.plant or 'the reference robot'} "
+              f"into {args.record}")
+        logs.append(args.record)
+        oracle = oracle or plant
+        extra["recorded"] = {"plant": args.plant or "firmware_shims.plant.default_plant()",
+                             "design": args.design, "per_value_n": args.per_value}
+    if not logs:
+        print("rcs train: give STEPLOG.csv files or --record", file=sys.stderr)
+        return 2
+    from tools.training.fit import table2, train_and_export
+
+    try:
+        report = train_and_export(logs, args.output, config, seed=args.seed,
+                                  oracle_plant=oracle,
+                                  displacement_column=args.displacement_column,
+                                  progress=not args.no_progress, extra_meta=extra)
+    except ValueError as exc:
+        print(f"rcs train: {exc}", file=sys.stderr)
+        return 1
+    print(table2(report))
+    print(f"wrote {args.output} (model id {report['model_id']}) in {report['fit_s']:.1f} s "
+          "of training")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    return 0

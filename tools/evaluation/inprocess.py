@@ -1,0 +1,135 @@
+"""Strokes through the slave's own code path, in one process: `StepExecutor` with the
+compensator under test and a `SimDrive` on the plant, on a simulated clock running far faster
+than real time. The same path records training data (compensation `none`) and runs the bulk
+of the evaluation; only the network and the master daemon are left out.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_shims.clock import ScaledClock
+from firmware_shims.plant import PlantSpec
+from firmware_shims.sim_drive import SimDrive
+from protocol.messages import AckStatus, Axis, Step, StepMode
+from slave_daemon.clamp import SimClamp
+from slave_daemon.compensation import Compensator
+from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
+
+#: wide soft limits: the evaluation measures tracking, not the limit checks (a compensated
+#: drive command may run ahead of a lagging carriage, past the 135 mm soft limit)
+EVAL_LIMITS = AxisLimits(min_mu=-1000.0, max_mu=1000.0, max_step_mu=50.0, min_speed_mu_s=0.5,
+                         max_speed_mu_s=500.0)
+TIME_SCALE = 1e6
+
+
+@dataclass(frozen=True)
+class Stroke:
+    """One run: the carriage starts at `start_mm`; the master commands `steps_mm` at
+    `v_mm_s` (per step, signed like the step)."""
+
+    start_mm: float
+    steps_mm: Sequence[float]
+    v_mm_s: Sequence[float]
+    mode: StepMode = StepMode.UNIFORM
+
+
+@dataclass
+class RunTrace:
+    cmd_mm: np.ndarray
+    v_mm_s: np.ndarray
+    sent_mm: np.ndarray
+    before_mm: np.ndarray
+    after_mm: np.ndarray
+    target_mm: np.ndarray  # the master's commanded position after each step
+    t_s: np.ndarray  # step start, simulated seconds from the run's start
+    start_mm: float
+
+    @property
+    def step_error_mm(self) -> np.ndarray:
+        """Per-step final error: what the slave moved minus what the master commanded."""
+        return (self.after_mm - self.before_mm) - self.cmd_mm
+
+    @property
+    def position_error_mm(self) -> np.ndarray:
+        """Slave minus master position after each step (accumulates without feedback)."""
+        return self.after_mm - self.target_mm
+
+
+async def run_stroke(plant: PlantSpec, compensator: Compensator, stroke: Stroke,
+                     seed: int) -> RunTrace:
+    clock = ScaledClock(TIME_SCALE)
+    drive = SimDrive(Axis.TRANSLATION, plant, clock=clock, seed=seed, start_mu=stroke.start_mm)
+    compensator.reset()
+    executor = StepExecutor({Axis.TRANSLATION: AxisRunner(drive, EVAL_LIMITS, compensator)},
+                            SimClamp(clock))
+    await executor.start()
+    n = len(stroke.steps_mm)
+    rec = {k: np.empty(n) for k in ("cmd", "v", "sent", "before", "after", "target", "t")}
+    target = stroke.start_mm
+    t0 = clock.now()
+    try:
+        for i, (cmd, v) in enumerate(zip(stroke.steps_mm, stroke.v_mm_s, strict=True)):
+            target += cmd
+            rec["t"][i] = clock.now() - t0
+            ack = await executor.execute_step(Step(
+                axis=Axis.TRANSLATION, mode=stroke.mode, delta_mu=float(cmd),
+                target_mu=target, master_v_mu_s=float(v), master_mu=target))
+            if ack.status is not AckStatus.DONE:
+                raise RuntimeError(f"step {i} not done: {ack.reason.name} {ack.detail}")
+            rec["cmd"][i], rec["v"][i], rec["sent"][i] = cmd, v, ack.sent_delta_mu
+            rec["before"][i], rec["after"][i] = ack.slave_before_mu, ack.slave_after_mu
+            rec["target"][i] = target
+    finally:
+        await executor.close()
+    return RunTrace(rec["cmd"], rec["v"], rec["sent"], rec["before"], rec["after"],
+                    rec["target"], rec["t"], stroke.start_mm)
+
+
+def run_strokes(plant: PlantSpec, make_compensator: Callable[[], Compensator],
+                strokes: Sequence[Stroke], seed: int,
+                progress: Callable[[int], None] | None = None) -> list[RunTrace]:
+    """Each stroke on a fresh drive (seed + index) with one compensator, reset per run."""
+
+    async def main() -> list[RunTrace]:
+        comp = make_compensator()
+        out = []
+        for i, stroke in enumerate(strokes):
+            out.append(await run_stroke(plant, comp, stroke, seed + i))
+            if progress:
+                progress(1)
+        return out
+
+    return asyncio.run(main())
+
+
+def traces_to_steplog(traces: Sequence[RunTrace]) -> dict[str, np.ndarray]:
+    """Columns for `protocol.steplog.write_steplog`, one run per trace."""
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in (
+        "run", "step", "t_s", "master_mm", "cmd_mm", "master_v_mm_s", "sent_mm",
+        "slave_before_mm", "slave_after_mm", "target_mm")}
+    for r, tr in enumerate(traces):
+        n = len(tr.cmd_mm)
+        cols["run"].append(np.full(n, r))
+        cols["step"].append(np.arange(n))
+        cols["t_s"].append(tr.t_s)
+        cols["master_mm"].append(tr.target_mm)
+        cols["cmd_mm"].append(tr.cmd_mm)
+        cols["master_v_mm_s"].append(tr.v_mm_s)
+        cols["sent_mm"].append(tr.sent_mm)
+        cols["slave_before_mm"].append(tr.before_mm)
+        cols["slave_after_mm"].append(tr.after_mm)
+        cols["target_mm"].append(tr.target_mm)
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+
+
+def uniform_stroke(start_mm: float, distance_mm: float, step_mm: float, v_mm_s: float) -> Stroke:
+    n = math.ceil(abs(distance_mm) / step_mm - 1e-9)
+    steps = [step_mm] * (n - 1) + [abs(distance_mm) - step_mm * (n - 1)]
+    sign = 1.0 if distance_mm >= 0 else -1.0
+    return Stroke(start_mm, [sign * s for s in steps], [sign * v_mm_s] * n)
