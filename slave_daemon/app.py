@@ -35,13 +35,14 @@ class SlaveApp:
         axes = {
             Axis.TRANSLATION: AxisRunner(
                 drives[Axis.TRANSLATION],
-                AxisLimits(t.min_mm, t.max_mm, t.max_step_mm, t.min_speed_mm_s, t.max_speed_mm_s),
+                AxisLimits(t.min_mm, t.max_mm, t.max_step_mm, t.min_speed_mm_s, t.max_speed_mm_s,
+                           t.limit_tolerance_mm),
                 build_compensator(config.compensation),
             ),
             Axis.ROTATION: AxisRunner(
                 drives[Axis.ROTATION],
                 AxisLimits(r.min_deg, r.max_deg, r.max_step_deg, r.min_speed_deg_s,
-                           r.max_speed_deg_s),
+                           r.max_speed_deg_s, r.limit_tolerance_deg),
                 IdentityCompensator(),  # rotation is never compensated
             ),
         }

@@ -23,6 +23,8 @@ class TranslationLimits(BaseModel):
     max_step_mm: float = Field(default=10.0, gt=0.0, le=50.0)
     min_speed_mm_s: float = Field(default=0.5, gt=0.0)
     max_speed_mm_s: float = Field(default=50.0, gt=0.0, le=500.0)
+    #: a step may end this far past a limit (the carriage's position error band)
+    limit_tolerance_mm: float = Field(default=0.5, ge=0.0, le=5.0)
 
     @model_validator(mode="after")
     def _ordered(self) -> TranslationLimits:
@@ -40,6 +42,7 @@ class RotationLimits(BaseModel):
     max_step_deg: float = Field(default=90.0, gt=0.0, le=360.0)
     min_speed_deg_s: float = Field(default=1.0, gt=0.0)
     max_speed_deg_s: float = Field(default=360.0, gt=0.0)
+    limit_tolerance_deg: float = Field(default=1.0, ge=0.0, le=10.0)
 
 
 class SlaveConfig(BaseModel):
@@ -49,7 +52,7 @@ class SlaveConfig(BaseModel):
     translation: TranslationLimits = TranslationLimits()
     rotation: RotationLimits = RotationLimits()
     drive: DriveConfig = Field(default_factory=default_drive_config)
-    compensation: CompensationConfig = CompensationConfig()
+    compensation: CompensationConfig = CompensationConfig()  # the shipped GRU, inverted, + trim
     force: ForceConfig = ForceConfig()
     max_monitors: int = Field(default=4, ge=0, le=32)
     log_format: Literal["json", "console"] = "json"

@@ -21,9 +21,6 @@ from slave_daemon.compensation import Compensator, StepContext
 
 log = structlog.get_logger("slave.executor")
 
-#: float sums of many steps may land a hair outside a limit they were meant to reach exactly
-LIMIT_SLACK_MU = 1e-6
-
 #: returns (force_n, age_ms); (None, None) when no sensor or no reading yet
 ForceReader = Callable[[], tuple[float | None, float | None]]
 
@@ -37,6 +34,9 @@ class AxisLimits:
     max_step_mu: float
     min_speed_mu_s: float
     max_speed_mu_s: float
+    #: how far past a soft limit a step may be expected to end: the carriage's own position
+    #: error band, so that a stroke planned to end exactly on the limit is not refused
+    tolerance_mu: float = 0.5
 
 
 @dataclass
@@ -166,7 +166,7 @@ class StepExecutor:
         # the soft limits guard the carriage: where it is expected to end up, from where it
         # really is (the drive's command runs ahead of it on a robot that falls short)
         expected = runner.position_mu + step.delta_mu
-        if not lim.min_mu - LIMIT_SLACK_MU <= expected <= lim.max_mu + LIMIT_SLACK_MU:
+        if not lim.min_mu - lim.tolerance_mu <= expected <= lim.max_mu + lim.tolerance_mu:
             return self._reject(step, AckReason.OUT_OF_LIMITS, runner,
                                 f"step would end at {expected:.4f}, outside "
                                 f"[{lim.min_mu}, {lim.max_mu}]", t0)

@@ -165,14 +165,14 @@ def test_shipped_default_model_loads():
     model = OnnxModel(DEFAULT_MODEL)
     assert model.model_id.startswith("gru-")
     assert model.training["metrics"]["test"]["mae_mm"] > 0
-    comp = build_compensator(CompensationConfig(kind="paper"))
+    comp = build_compensator(CompensationConfig(kind="paper", feedback=False))
     assert comp.model_id == model.model_id
 
 
 # --- the compensators reduce a known effect ---------------------------------------------------
 @pytest.fixture(scope="module")
 def uncompensated():
-    return _errors(CompensationConfig(kind="none"))
+    return _errors(CompensationConfig(kind="none", feedback=False))
 
 
 @pytest.mark.parametrize("kind", ["paper", "inverse", "model"])
@@ -205,7 +205,7 @@ def test_feedback_alone_stops_the_accumulation(uncompensated):
 
 
 def test_identity_on_an_ideal_plant_is_exact():
-    step, end, _ = _errors(CompensationConfig(kind="none"), baseline_plant(0.0))
+    step, end, _ = _errors(CompensationConfig(kind="none", feedback=False), baseline_plant(0.0))
     assert step.max() < 1e-9 and end.max() < 1e-9
 
 
@@ -229,7 +229,8 @@ def test_every_correction_is_bounded(kind, model_file, plant_file):
 
 
 def test_steps_outside_the_training_domain_pass_through(model_file):
-    comp = build_compensator(CompensationConfig(kind="paper", model_file=str(model_file)))
+    comp = build_compensator(CompensationConfig(kind="paper", model_file=str(model_file),
+                                                feedback=False))
     traces = run_strokes(PLANT, lambda: comp, [uniform_stroke(15.0, 40.0, 20.0, 10.0)], seed=1)
     assert np.allclose(traces[0].sent_mm, traces[0].cmd_mm)  # 20 mm steps were never trained
     assert comp.predictor.out_of_domain_n == 2
@@ -243,7 +244,8 @@ def test_zero_step_is_never_turned_into_a_move(plant_file):
 
     ctx = StepContext(Axis.TRANSLATION, 0.0, 20.0, 0.0, 19.0, 19.5)
     assert comp.compensate(ctx) == 0.0
-    assert isinstance(build_compensator(CompensationConfig()), IdentityCompensator)
+    none = CompensationConfig(kind="none", feedback=False)
+    assert isinstance(build_compensator(none), IdentityCompensator)
 
 
 # --- one feature definition -------------------------------------------------------------------

@@ -66,8 +66,8 @@ def test_oracle_removes_a_known_deterministic_effect():
     strokes = exp.strokes(3, seed=1)
     cfg = CompensationConfig(kind="model", plant_file="-", max_correction_mm=2.0)
     oracle = summarize(run_strokes(plant, lambda: build(cfg, plant=plant), strokes, seed=0))
-    none = summarize(run_strokes(plant, lambda: build(CompensationConfig(feedback=True)),
-                                 strokes, seed=0))
+    trim_only = CompensationConfig(kind="none", feedback=True)
+    none = summarize(run_strokes(plant, lambda: build(trim_only), strokes, seed=0))
     assert oracle["step_error_max_mm"] < 1e-6 and oracle["end_error_max_mm"] < 1e-6
     assert none["step_error_max_mm"] > 0.05
 

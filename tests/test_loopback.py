@@ -57,7 +57,8 @@ def test_errors_match_the_in_silico_model(tmp_path: Path) -> None:
     """Paper Eq. 5 with sigma = 0.5 mm: the per-step errors must be N(0, 0.5^2). The strokes
     stay 10 mm clear of the soft limits, so the random walk of the carriage never meets them."""
     sigma = 0.5
-    summary, cols = loopback(tmp_path, "--sigma-mm", str(sigma), "--runs", "4", "--seed", "3",
+    summary, cols = loopback(tmp_path, "--compensator", "none", "--no-feedback",
+                             "--sigma-mm", str(sigma), "--runs", "4", "--seed", "3",
                              "--time-scale", "20", "--distance-mm", "100",
                              "--slave-set", "drive.start_mm=25")
     n = summary["steps"]

@@ -64,13 +64,16 @@ CompensatorKind = Literal["none", "paper", "inverse", "model"]
 
 
 class CompensationConfig(BaseModel):
+    """Defaults: the shipped GRU, inverted, with the feedback trim — the configuration that
+    meets the in-RCS targets on the reference robot (docs/compensation.md)."""
+
     model_config = ConfigDict(extra="forbid")
-    kind: CompensatorKind = "none"
+    kind: CompensatorKind = "inverse"
     #: paper/inverse: the ONNX artefact (None = the shipped models/default.onnx)
     model_file: str | None = None
     #: model: the plant file whose physics is inverted (required for kind = "model")
     plant_file: str | None = None
-    feedback: bool = False
+    feedback: bool = True
     max_correction_mm: float = Field(default=1.0, ge=0.0, le=10.0)
     iterations_n: int = Field(default=4, ge=1, le=20)  # inverse/model: solver iterations
 

@@ -39,6 +39,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sigma-mm", type=float, default=None,
                    help="use the paper's in-silico plant (Eq. 5) with this sigma")
     p.add_argument("--plant", default=None, help="plant file (JSON) for the simulated slave")
+    p.add_argument("--compensator", choices=["none", "paper", "inverse", "model"],
+                   default=None, help="the slave's compensator (default: inverse, the shipped "
+                   "GRU; model needs --slave-set compensation.plant_file=...)")
+    p.add_argument("--no-feedback", action="store_true",
+                   help="without the feedback trim (the measured error carried into the next "
+                        "command)")
     p.add_argument("--slave-set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--master-set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", default=None, help="step log path (default: a new file here)")
@@ -52,7 +58,10 @@ def _run(args: argparse.Namespace) -> int:
         profile=args.profile, distance_mm=args.distance_mm, step_mm=args.step_mm,
         steps_mm=args.steps_mm, velocity_mm_s=args.velocity_mm_s, runs=args.runs,
         seed=args.seed, time_scale=args.time_scale, sigma_mm=args.sigma_mm,
-        plant_file=args.plant, slave_set=args.slave_set, master_set=args.master_set,
+        plant_file=args.plant, master_set=args.master_set,
+        slave_set=[*(["compensation.kind=" + args.compensator] if args.compensator else []),
+                   *(["compensation.feedback=false"] if args.no_feedback else []),
+                   *args.slave_set],
     )
     try:
         result = run_loopback(spec, out)
