@@ -55,20 +55,19 @@ class Layout:
 
     def pack(self, message: Any) -> bytes:
         values = self.getter(message)
-        nfixed = len(self.fixed_names)
-        if self.optional_index:
+        if self.optional_index and None in values:
             values = list(values)
             for i in self.optional_index:
                 if values[i] is None:
                     values[i] = _NAN
         if not self.string_names:
             return self.fixed.pack(*values)
-        parts = [self.fixed.pack(*values[:nfixed])]
+        nfixed = len(self.fixed_names)
+        out = self.fixed.pack(*values[:nfixed])
         for text in values[nfixed:]:
             raw = text.encode("utf-8")
-            parts.append(_U16.pack(len(raw)))
-            parts.append(raw)
-        return b"".join(parts)
+            out += _U16.pack(len(raw)) + raw
+        return out
 
     def unpack(self, payload: bytes | bytearray) -> dict[str, Any]:
         size = self.fixed.size
