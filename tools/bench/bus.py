@@ -65,10 +65,13 @@ async def _measure(steps: int, baudrate: int, step_mm: float, byte_timing: bool
         await drive.close()
     wall_p = percentiles(walls, 1e3)
     limit_p = percentiles(limits, 1e3)
+    # Modbus RTU also mandates 3.5 characters of silence before every frame (request and reply)
+    gaps_ms = 2 * (sum(requests) / len(requests)) * 3.5 * char_s * 1e3
     return {
         "byte_timing": byte_timing,
         "p50_ms": wall_p["p50"], "p99_ms": wall_p["p99"], "max_ms": wall_p["max"],
         "wire_limit_ms": limit_p["p50"],
+        "with_gaps_ms": limit_p["p50"] + gaps_ms,
         "ratio_p50": wall_p["p50"] / limit_p["p50"], "ratio_p99": wall_p["p99"] / limit_p["p50"],
         "requests_per_step": sum(requests) / len(requests),
         "bytes_per_step": limit_p["p50"] / 1e3 / char_s,
@@ -84,12 +87,15 @@ def run(args: argparse.Namespace) -> BenchResult:
     main = rows[0]
     verdict = "meets" if main["ratio_p50"] <= TARGET_RATIO else "misses"
     notes = [
-        f"wire limit = bytes on the line × 11 bits / {args.baudrate} baud (8E1), per step",
+        f"wire limit = bytes on the line × 11 bits / {args.baudrate} baud (8E1), per step; "
+        "with_gaps adds the 3.5-character silence RTU requires before each frame "
+        f"(p99 / with_gaps: {main['p99_ms'] / main['with_gaps_ms']:.2f}×)",
         f"target: overhead ≤ {TARGET_RATIO} × limit; p50 {main['ratio_p50']:.2f}× ({verdict}), "
         f"p99 {main['ratio_p99']:.2f}×",
         "row byte_timing=False: the same on a bare pty (software only, no line time)",
     ]
-    figures = {k: main[k] for k in ("p50_ms", "p99_ms", "wire_limit_ms", "ratio_p50",
+    figures = {k: main[k] for k in ("p50_ms", "p99_ms", "wire_limit_ms", "with_gaps_ms",
+                                    "ratio_p50",
                                     "ratio_p99", "requests_per_step", "bytes_per_step")}
     figures["target_ratio"] = TARGET_RATIO
     if len(rows) > 1:
