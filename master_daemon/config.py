@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_shims.config import LinkConfig
 from firmware_shims.motions import MotionConfig, ProfileMotionConfig
-from master_daemon.segmenter import SegmenterConfig
+from master_daemon.segmenter import RotationSegmenterConfig, SegmenterConfig
 
 ProfileConfig = ProfileMotionConfig  # the scripted operator of loopback mode
 
@@ -29,8 +29,7 @@ class MasterConfig(BaseModel):
     time_scale: float = Field(default=1.0, gt=0.0, le=1000.0)  # simulated backends only
     sample_rate_hz: float = Field(default=1000.0, gt=0.0, le=20000.0)
     translation: SegmenterConfig = SegmenterConfig()
-    rotation: SegmenterConfig = SegmenterConfig(mode="varying", min_step_mm=0.5,
-                                                max_step_mm=45.0, speed_limit_mm_s=180.0)
+    rotation: RotationSegmenterConfig = RotationSegmenterConfig()
     motion: MotionConfig = ProfileConfig()
     step_log: str | None = None  # CSV path; None: no log
     run_id: int = Field(default=0, ge=0)

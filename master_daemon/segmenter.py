@@ -42,6 +42,43 @@ class SegmenterConfig(BaseModel):
     settle_s: float = Field(default=1.0, gt=0.0)  # varying: then send a sub-min_step remainder
 
 
+class RotationSegmenterConfig(BaseModel):
+    """The rotary collector's segmentation, in degrees (varying by default: a twist is sent as
+    the operator made it)."""
+
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["uniform", "varying"] = "varying"
+    step_deg: float = Field(default=5.0, gt=0.0, le=90.0)
+    min_step_deg: float = Field(default=0.5, gt=0.0)
+    max_step_deg: float = Field(default=45.0, gt=0.0, le=360.0)
+    rest_s: float = Field(default=0.15, gt=0.0)
+    resolution_deg: float = Field(default=0.01, gt=0.0)
+    speed_limit_deg_s: float = Field(default=180.0, gt=0.0)
+    settle_s: float = Field(default=1.0, gt=0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class SegmentParams:
+    """Either configuration in machine units (mm or degrees), as the Segmenter works in them."""
+
+    mode: str
+    step_mu: float
+    min_step_mu: float
+    max_step_mu: float
+    rest_s: float
+    resolution_mu: float
+    speed_limit_mu_s: float
+    settle_s: float
+
+    @classmethod
+    def of(cls, c: SegmenterConfig | RotationSegmenterConfig) -> SegmentParams:
+        if isinstance(c, RotationSegmenterConfig):
+            return cls(c.mode, c.step_deg, c.min_step_deg, c.max_step_deg, c.rest_s,
+                       c.resolution_deg, c.speed_limit_deg_s, c.settle_s)
+        return cls(c.mode, c.step_mm, c.min_step_mm, c.max_step_mm, c.rest_s, c.resolution_mm,
+                   c.speed_limit_mm_s, c.settle_s)
+
+
 @dataclass(frozen=True, slots=True)
 class PlannedStep:
     delta_mu: float
@@ -58,8 +95,9 @@ class Segmenter:
     """One axis. Feed samples with `update`, take a step with `next_step` when the link is ready,
     `commit` it once sent (or `discard` it if the slave refused it)."""
 
-    def __init__(self, config: SegmenterConfig) -> None:
+    def __init__(self, config: SegmenterConfig | RotationSegmenterConfig) -> None:
         self.config = config
+        self.p = SegmentParams.of(config)
         self.origin_mu: float | None = None
         self.sent_mu = 0.0  # sum of committed steps
         self.discarded_mu = 0.0  # travel given up (refused by the slave, or re-based)
@@ -86,7 +124,7 @@ class Segmenter:
             self.position_mu = position_mu
             self._t = t_s
             return
-        if abs(position_mu - self.position_mu) >= self.config.resolution_mm * 0.5:
+        if abs(position_mu - self.position_mu) >= self.p.resolution_mu * 0.5:
             if not self._history or self._history[-1][0] != self._t:
                 self._history.append((self._t, self.position_mu))  # where the motion started
             self._history.append((t_s, position_mu))
@@ -97,32 +135,32 @@ class Segmenter:
     def at_rest(self, now_s: float) -> bool:
         """Rest must be *observed*: a sample taken `rest_s` after the last motion. A stalled
         sampler (a starved process) must not look like a hand at rest."""
-        return min(now_s, self._t) - self._last_move_t >= self.config.rest_s
+        return min(now_s, self._t) - self._last_move_t >= self.p.rest_s
 
     def next_step(self, now_s: float) -> PlannedStep | None:
-        cfg = self.config
+        cfg = self.p
         pending = self.pending_mu
         size = abs(pending)
         resting = self.at_rest(now_s)
         if cfg.mode == "uniform":
-            if size >= cfg.step_mm - 1e-9:
-                delta = math.copysign(cfg.step_mm, pending)
-            elif resting and size >= cfg.resolution_mm:
+            if size >= cfg.step_mu - 1e-9:
+                delta = math.copysign(cfg.step_mu, pending)
+            elif resting and size >= cfg.resolution_mu:
                 delta = pending
             else:
                 return None
         else:
-            if size >= cfg.max_step_mm:
-                delta = math.copysign(cfg.max_step_mm, pending)
-            elif (resting and size >= cfg.min_step_mm) or (
-                size >= cfg.resolution_mm and now_s - self._last_move_t >= cfg.settle_s
+            if size >= cfg.max_step_mu:
+                delta = math.copysign(cfg.max_step_mu, pending)
+            elif (resting and size >= cfg.min_step_mu) or (
+                size >= cfg.resolution_mu and now_s - self._last_move_t >= cfg.settle_s
             ):
                 delta = pending
             else:
                 return None
         measured = self._speed_over(abs(delta))
-        speed = min(measured, cfg.speed_limit_mm_s)
-        if measured > cfg.speed_limit_mm_s:
+        speed = min(measured, cfg.speed_limit_mu_s)
+        if measured > cfg.speed_limit_mu_s:
             self.limited_steps += 1
         return PlannedStep(
             delta_mu=delta,
@@ -134,7 +172,7 @@ class Segmenter:
 
     def drained(self) -> bool:
         """Nothing left to send (less than the resolution pending)."""
-        return abs(self.pending_mu) < self.config.resolution_mm
+        return abs(self.pending_mu) < self.p.resolution_mu
 
     def _speed_over(self, distance_mu: float) -> float:
         """Mean knob speed over the last `distance_mu` of travel (from the sample timestamps)."""
