@@ -153,7 +153,8 @@ class Segmenter:
             if size >= cfg.max_step_mu:
                 delta = math.copysign(cfg.max_step_mu, pending)
             elif (resting and size >= cfg.min_step_mu) or (
-                size >= cfg.resolution_mu and now_s - self._last_move_t >= cfg.settle_s
+                size >= cfg.resolution_mu
+                and min(now_s, self._t) - self._last_move_t >= cfg.settle_s  # observed, too
             ):
                 delta = pending
             else:

@@ -45,8 +45,10 @@ def test_uniform_profile_end_to_end(tmp_path: Path) -> None:
 
 
 def test_varying_profile_sends_the_operators_increments(tmp_path: Path) -> None:
+    # a long pause between increments: the slave always finishes one before the next begins,
+    # even on a loaded machine (otherwise stop-and-wait rightly merges them into one step)
     summary, cols = loopback(tmp_path, "--profile", "varying", "--steps-mm", "3:5",
-                             "--seed", "4")
+                             "--seed", "4", "--master-set", "motion.pause_s=1.5")
     expected = VaryingProfile(120.0, (3.0, 5.0), seed=4 * 1000).increments_mm
     assert summary["steps"] == len(expected)
     assert np.allclose(cols["cmd_mm"], expected, atol=2e-3)
