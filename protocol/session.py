@@ -192,6 +192,7 @@ class StepLedger:
         self.session_id: int | None = None
         self.last_executed_seq = 0
         self.running: tuple[int, Action] | None = None
+        self._running_session: int | None = None  # whose action is running
         self._cache: OrderedDict[int, tuple[Action, ActionAck]] = OrderedDict()
 
     def begin(self, session_id: int) -> bool:
@@ -201,7 +202,8 @@ class StepLedger:
         self.session_id = session_id
         self.last_executed_seq = 0
         self._cache.clear()
-        # an action of an earlier master may still run; its ack will not be replayed to this one
+        # an action of an earlier master may still run: it is finished, but never counted in
+        # (nor replayed to) this session
         return False
 
     def classify(self, seq: int, action: Action) -> tuple[Verdict, ActionAck | None]:
@@ -213,6 +215,10 @@ class StepLedger:
                 )
             return Verdict.DUPLICATE, cached[1]
         if self.running is not None:
+            if self._running_session != self.session_id:
+                raise RemoteProtocolError(
+                    Reason.BAD_STATE, "the previous master's last action is still executing"
+                )
             if self.running[0] == seq and self.running[1] == action:
                 return Verdict.RUNNING, None
             raise RemoteProtocolError(
@@ -230,12 +236,15 @@ class StepLedger:
         if self.running is not None:
             raise LocalProtocolError(Reason.BAD_STATE, "an action is already running")
         self.running = (seq, action)
+        self._running_session = self.session_id
 
     def complete(self, seq: int, ack: ActionAck) -> None:
         if self.running is None or self.running[0] != seq:
             raise LocalProtocolError(Reason.BAD_STATE, f"action {seq} is not running")
         action = self.running[1]
         self.running = None
+        if self._running_session != self.session_id:
+            return  # an earlier master's action: not part of this session's record
         self.last_executed_seq = seq
         self._cache[seq] = (action, ack)
         while len(self._cache) > self.capacity:

@@ -296,6 +296,31 @@ def test_a_new_master_session_starts_a_fresh_ledger() -> None:
     assert ledger.last_executed_seq == 0
 
 
+def test_an_earlier_masters_running_action_never_enters_the_new_session() -> None:
+    ledger = StepLedger()
+    master, slave = pair(ledger)
+    for n in range(1, 4):
+        execute(master, slave, step(n))
+    (ev,) = slave.receive_data(master.send_action(step(4)))  # running when the master dies
+    other = MasterSession(SID + 1)
+    s2 = SlaveSession(ledger)
+    s2.receive_data(other.connect())
+    assert s2.admit() is False
+    other.receive_data(s2.send(hello_ack()))
+    with pytest.raises(RemoteProtocolError) as info:  # must wait for the old move to end
+        s2.receive_data(other.send_action(step(1)))
+    assert info.value.reason is Reason.BAD_STATE
+    ledger.complete(ev.seq, ack_for(step(4)))
+    assert ledger.last_executed_seq == 0 and ledger.cached_ack(4) is None
+    s3 = SlaveSession(ledger)
+    fresh = MasterSession(SID + 1)
+    s3.receive_data(fresh.connect())
+    assert s3.admit() is True  # the same new master, reconnecting
+    fresh.receive_data(s3.send(hello_ack(resumed=True)))
+    (ev,) = s3.receive_data(fresh.send_action(step(1)))
+    assert isinstance(ev, ExecuteAction) and ev.seq == 1
+
+
 def test_abandon_outstanding_after_slave_restart() -> None:
     master, _slave = pair()
     master.send_action(step(1))

@@ -1,9 +1,10 @@
 """`rcs train STEPLOG.csv... -o model.onnx`: train the paper's GRU (or LSTM) on step logs,
 export it to the slave's ONNX artefact, and check onnxruntime against torch on the test set.
 
-`--record FILE` first records a data design (7500 steps: the paper's 1–5 mm uniform runs, by
-default half of them replaced by varying steps; tools/training/record.py) from the
-simulated robot (`--plant`, default: the reference robot) through the slave's executor into
+`--record FILE` first records a data design (tools/training/record.py: 7500 steps of the
+paper's 1–5 mm uniform forward runs, by default half of them replaced by varying steps;
+`--design wide`, 12,000 steps, adds retractions from the far end and varying steps of up to
+10 mm at 1–30 mm/s in both directions) from the simulated robot (`--plant`, default: the reference robot) through the slave's executor into
 FILE, and trains on it; the recording plant is then also the oracle of the noise floor.
 """
 
@@ -13,6 +14,10 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+
+#: tools/training/record.py's designs (kept here: importing it would pull in the simulator)
+DESIGNS = ("mixed", "paper", "wide")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -37,10 +42,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", metavar="PLANT.json",
                    help="with --record: the plant to record from (default: reference robot)")
     p.add_argument("--per-value", type=int, default=1500,
-                   help="with --record: steps per step value 1..5 mm (default 1500)")
-    p.add_argument("--design", choices=("mixed", "paper"), default="mixed",
-                   help="with --record: the paper's uniform runs only, or half uniform and "
-                        "half varying steps (default mixed; see tools/training/record.py)")
+                   help="with --record: steps per step value 1..5 mm (default 1500; "
+                        "the wide design records 8 × this)")
+    p.add_argument("--design", choices=DESIGNS, default="mixed",
+                   help="with --record: the paper's uniform runs only, half uniform and half "
+                        "varying steps (default mixed), or wide: also retractions and steps "
+                        "up to 10 mm (see tools/training/record.py)")
     p.add_argument("--displacement-column", choices=("cmd_mm", "sent_mm"), default="cmd_mm")
     p.add_argument("--json", metavar="OUT", help="write the training report as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -10,6 +10,20 @@ it has never seen a short step after long ones (the end of a stroke, an operator
 increments, a feedback-trimmed command) and mispredicts exactly there. Design "mixed" (the
 default) keeps the data size and spends half of it on the paper's uniform runs and half on
 varying runs: each step's size drawn from 1–5 mm and its speed from 4–30 mm/s.
+
+Both are forward strokes of 1–5 mm, so a model trained on them sends a retraction (negative
+step and velocity, the operator pulling the tool back) or a step above 5 mm uncompensated
+(outside its domain). Design "wide" (8 × per_value_n steps, 12,000 by default) keeps the
+forward 1–5 mm core of "mixed" (3,750 uniform + 2,250 varying steps) and adds:
+
+* retractions from the far end: the paper's uniform 1–5 mm runs mirrored, starting at
+  135 mm (STROKE_START_MM + STROKE_MM) and stepping back (1,500 steps);
+* wide varying runs in both directions (4,500 steps): steps of 1–11 mm (the master's 10 mm
+  largest step plus the 1 mm a compensated step may add; a tenth of them exactly the 10 mm
+  the master's limit clips to, and a third repeat the previous step, so there are runs of
+  equal steps too), speeds of 1–30 mm/s (the master's 16 mm/s limit and beyond; slow hands
+  too), half of the runs starting at the far end going back, and an occasional reversal
+  within a run (an operator's correction), staying within the 15–135 mm stroke.
 """
 
 from __future__ import annotations
@@ -61,7 +75,56 @@ def varying_strokes(steps_n: int, seed: int) -> list[Stroke]:
     return strokes
 
 
-DESIGNS = ("mixed", "paper")
+FAR_END_MM = STROKE_START_MM + STROKE_MM
+WIDE_STEP_MM = (1.0, 11.0)
+WIDE_MAX_CMD_MM = 10.0  # the master's largest step (a longer one is clipped to it)
+WIDE_SPEED_MM_S = (1.0, 30.0)
+WIDE_REPEAT_P = 1 / 3  # the next step repeats the previous one (size and speed)
+WIDE_CAP_P = 0.1  # the step is exactly the master's largest
+WIDE_REVERSE_P = 0.08  # the operator reverses direction within a run
+
+
+def retraction_strokes(per_value_n: int, seed: int,
+                       step_values_mm: tuple[float, ...] = STEP_VALUES_MM) -> list[Stroke]:
+    """The paper's uniform runs mirrored: from the far end back, negative steps and speeds."""
+    return [Stroke(FAR_END_MM, [-s for s in st.steps_mm], [-v for v in st.v_mm_s])
+            for st in paper_strokes(per_value_n, seed, step_values_mm)]
+
+
+def wide_strokes(steps_n: int, seed: int) -> list[Stroke]:
+    """Runs of varying signed steps (1–11 mm, 1–30 mm/s) in both directions, see the module
+    docstring; about 120 mm of travel each, never leaving the 15–135 mm stroke."""
+    rng = np.random.default_rng(seed)
+    strokes, left, r = [], steps_n, 0
+    while left > 0:
+        back = r % 2 == 1
+        r += 1
+        start = FAR_END_MM if back else STROKE_START_MM
+        sign = -1.0 if back else 1.0
+        pos, travel = start, 0.0
+        steps: list[float] = []
+        speeds: list[float] = []
+        while travel < STROKE_MM and len(steps) < left:
+            if steps and rng.random() < WIDE_REPEAT_P:
+                size, v = abs(steps[-1]), abs(speeds[-1])
+            else:
+                size = (WIDE_MAX_CMD_MM if rng.random() < WIDE_CAP_P
+                        else float(rng.uniform(*WIDE_STEP_MM)))
+                v = float(rng.uniform(*WIDE_SPEED_MM_S))
+            if steps and rng.random() < WIDE_REVERSE_P:
+                sign = -sign
+            if not STROKE_START_MM <= pos + sign * size <= FAR_END_MM:
+                sign = -sign  # the end of the stroke: turn back
+            pos += sign * size
+            travel += size
+            steps.append(sign * size)
+            speeds.append(sign * v)
+        strokes.append(Stroke(start, steps, speeds))
+        left -= len(steps)
+    return strokes
+
+
+DESIGNS = ("mixed", "paper", "wide")
 
 
 def design_strokes(design: str, per_value_n: int, seed: int) -> list[Stroke]:
@@ -71,13 +134,19 @@ def design_strokes(design: str, per_value_n: int, seed: int) -> list[Stroke]:
         half = per_value_n // 2
         return (paper_strokes(half, seed)
                 + varying_strokes((per_value_n - half) * len(STEP_VALUES_MM), seed + 1))
+    if design == "wide":
+        half = per_value_n // 2
+        return (paper_strokes(half, seed)
+                + varying_strokes(round(1.5 * per_value_n), seed + 1)
+                + retraction_strokes(per_value_n // 5, seed + 2)
+                + wide_strokes(3 * per_value_n, seed + 3))
     raise ValueError(f"unknown data design {design!r}; known: {DESIGNS}")
 
 
 def record(plant: PlantSpec, path: str | os.PathLike[str], *, per_value_n: int = 1500,
            seed: int = 0, design: str = "mixed", progress: bool = True) -> int:
-    """Record `design` on `plant` into step log `path` (per_value_n × 5 steps); returns the
-    number of rows."""
+    """Record `design` on `plant` into step log `path` (per_value_n × 5 steps, × 8 for
+    "wide"); returns the number of rows."""
     strokes = design_strokes(design, per_value_n, seed)
     with tqdm(total=len(strokes), desc="record", unit="run", disable=not progress,
               leave=False) as bar:
