@@ -66,8 +66,9 @@ class SimDrive(Drive):
         t0 = self.clock.now()
         stopped = False
         if duration > 0:
-            try:
-                await asyncio.wait_for(self._stop.wait(), duration / self.clock.time_scale)
+            try:  # asyncio.timeout: wait_for may swallow a cancellation on Python 3.11
+                async with asyncio.timeout(duration / self.clock.time_scale):
+                    await self._stop.wait()
                 stopped = True
             except TimeoutError:
                 pass

@@ -19,7 +19,7 @@ from firmware_shims.clock import Clock
 from firmware_shims.motion import KnobSample, MotionSource
 from master_daemon.config import MasterConfig
 from master_daemon.segmenter import PlannedStep, Segmenter
-from protocol.errors import ProtocolError
+from protocol.errors import ProtocolError, RemoteProtocolError
 from protocol.frame import Frame
 from protocol.messages import (
     AckStatus,
@@ -35,7 +35,7 @@ from protocol.messages import (
     StepMode,
     Stop,
 )
-from protocol.session import MasterSession, MasterState
+from protocol.session import MasterSession, MasterState, error_frame
 from protocol.steplog import StepLogWriter
 from protocol.timers import Deadman, HeartbeatSchedule
 
@@ -144,25 +144,32 @@ class MasterDaemon:
 
     async def _connect_and_serve(self) -> None:
         link = self.config.link
-        reader, writer = await asyncio.wait_for(
-            asyncio.open_connection(
+        # asyncio.timeout, not wait_for: on Python 3.11 wait_for can swallow a cancellation
+        # that races with its inner future, and a swallowed cancel hangs the shutdown
+        async with asyncio.timeout(max(1.0, 4 * link.link_timeout_s)):
+            reader, writer = await asyncio.open_connection(
                 link.host, link.port, ssl=self.ssl_context,
                 server_hostname=self.server_hostname if self.ssl_context else None,
-            ),
-            timeout=max(1.0, 4 * link.link_timeout_s),
-        )
+            )
         self._writer = writer
         self.stats.connects += 1
         try:
             writer.write(self.session.connect())
-            ack = await asyncio.wait_for(self._read_hello_ack(reader),
-                                         timeout=max(1.0, 4 * link.link_timeout_s))
+            async with asyncio.timeout(max(1.0, 4 * link.link_timeout_s)):
+                ack = await self._read_hello_ack(reader)
             self._on_hello_ack(ack)
             if self._sampling is None:
                 await self.motion.open()
                 self._run_t0 = self.clock.now()
                 self._sampling = asyncio.create_task(self._sample_loop())
             await self._serve(reader, writer)
+        except RemoteProtocolError as exc:
+            # tell the slave why before closing, as it does for us; then reconnect
+            self.stats.errors[exc.reason.name] = self.stats.errors.get(exc.reason.name, 0) + 1
+            log.warning("protocol_error", reason=exc.reason.name, detail=exc.detail,
+                        action="close and reconnect")
+            writer.write(error_frame(exc.reason, exc.detail, self.session.session_id))
+            raise
         finally:
             self._writer = None
             writer.close()
@@ -304,7 +311,8 @@ class MasterDaemon:
             if planned is None:
                 self._sample_event.clear()
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._sample_event.wait(), timeout=0.05)
+                    async with asyncio.timeout(0.05):
+                        await self._sample_event.wait()
                 continue
             axis, step = planned
             await self._send_step(axis, step, writer)

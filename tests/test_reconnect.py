@@ -95,3 +95,60 @@ async def test_master_gives_up_after_the_configured_time() -> None:
     clock = ScaledClock(1.0)
     master = MasterDaemon(cfg, ProfileMotionSource(UniformProfile(10.0), clock), clock)
     assert await asyncio.wait_for(master.run(), 10) == 1
+
+
+async def test_master_answers_a_malformed_frame_with_error_and_reconnects() -> None:
+    """A fake slave sends garbage after the handshake: the master replies Error(BAD_CRC),
+    closes, and comes back with the same session (resumed) — nothing was executed twice."""
+    from protocol import SlaveSession, StepLedger, encode_frame
+    from protocol.messages import Error, HelloAck
+
+    ledger = StepLedger()
+    seen: list = []
+    connections = 0
+
+    async def fake_slave(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        nonlocal connections
+        connections += 1
+        session = SlaveSession(ledger)
+        session.receive_data(await reader.read(65536))
+        resumed = session.admit()
+        writer.write(session.send(HelloAck(
+            resumed=resumed, last_executed_seq=0, translation_mm=15, translation_target_mm=15,
+            rotation_deg=0, rotation_target_deg=0, translation_min_mm=15,
+            translation_max_mm=135, max_step_mm=10, max_speed_mm_s=50, link_timeout_ms=500)))
+        if connections == 1:
+            bad = bytearray(encode_frame(Error(reason=1), session_id=session.session_id))
+            bad[-1] ^= 0xFF  # CRC broken
+            writer.write(bytes(bad))
+        while data := await reader.read(65536):
+            for frame in _frames(data):
+                seen.append((connections, type(frame.message).__name__, frame))
+        writer.close()
+
+    def _frames(data: bytes):
+        dec = FrameDecoder()
+        dec.feed(data)
+        try:
+            return dec.frames()
+        except Exception:  # noqa: BLE001 - the test only looks at what parses
+            return []
+
+    server = await asyncio.start_server(fake_slave, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    cfg = MasterConfig(link=LinkConfig(port=port, link_timeout_s=0.5),
+                       reconnect=ReconnectConfig(initial_s=0.02, give_up_after_s=5.0),
+                       time_scale=50.0)
+    clock = ScaledClock(50.0)
+    master = MasterDaemon(cfg, ProfileMotionSource(UniformProfile(0.0), clock), clock)
+    task = asyncio.create_task(master.run())
+    for _ in range(200):
+        if connections >= 2:
+            break
+        await asyncio.sleep(0.02)
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)
+    server.close()
+    errors = [f.message for c, name, f in seen if c == 1 and name == "Error"]
+    assert errors and errors[0].reason.name == "BAD_CRC"
+    assert connections >= 2 and master.stats.errors == {"BAD_CRC": 1}

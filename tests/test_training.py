@@ -19,7 +19,7 @@ from slave_daemon.compensation.onnx import OnnxModel
 from tools.training.dataset import load_steplogs, oracle_predictions, split_by_run
 from tools.training.fit import train_and_export
 from tools.training.models import PAPER_CONFIGS
-from tools.training.record import record
+from tools.training.record import FAR_END_MM, design_strokes, record
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANT = PlantSpec(sigma_mm=0.01, effects=[Scale(ratio=-0.08),
@@ -148,6 +148,47 @@ def test_rcs_train_command(tmp_path, capsys):
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["model_id"] == OnnxModel(out).model_id
     assert report["split"]["test_steps_n"] > 0 and report["recorded"]["design"] == "mixed"
+
+
+def test_wide_design_covers_retractions_and_long_steps():
+    from tools.commands import train as train_cmd
+    from tools.training import record as rec
+
+    assert train_cmd.DESIGNS == rec.DESIGNS  # the command offers every design
+    strokes = design_strokes("wide", 300, seed=0)
+    steps = np.concatenate([st.steps_mm for st in strokes])
+    v = np.concatenate([st.v_mm_s for st in strokes])
+    assert steps.size == 8 * 300
+    assert np.all(np.sign(steps) == np.sign(v))  # velocity signed like the step
+    # retractions: runs from the far end back, every step and speed negative
+    back = [st for st in strokes if st.start_mm == FAR_END_MM and max(st.steps_mm) < 0]
+    assert len(back) >= 5 and all(max(st.v_mm_s) < 0 for st in back)
+    assert (steps < 0).mean() > 0.2
+    # steps up to the master's 10 mm (and the 1 mm a correction adds), speeds to 30 mm/s
+    assert np.any(steps == 10.0) and np.any(steps == -10.0)
+    assert 10.5 < np.abs(steps).max() <= 11.0 and np.abs(steps).min() >= 1.0
+    assert np.abs(v).min() < 4.0 and 16.0 < np.abs(v).max() <= 30.0
+    # a forward core like "mixed" is kept (the in-RCS strokes), and runs stay on the stroke
+    assert (steps > 0).mean() > 0.6
+    for st in strokes:
+        pos = st.start_mm + np.cumsum(st.steps_mm)
+        assert pos.min() >= 15.0 - 1e-9 and pos.max() <= FAR_END_MM + 5.0
+
+
+def test_model_trained_on_the_wide_design_is_in_domain_for_retractions(tmp_path, trained):
+    narrow = OnnxModel(trained["path"])  # the default "mixed" design: forward 1–5 mm only
+    assert not narrow.in_domain(-4.0, -10.0) and not narrow.in_domain(9.0, 12.0)
+    data = tmp_path / "wide.csv"
+    assert record(PLANT, data, per_value_n=120, seed=1, design="wide", progress=False) == 960
+    ds = load_steplogs([data])
+    assert ds.u_mm.min() < -10.0 and ds.v_mm_s.min() < -16.0
+    rep = train_and_export([data], tmp_path / "wide.onnx",
+                           FAST.model_copy(update={"epochs_n": 3}), seed=0, progress=False)
+    model = OnnxModel(rep["path"])
+    for u, v in ((-4.0, -10.0), (-10.0, -16.0), (-1.0, -2.0), (9.0, 12.0), (10.0, 16.0),
+                 (3.0, 8.0)):
+        assert model.in_domain(u, v), (u, v)
+    assert not model.in_domain(-14.0, -16.0) and not model.in_domain(4.0, 45.0)
 
 
 def test_slave_never_imports_torch(tmp_path):

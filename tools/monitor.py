@@ -23,10 +23,10 @@ async def monitor_call(
     """Connect as a monitor, send `request`, return the HelloAck and the first `reply_type`."""
     session = MasterSession(secrets.randbits(32))
     try:
-        reader, writer = await asyncio.wait_for(
-            asyncio.open_connection(host, port, ssl=ssl_context,
-                                    server_hostname=server_hostname if ssl_context else None),
-            timeout_s)
+        async with asyncio.timeout(timeout_s):
+            reader, writer = await asyncio.open_connection(
+                host, port, ssl=ssl_context,
+                server_hostname=server_hostname if ssl_context else None)
     except (OSError, TimeoutError) as exc:
         raise MonitorError(f"cannot reach the slave at {host}:{port}: {exc}") from exc
     try:
@@ -36,7 +36,8 @@ async def monitor_call(
         hello: HelloAck | None = None
         reply: Message | None = None
         while True:
-            data = await asyncio.wait_for(reader.read(65536), timeout_s)
+            async with asyncio.timeout(timeout_s):
+                data = await reader.read(65536)
             if not data:
                 raise MonitorError("the slave closed the connection")
             for frame in session.receive_data(data):

@@ -4,8 +4,9 @@ export it to the slave's ONNX artefact, and check onnxruntime against torch on t
 `--record FILE` first records a data design (tools/training/record.py: 7500 steps of the
 paper's 1–5 mm uniform forward runs, by default half of them replaced by varying steps;
 `--design wide`, 12,000 steps, adds retractions from the far end and varying steps of up to
-10 mm at 1–30 mm/s in both directions) from the simulated robot (`--plant`, default: the reference robot) through the slave's executor into
-FILE, and trains on it; the recording plant is then also the oracle of the noise floor.
+10 mm at 1–30 mm/s in both directions) from the simulated robot (`--plant`, default: the
+reference robot) through the slave's executor into FILE, and trains on it; the recording
+plant is then also the oracle of the noise floor.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import argparse
 import json
 import sys
 from pathlib import Path
-
 
 #: tools/training/record.py's designs (kept here: importing it would pull in the simulator)
 DESIGNS = ("mixed", "paper", "wide")
