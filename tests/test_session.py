@@ -375,3 +375,22 @@ def test_heartbeat_schedule() -> None:
     assert hb.due(0.1)
     with pytest.raises(ValueError):
         Deadman(0)
+
+
+def test_protocol_package_is_sans_io() -> None:
+    """No module of protocol/ imports a socket, asyncio, threads or a serial port."""
+    import ast
+    from pathlib import Path
+
+    import protocol
+
+    banned = {"asyncio", "socket", "selectors", "ssl", "threading", "serial", "trio"}
+    for path in Path(protocol.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            for name in names:
+                assert name.split(".")[0] not in banned, f"{path.name} imports {name}"
