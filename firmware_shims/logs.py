@@ -44,5 +44,24 @@ def configure_logging(
         logger_factory=structlog.PrintLoggerFactory(file=stream),
         cache_logger_on_first_use=False,
     )
-    # libraries (pymodbus, asyncio) log through stdlib logging: route warnings to stderr
-    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s %(message)s")
+    # libraries (pymodbus, asyncio) log through stdlib logging: render their warnings with the
+    # same processors, so a daemon's stderr is JSON lines only
+    handler = logging.StreamHandler(stream)
+    handler.setFormatter(structlog.stdlib.ProcessorFormatter(
+        processors=[
+            structlog.stdlib.ProcessorFormatter.remove_processors_meta,
+            renderer,
+        ],
+        foreign_pre_chain=[
+            structlog.stdlib.add_log_level,
+            structlog.stdlib.add_logger_name,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            structlog.processors.format_exc_info,
+        ],
+    ))
+    root = logging.getLogger()
+    for old in [h for h in root.handlers if getattr(h, "_rcs", False)]:
+        root.removeHandler(old)
+    handler._rcs = True  # type: ignore[attr-defined]  # ours: replaced on reconfiguration
+    root.addHandler(handler)
+    root.setLevel(logging.WARNING)
