@@ -12,13 +12,17 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 from firmware_shims.azd_kd.drive import AzdKdDrive
 from firmware_shims.azd_kd.pty import char_time_s
 from firmware_shims.clock import ScaledClock
-from firmware_shims.drives import AzdKdSimConfig, build_drives
+from firmware_shims.drives import AzdKdConfig, AzdKdSimConfig, build_drives
 from firmware_shims.logs import configure_logging
 from protocol.messages import Axis
 from tools.bench import BenchResult, percentiles
@@ -36,14 +40,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip the row without byte timing (pure software overhead)")
 
 
-async def _measure(steps: int, baudrate: int, step_mm: float, byte_timing: bool
+async def _measure(steps: int, baudrate: int, step_mm: float, byte_timing: bool,
+                   link: str | None = None, bytes_per_step: float | None = None,
                    ) -> dict[str, Any]:
-    cfg = AzdKdSimConfig(sigma_mm=0.0, baudrate=baudrate, byte_timing=byte_timing)
+    """In-process simulator (bytes counted at its relay), or — with `link` — the real client
+    alone in this process against `rcs drive sim` in another, as on the robot."""
+    if link is None:
+        cfg: Any = AzdKdSimConfig(sigma_mm=0.0, baudrate=baudrate, byte_timing=byte_timing)
+    else:
+        cfg = AzdKdConfig(port=link, parity="N", baudrate=baudrate)
     drives = build_drives(cfg, ScaledClock(1e6))
     drive = drives[Axis.TRANSLATION]
     assert isinstance(drive, AzdKdDrive)
     await drive.open()
-    pty = drive.bus.line.pty  # type: ignore[attr-defined]
+    pty = drive.bus.line.pty if link is None else None  # type: ignore[attr-defined]
     walls: list[float] = []
     limits: list[float] = []
     requests: list[int] = []
@@ -52,13 +62,16 @@ async def _measure(steps: int, baudrate: int, step_mm: float, byte_timing: bool
         position = await drive.read_position_mu()
         for i in range(steps + 5):
             target = position + (step_mm if i % 2 == 0 else -step_mm)
-            b0, r0 = pty.bytes_relayed, drive.stats.requests
+            b0 = pty.bytes_relayed if pty is not None else 0
+            r0 = drive.stats.requests
             t0 = time.perf_counter()
             await drive.move_absolute(target, 10.0)
             wall = time.perf_counter() - t0
             if i >= 5:  # warm-up
                 walls.append(wall)
-                limits.append((pty.bytes_relayed - b0) * char_s)
+                relayed = pty.bytes_relayed - b0 if pty is not None else bytes_per_step
+                assert relayed is not None
+                limits.append(relayed * char_s)
                 requests.append(drive.stats.requests - r0)
             position = target
     finally:
@@ -68,6 +81,7 @@ async def _measure(steps: int, baudrate: int, step_mm: float, byte_timing: bool
     # Modbus RTU also mandates 3.5 characters of silence before every frame (request and reply)
     gaps_ms = 2 * (sum(requests) / len(requests)) * 3.5 * char_s * 1e3
     return {
+        "simulator": "own process" if link else "in-process",
         "byte_timing": byte_timing,
         "p50_ms": wall_p["p50"], "p99_ms": wall_p["p99"], "max_ms": wall_p["max"],
         "wire_limit_ms": limit_p["p50"],
@@ -79,9 +93,27 @@ async def _measure(steps: int, baudrate: int, step_mm: float, byte_timing: bool
     }
 
 
+def _separate_process(args: argparse.Namespace, bytes_per_step: float) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as tmp:
+        link = str(Path(tmp) / "azd")
+        sim = subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", "drive", "sim", "--link", link, "--byte-timing",
+             "--time-scale", "1e6", "--baudrate", str(args.baudrate), "--log-level", "warning"],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        try:
+            assert sim.stdout is not None
+            sim.stdout.readline()  # "simulated AZD-KD ... on LINK": ready
+            return asyncio.run(_measure(args.steps, args.baudrate, args.step_mm, True,
+                                        link=link, bytes_per_step=bytes_per_step))
+        finally:
+            sim.terminate()
+            sim.wait(10)
+
+
 def run(args: argparse.Namespace) -> BenchResult:
     configure_logging("console", "warning")  # keep stdout for the table / JSON
     rows = [asyncio.run(_measure(args.steps, args.baudrate, args.step_mm, True))]
+    rows.append(_separate_process(args, rows[0]["bytes_per_step"]))
     if not args.no_timing_row:
         rows.append(asyncio.run(_measure(args.steps, args.baudrate, args.step_mm, False)))
     main = rows[0]
