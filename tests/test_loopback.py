@@ -88,3 +88,17 @@ def test_plain_loopback_needs_no_options(tmp_path: Path) -> None:
     assert "step log:" in proc.stdout
     (log,) = tmp_path.glob("steplog-*.csv")
     assert read_steplog(log)["run"].size == 24
+
+
+def test_loopback_runs_the_simulated_driver_with_a_plant_file(tmp_path: Path) -> None:
+    """`--plant FILE` reaches the register-level simulated drive: 0.3 mm lost on every step."""
+    from firmware_shims.plant import PlantSpec, make_effect
+
+    plant = tmp_path / "stiction.json"
+    PlantSpec(sigma_mm=0.01, effects=[make_effect("stiction", loss_mm=0.3)]).dump(plant)
+    summary, cols = loopback(tmp_path, "--plant", str(plant), "--compensator", "none",
+                             "--no-feedback")
+    err = (cols["slave_after_mm"] - cols["slave_before_mm"]) - cols["cmd_mm"]
+    assert summary["steps"] == 24
+    assert err.mean() == pytest.approx(-0.3, abs=0.02)  # drive resolution is 0.006 mm
+    assert summary["final_error_mm"][0] == pytest.approx(24 * 0.3, abs=0.2)
