@@ -55,17 +55,20 @@ def _target(args: argparse.Namespace):
     return host, port, ctx, link.tls.peer_name if link.tls else None
 
 
-def _call(args, request, reply_type):
-    host, port, ctx, name = _target(args)
-    return asyncio.run(monitor_call(host, port, request, reply_type, ssl_context=ctx,
-                                    server_hostname=name))
+def _call(args: argparse.Namespace, request, reply_type):
+    """One monitor exchange; None (after saying why on stderr) when the slave cannot answer."""
+    try:
+        host, port, ctx, name = _target(args)
+        return asyncio.run(monitor_call(host, port, request, reply_type, ssl_context=ctx,
+                                        server_hostname=name))[1] or True
+    except MonitorError as exc:
+        print(f"rcs {args.command}: {exc}", file=sys.stderr)
+        return None
 
 
 def _status(args: argparse.Namespace) -> int:
-    try:
-        _hello, status = _call(args, StatusRequest(), Status)
-    except MonitorError as exc:
-        print(f"rcs status: {exc}", file=sys.stderr)
+    status = _call(args, StatusRequest(), Status)
+    if status is None:
         return 1
     assert isinstance(status, Status)
     data = status.model_dump(mode="json")
@@ -93,10 +96,8 @@ def _status(args: argparse.Namespace) -> int:
 
 
 def _reset(args: argparse.Namespace) -> int:
-    try:
-        _, ack = _call(args, Reset(), ResetAck)
-    except MonitorError as exc:
-        print(f"rcs reset: {exc}", file=sys.stderr)
+    ack = _call(args, Reset(), ResetAck)
+    if ack is None:
         return 1
     assert isinstance(ack, ResetAck)
     print(("reset: " if ack.ok else "reset refused: ") + ack.detail)
@@ -104,10 +105,7 @@ def _reset(args: argparse.Namespace) -> int:
 
 
 def _stop(args: argparse.Namespace) -> int:
-    try:
-        _call(args, Stop(reason=args.reason), None)
-    except MonitorError as exc:
-        print(f"rcs stop: {exc}", file=sys.stderr)
+    if _call(args, Stop(reason=args.reason), None) is None:
         return 1
     print("stop sent")
     return 0
