@@ -110,6 +110,11 @@ def test_loopback_refuses_a_bad_candidate(tmp_path: Path) -> None:
     assert res["active_model_id_after"] == res["active_model_id_before"]
     assert res["active_model_id_after"] != f"{res['model_id']}+fb"
     assert res["oracle"]["step_max_mm"] < res["before"]["step_max_mm"]  # the oracle ran
+    # the twins (the same noise step for step) rank them the same way
+    same = res["same_noise"]
+    assert same["oracle"] == res["oracle"]
+    assert same["after"]["step_median_mm"] > same["before"]["step_median_mm"], same
+    assert same["before"]["step_max_mm"] > same["oracle"]["step_max_mm"], same
     # and the bad candidate is measured against it run by run: worse beyond the noise
     vs = res["versus_oracle"]["step_max"]
     assert vs["gain_mm"] < 0 and -vs["gain_mm"] > 2 * vs["se_mm"], vs

@@ -6,6 +6,13 @@ with the time per stage.
 Targets (issue 12): after calibration with ≤ 2,000 excitation steps, per-step max and
 end-of-stroke max ≤ 1.2 × the oracle's on every robot; the whole loopback calibration
 ≤ 10 minutes on this machine.
+
+The ratio is taken on the twins (`tools.calibrate.pipeline.Twins`): the candidate and the
+oracle each validated on a fresh robot with the same noise seed, so both meet the same noise
+step for step and the ratio measures the compensation. On independent noise the maxima are a
+few read-back counts at 2–3 σ of the noise, and the oracle against itself spans 0.8–1.6×: that
+ratio (the calibrated slave's own validation, and the oracle again on new noise) is printed
+beside it.
 """
 
 from __future__ import annotations
@@ -17,11 +24,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+from firmware_shims.drive.azd_kd.units import AxisUnits
 from tools.bench import BenchResult
 
 NAME = "calibrate"
 DESCRIPTION = "rcs calibrate --loopback on robots unlike the reference (before/after/oracle)"
 RATIO_TARGET = 1.2
+#: the loopback slave's translation step (the paper's 6 mm lead at the AZ default 1000 steps a
+#: turn): every read-back position is a whole number of these
+STEP_MM = AxisUnits().mu_per_step
 WALL_TARGET_S = 600.0
 REF_SIGMA_MM = 0.006666666666666667
 REF_EFFECTS: list[dict[str, Any]] = [
@@ -106,8 +117,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--runs",
         type=int,
         default=24,
-        help="validation runs (24: at 8 the oracle misses 1.2x of itself 4 times in 20, so a "
-        "ratio of maxima cannot be judged against 1.2x)",
+        help="validation runs (both directions)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the designs and training")
     parser.add_argument(
@@ -118,6 +128,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else math.inf
+
+
+def excess_steps(after_mm: float, oracle_mm: float) -> float:
+    """By how many actuator steps `after_mm` exceeds 1.2 × `oracle_mm` (≤ 0: the ratio is met).
+    An end-of-stroke max of 0.014 mm is 2–3 steps of 0.006 mm and its 1.2 × a further 0.0028
+    mm: one step more or less on one run, a rounding of the drive's target, moves the ratio by
+    ±40 %, and the ratio cannot be resolved below that."""
+    return (after_mm - RATIO_TARGET * oracle_mm) / STEP_MM
 
 
 def run(args: argparse.Namespace) -> BenchResult:
@@ -155,30 +173,57 @@ def run(args: argparse.Namespace) -> BenchResult:
                 progress=False,
                 report_dir=work / "report",
                 oracle_repeat=True,
+                oracle_hair=True,
             )
             t0 = time.monotonic()
             res = calibrate_loopback(plant_file, opts)
             wall = time.monotonic() - t0
-            b, a, o = res["before"], res["after"], res["oracle"]
-            step_ratio = _ratio(a["step_max_mm"], o["step_max_mm"])
-            end_ratio = _ratio(a["end_max_mm"], o["end_max_mm"])
-            rep = res["oracle_repeat"]  # the oracle again: the spread of the ratio itself
+            b, a = res["before"], res["after"]
+            same = res["same_noise"]  # the twins: the same noise step for step
+            sb, sa, o = same["before"], same["after"], same["oracle"]
+            step_ratio = _ratio(sa["step_max_mm"], o["step_max_mm"])
+            end_ratio = _ratio(sa["end_max_mm"], o["end_max_mm"])
+            # on independent noise (the calibrated slave's own validation against the oracle's
+            # twin), and the oracle against itself on new noise: the spread of such a ratio
+            free_step_ratio = _ratio(a["step_max_mm"], o["step_max_mm"])
+            free_end_ratio = _ratio(a["end_max_mm"], o["end_max_mm"])
+            rep = res["oracle_repeat"]
             oracle_step_ratio = _ratio(rep["step_max_mm"], o["step_max_mm"])
             oracle_end_ratio = _ratio(rep["end_max_mm"], o["end_max_mm"])
+            # an oracle 1e-5 off, on the same noise: the spread that rounding alone leaves
+            hair = res["oracle_hair"]
+            hair_step_ratio = _ratio(hair["step_max_mm"], o["step_max_mm"])
+            hair_end_ratio = _ratio(hair["end_max_mm"], o["end_max_mm"])
             met = step_ratio <= RATIO_TARGET and end_ratio <= RATIO_TARGET
+            over = {
+                "step_max": excess_steps(sa["step_max_mm"], o["step_max_mm"]),
+                "end": excess_steps(sa["end_max_mm"], o["end_max_mm"]),
+            }
+            # missed by less than one actuator step: met to the robot's resolution
+            met_to_step = all(v < 1.0 for v in over.values())
             vs = res.get("versus_oracle", {})
-            # worse than the oracle beyond run-to-run noise (paired per run, 2 standard errors)
+            # worse than the oracle beyond what differs between runs (paired per run on the same
+            # noise, 2 standard errors)
             worse = {k: bool(-t["gain_mm"] > Z_NOISE * t["se_mm"]) for k, t in vs.items()}
             paired = " / ".join(
                 f"{-vs[k]['gain_mm'] * 1e3:+.1f}±{vs[k]['se_mm'] * 1e3:.1f} µm"
                 for k in ("step_max", "end")
                 if k in vs
             )
+            ratios = {
+                "after": f"{free_step_ratio:.2f}× / {free_end_ratio:.2f}× (new noise)",
+                "twin: after": f"{step_ratio:.2f}× / {end_ratio:.2f}×",
+                "oracle again (new noise)": f"{oracle_step_ratio:.2f}× / {oracle_end_ratio:.2f}×",
+                "twin: oracle a hair off": f"{hair_step_ratio:.2f}× / {hair_end_ratio:.2f}×",
+            }
             for label, m in (
                 ("before (shipped)", b),
                 ("after", a),
-                ("oracle", o),
-                ("oracle again", rep),
+                ("twin: before (shipped)", sb),
+                ("twin: after", sa),
+                ("twin: oracle", o),
+                ("oracle again (new noise)", rep),
+                ("twin: oracle a hair off", hair),
             ):
                 rows.append(
                     {
@@ -187,17 +232,15 @@ def run(args: argparse.Namespace) -> BenchResult:
                         "step max mm": m["step_max_mm"],
                         "step median mm": m["step_median_mm"],
                         "end max mm": m["end_max_mm"],
-                        "÷ oracle (step / end)": (
-                            f"{step_ratio:.2f}× / {end_ratio:.2f}×"
-                            if label == "after"
-                            else f"{oracle_step_ratio:.2f}× / {oracle_end_ratio:.2f}×"
-                            if label == "oracle again"
-                            else ""
-                        ),
-                        "target ≤1.2×": ("met" if met else "not met") if label == "after" else "",
-                        "after − oracle per run (step max / end)": (
+                        "÷ oracle (step / end)": ratios.get(label, ""),
+                        "target ≤1.2×": (
+                            "met" if met else "met to 1 step" if met_to_step else "not met"
+                        )
+                        if label == "twin: after"
+                        else "",
+                        "twin after − oracle per run (step max / end)": (
                             paired + (" worse" if any(worse.values()) else " within noise")
-                            if label == "after" and paired
+                            if label == "twin: after" and paired
                             else ""
                         ),
                     }
@@ -205,13 +248,21 @@ def run(args: argparse.Namespace) -> BenchResult:
             figures["robots"][name] = {
                 "before": b,
                 "after": a,
+                "same_noise": same,
                 "oracle": o,
                 "step_ratio": step_ratio,
                 "end_ratio": end_ratio,
+                "new_noise_step_ratio": free_step_ratio,
+                "new_noise_end_ratio": free_end_ratio,
                 "oracle_repeat": rep,
                 "oracle_step_ratio": oracle_step_ratio,
                 "oracle_end_ratio": oracle_end_ratio,
+                "oracle_hair": hair,
+                "hair_step_ratio": hair_step_ratio,
+                "hair_end_ratio": hair_end_ratio,
                 "met": met,
+                "steps_over_target": over,
+                "met_to_one_step": met_to_step,
                 "versus_oracle": vs,
                 "worse_than_oracle_beyond_noise": worse,
                 "accepted": res["accepted"],
@@ -236,5 +287,11 @@ def run(args: argparse.Namespace) -> BenchResult:
             f"{WALL_TARGET_S:.0f} s): {stages}"
         )
     figures["all_met"] = all(f["met"] for f in figures["robots"].values())
+    figures["all_met_to_one_step"] = all(f["met_to_one_step"] for f in figures["robots"].values())
+    figures["actuator_step_mm"] = STEP_MM
+    notes.append(
+        "target ≤1.2× on the twins (the same noise step for step); 'met to 1 step': missed by "
+        f"less than one actuator step ({STEP_MM:.3f} mm, the read-back's resolution)"
+    )
     figures["wall_all_met"] = all(f["wall_met"] for f in figures["robots"].values())
     return BenchResult(NAME, rows, figures, notes)

@@ -284,6 +284,20 @@ class ScriptedMaster(_Conn):
             if self._writer is not None:
                 await self._writer.drain()
 
+    async def move_in(self, x_mm: float, moves_n: int, v_mm_s: float, max_step_mm: float) -> None:
+        """Bring the carriage towards `x_mm` in exactly `moves_n` steps (not recorded), each the
+        rest of the way over the moves left, from where it was measured. The count never depends
+        on how well the robot follows: two twin robots with the same noise seed then see the
+        same noise draws in the run after it (the validation's common random numbers)."""
+        from protocol.messages import AckStatus
+
+        for left in range(moves_n, 0, -1):
+            err = x_mm - self.position_mm
+            delta = max(-max_step_mm, min(max_step_mm, err / left))
+            ack = await self.step(delta, math.copysign(v_mm_s, delta), self.position_mm + delta)
+            if ack.status is not AckStatus.DONE:
+                raise LinkError(f"positioning step refused: {ack.reason.name} {ack.detail}")
+
     async def move_to(
         self,
         x_mm: float,

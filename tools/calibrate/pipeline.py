@@ -9,14 +9,16 @@
                    whichever predicts held-out recorded runs better
     5 validate     the paper's in-RCS experiment through the slave, with the current model and
                    with the candidate (uploaded to the slave's store and activated for it), and,
-                   where the true plant is known (loopback), with the oracle
+                   where the true plant is known (loopback), again on twins meeting the same
+                   noise: the current model, the candidate and the oracle (`Twins`)
     6 deploy       the candidate stays active when it is better on both per-step and
                    end-of-stroke error by more than run-to-run noise (or with --deploy);
                    otherwise the slave rolls back to the model it had
     7 report       markdown with plots, and --json
 
 Every stage's wall time is in the result. `loopback_slave` starts a slave process whose
-simulated robot is a given plant file (for `--loopback`, the benchmark and the tests).
+simulated robot is a given plant file (for `--loopback`, its twins, the benchmark and the
+tests).
 """
 
 from __future__ import annotations
@@ -26,12 +28,13 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,7 +48,7 @@ from protocol.messages import ModelAction
 from tools.calibrate.design import Limits, excitation
 from tools.calibrate.link import AdminLink, Target
 from tools.calibrate.runs import per_run, record_excitation, run_validation, validation_strokes
-from tools.evaluation.inprocess import RunTrace
+from tools.evaluation.inprocess import RunTrace, Stroke
 from tools.evaluation.metrics import summarize
 
 log = structlog.get_logger("calibrate")
@@ -69,11 +72,16 @@ class Options:
     deploy: str = "auto"  # auto | force | never
     report_dir: Path | None = None
     json_out: Path | None = None
-    oracle_target: Target | None = None  # a slave running the oracle (loopback)
+    #: twin robots with one noise seed, one per compensator (loopback): the before / after /
+    #: oracle comparison on the same noise (see `Twins`)
+    twins: Twins | None = None
     oracle_plant: PlantSpec | None = None  # the true plant, for the noise floor (loopback)
-    #: validate the oracle a second time (new noise, same strokes): how far the figures of one
-    #: and the same compensator spread from one validation to the next (the benchmark)
+    #: validate the oracle a second time on its twin (new noise, same strokes): how far the
+    #: figures of one compensator spread between validations on independent noise (the bench)
     oracle_repeat: bool = False
+    #: validate, on a twin meeting the same noise, an oracle a hair off (`hair_off`): how far
+    #: the figures of two compensators that agree to 0.1 µm a step drift apart by rounding alone
+    oracle_hair: bool = False
     analyze_bootstrap: int = 20
     kind: str = "auto"  # the candidate: auto (chosen on held-out runs) | gru | plant
     progress: bool = True
@@ -185,6 +193,30 @@ def _plant_artefact(plant: PlantSpec, out: Path) -> tuple[Path, str]:
     return out, plant_id(plant)
 
 
+def _validate_on_twins(
+    twins: Twins,
+    strokes: list[Stroke],
+    before_id: str,
+    model_id: str,
+    candidate: Path,
+    opts: Options,
+    progress: Callable[[int], None],
+) -> dict[str, list[RunTrace]]:
+    """The same strokes on a twin each: the current model, the candidate, the oracle (and the
+    oracle again on new noise, `oracle_repeat`)."""
+    out: dict[str, list[RunTrace]] = {}
+    for name, which in (("before", before_id), ("after", model_id), ("oracle", ORACLE)):
+        with twins.slave(name, which, candidate if which == model_id else None) as twin:
+            out[f"same_noise_{name}"] = asyncio.run(run_validation(twin, strokes, progress))
+            if name == "oracle" and opts.oracle_repeat:
+                out["oracle_repeat"] = asyncio.run(run_validation(twin, strokes, progress))
+    out["oracle"] = out["same_noise_oracle"]
+    if opts.oracle_hair:
+        with twins.slave("oracle-hair", ORACLE, compensation_plant=twins.hair_off()) as twin:
+            out["oracle_hair"] = asyncio.run(run_validation(twin, strokes, progress))
+    return out
+
+
 def quiet_logs() -> None:
     """Library log lines (the training's, the analysis') to stderr, warnings and above: stdout
     carries the summary (or a benchmark's JSON)."""
@@ -210,6 +242,7 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
             f"compensation.store_dir in its configuration){why}"
         )
     before_id = hello.model_id
+    before_stored = "" if listing.get("source", "configured") == "configured" else listing["source"]
     limits = Limits(
         hello.translation_min_mm, hello.translation_max_mm, hello.max_step_mm, hello.max_speed_mm_s
     )
@@ -279,7 +312,8 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
         opts.validation_runs_n, opts.seed + 11, limits.min_mm, limits.max_mm
     )
     traces: dict[str, list[RunTrace]] = {}
-    sets_n = 3 + int(opts.oracle_repeat and opts.oracle_target is not None)
+    twins = opts.twins
+    sets_n = 2 + (0 if twins is None else 3 + int(opts.oracle_repeat) + int(opts.oracle_hair))
     with _stage(opts, "validation"), _bar(opts, sets_n * len(strokes), "validation") as bar:
         traces["before"] = asyncio.run(run_validation(target, strokes, bar.update))
         meta = {
@@ -297,22 +331,23 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
         asyncio.run(_admin(target, ModelAction.ACTIVATE, model_id))
         try:
             traces["after"] = asyncio.run(run_validation(target, strokes, bar.update))
+            if twins is not None:
+                traces.update(
+                    _validate_on_twins(
+                        twins, strokes, before_stored, model_id, candidate, opts, bar.update
+                    )
+                )
         except BaseException:  # an unvalidated candidate never stays active
             with contextlib.suppress(Exception):
                 asyncio.run(_admin(target, ModelAction.ROLLBACK))
             raise
-        if opts.oracle_target is not None:
-            traces["oracle"] = asyncio.run(run_validation(opts.oracle_target, strokes, bar.update))
-            if opts.oracle_repeat:
-                traces["oracle_repeat"] = asyncio.run(
-                    run_validation(opts.oracle_target, strokes, bar.update)
-                )
     from protocol.steplog import write_steplog
     from tools.evaluation.inprocess import traces_to_steplog
 
     for name, tr in traces.items():
         result[name] = metrics_block(tr)
-        write_steplog(work / f"validation-{name}.csv", traces_to_steplog(tr))
+        if name != "oracle":  # the oracle is its twin's (same_noise_oracle)
+            write_steplog(work / f"validation-{name}.csv", traces_to_steplog(tr))
     result.setdefault("oracle", None)
     cur, cand = per_run(traces["before"]), per_run(traces["after"])
     tests = {
@@ -321,13 +356,15 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
     }
     accepted = tests["step_max"]["better"] and tests["end"]["better"]
     result["acceptance"] = tests
-    if "oracle" in traces:
-        # how far the candidate is from the oracle, run by run on the same strokes: a ratio of
-        # two maxima at the noise floor moves by ±50 % between repeats of the oracle itself
-        orc = per_run(traces["oracle"])
+    if twins is not None:
+        # the twins met the same noise step for step: their differences are the compensators'
+        result["same_noise"] = {
+            k: result.pop(f"same_noise_{k}") for k in ("before", "after", "oracle")
+        }
+        orc, twin_after = per_run(traces["same_noise_oracle"]), per_run(traces["same_noise_after"])
         result["versus_oracle"] = {
-            "step_max": paired_better(orc["step_max_mm"], cand["step_max_mm"]),
-            "end": paired_better(orc["end_mm"], cand["end_mm"]),
+            "step_max": paired_better(orc["step_max_mm"], twin_after["step_max_mm"]),
+            "end": paired_better(orc["end_mm"], twin_after["end_mm"]),
         }
     result["accepted"] = accepted
     # 6 deployment
@@ -357,8 +394,9 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
 #: the simulated driver answers late when this machine is loaded (a real one within ms), and
 #: a move's completion is polled in simulated time (at time scale 50 the drive's 0.25 s
 #: margin is 5 ms of this machine's time): both are widened for the loopback slaves so that a
-#: loaded machine is not taken for a drive fault
-LOOPBACK_SETS = ("drive.timeout_s=1.0", "drive.translation.timeout_margin_s=2.5")
+#: loaded machine is not taken for a drive fault (a 2.5 s margin, 50 ms here, was once
+#: overrun with two benchmarks on the 2 cores: 10 s is 0.2 s)
+LOOPBACK_SETS = ("drive.timeout_s=1.0", "drive.translation.timeout_margin_s=10.0")
 
 
 @contextlib.contextmanager
@@ -417,6 +455,102 @@ def loopback_slave(
                         proc.wait()
 
 
+#: the twins' compensator "the inversion of the true plant"
+ORACLE = "oracle"
+#: how far off `Twins.hair_off`'s plant is: its travel 1e-5 longer
+HAIR_RATIO = 1e-5
+
+
+class Twins:
+    """Measurement twins (loopback only): a fresh slave process per compensator, each on the
+    same plant file with the same noise seed and the same start, so that the same validation
+    strokes meet the same noise step for step (common random numbers; the positioning between
+    runs takes a fixed number of moves, `run_validation`). Two compensators are then compared
+    on their own difference, not on two draws of the noise: on independent noise a ratio of
+    maxima at the noise floor moves by ±50 % between two validations of the oracle itself.
+
+    A twin runs a model of the calibrated slave's store (its artefact copied into a fresh
+    store of its own and active from the start), the configured compensator (model id ""), or
+    `ORACLE`."""
+
+    def __init__(
+        self,
+        plant_file: Path,
+        work: Path,
+        *,
+        time_scale: float,
+        seed: int,
+        store: Path,
+        slave_set: list[str],
+    ) -> None:
+        self.plant_file = Path(plant_file).resolve()
+        self.work = work
+        self.time_scale = time_scale
+        self.seed = seed
+        self.store = store
+        self.slave_set = slave_set
+
+    def _seed_store(self, name: str, model_id: str, artefact: Path | None) -> Path:
+        from slave_daemon.compensation.store import ModelStore
+
+        main = ModelStore(self.store)
+        root = self.work / "twins" / name
+        if root.exists():
+            shutil.rmtree(root)
+        twin = ModelStore(root)
+        twin.open()
+        if model_id:
+            path = artefact if artefact is not None else main.verified_path(model_id)
+            meta = main.meta(model_id) if main.has(model_id) else {}
+            twin.add(path.read_bytes(), model_id, meta)
+            twin.record_activation(model_id)
+        return root
+
+    def hair_off(self, ratio: float = HAIR_RATIO) -> Path:
+        """The true plant with its travel `ratio` longer (a scale effect shifted by it: 0.04 µm
+        on a 4 mm step, a hundredth of the noise), as a plant file for an oracle's compensation.
+        """
+        spec = load_plant(self.plant_file)
+        effects = [e.model_dump() for e in spec.effects]
+        scale = [e for e in effects if e["name"] == "scale"]
+        if scale:
+            scale[0]["ratio"] += ratio
+        else:
+            effects.insert(0, {"name": "scale", "ratio": ratio})
+        out = self.work / "twins" / "oracle-hair.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        PlantSpec.model_validate({**spec.model_dump(), "effects": effects}).dump(out)
+        return out
+
+    @contextlib.contextmanager
+    def slave(
+        self,
+        name: str,
+        model_id: str,
+        artefact: Path | None = None,
+        *,
+        compensation_plant: Path | None = None,
+    ) -> Iterator[Target]:
+        if model_id == ORACLE:
+            sets = [
+                *LOOPBACK_SETS,
+                'compensation.kind="model"',
+                f'compensation.plant_file="{(compensation_plant or self.plant_file).resolve()}"',
+            ]
+        else:
+            root = self._seed_store(name, model_id, artefact)
+            sets = [f'compensation.store_dir="{root.resolve()}"', *LOOPBACK_SETS, *self.slave_set]
+        with loopback_slave(
+            self.plant_file,
+            self.work / "logs",
+            time_scale=self.time_scale,
+            seed=self.seed,
+            extra=sets,
+            name=f"twin-{name}",
+        ) as target:
+            yield target
+
+
 def calibrate_loopback(
     plant_file: Path,
     opts: Options,
@@ -424,30 +558,23 @@ def calibrate_loopback(
     slave_set: list[str] | None = None,
     store_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Start a slave on `plant_file` (and one running the oracle) and calibrate it."""
+    """Start a slave on `plant_file` and calibrate it; the validation is repeated on twins of
+    it (`Twins`), one with the oracle."""
     plant = load_plant(plant_file)
     store = store_dir or opts.work / "store"
     logs = opts.work / "logs"
     sets = [f'compensation.store_dir="{store.resolve()}"', *LOOPBACK_SETS, *(slave_set or [])]
-    oracle_sets = [
-        *LOOPBACK_SETS,
-        'compensation.kind="model"',
-        f'compensation.plant_file="{Path(plant_file).resolve()}"',
-    ]
-    with (
-        loopback_slave(
-            plant_file, logs, time_scale=opts.time_scale, seed=opts.seed, extra=sets
-        ) as target,
-        loopback_slave(
+    with loopback_slave(
+        plant_file, logs, time_scale=opts.time_scale, seed=opts.seed, extra=sets
+    ) as target:
+        opts.twins = Twins(
             plant_file,
-            logs,
+            opts.work,
             time_scale=opts.time_scale,
             seed=opts.seed + 1,
-            extra=oracle_sets,
-            name="oracle-slave",
-        ) as oracle,
-    ):
-        opts.oracle_target = oracle
+            store=store,
+            slave_set=slave_set or [],
+        )
         opts.oracle_plant = plant
         result = calibrate(target, opts)
         result["slave_port"] = target.port

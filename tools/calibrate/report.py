@@ -30,11 +30,17 @@ def _plots(traces: dict[str, list[RunTrace]], training: dict[str, Any], out: Pat
         "after": "tab:blue",
         "oracle": "tab:green",
         "oracle_repeat": "tab:olive",
+        "oracle_hair": "tab:gray",
+        "same_noise_before": "salmon",
+        "same_noise_after": "tab:cyan",
+        "same_noise_oracle": "tab:green",
     }
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    names = list(traces)
+    # "oracle" is the oracle twin's validation under a second name
+    names = [n for n in traces if not (n == "oracle" and "same_noise_oracle" in traces)]
     data = [np.concatenate([np.abs(t.step_error_mm) for t in traces[n]]) for n in names]
-    a.boxplot(data, tick_labels=names, showfliers=True)
+    a.boxplot(data, tick_labels=[n.replace("same_noise_", "twin ") for n in names])
+    a.tick_params(axis="x", labelrotation=30, labelsize=7)
     a.set_yscale("log")
     a.set_ylabel("|slave displacement − command| per step (mm)")
     a.set_title("validation: per-step error", fontsize=9)
@@ -141,13 +147,24 @@ def markdown(result: dict[str, Any], plots: list[str]) -> str:
         "| model | per-step max | per-step median | end-of-stroke max | runs |",
         "|---|---|---|---|---|",
     ]
-    for name in ("before", "after", "oracle", "oracle_repeat"):
-        b = result.get(name)
+    blocks = [("before", result.get("before")), ("after", result.get("after"))]
+    same = result.get("same_noise") or {}
+    blocks += [(f"{k}, twin (same noise)", same.get(k)) for k in ("before", "after", "oracle")]
+    blocks.append(("oracle again, twin (new noise)", result.get("oracle_repeat")))
+    blocks.append(("oracle a hair off (1e-5), twin (same noise)", result.get("oracle_hair")))
+    for name, b in blocks:
         if b:
             lines.append(
                 f"| {name} | {_f(b['step_max_mm'])} | {_f(b['step_median_mm'])} | "
                 f"{_f(b['end_max_mm'])} | {b['runs_n']} |"
             )
+    if same:
+        lines += [
+            "",
+            "The twins are fresh simulated robots on the same plant and noise seed: the same "
+            "strokes meet the same noise step for step, so their rows differ by the "
+            "compensation alone.",
+        ]
     acc = result["acceptance"]
     lines += [
         "",

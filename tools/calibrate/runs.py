@@ -170,23 +170,36 @@ def validation_strokes(runs_n: int, seed: int, min_mm: float, max_mm: float) -> 
     return out
 
 
+def positioning_moves(distance_mm: float, max_step_mm: float) -> int:
+    """How many steps bring the carriage `distance_mm` (nominal), with a margin of 1 mm for
+    where the last run really ended."""
+    return max(1, math.ceil((abs(distance_mm) + 1.0) / max_step_mm))
+
+
 async def run_validation(
     target: Target, strokes: list[Stroke], progress: Callable[[int], None] | None = None
 ) -> list[RunTrace]:
     """Each stroke from its start (the carriage is brought there first, not recorded), with
-    the master's position starting where the carriage is, as after an operator's clutch."""
+    the master's position starting where the carriage is, as after an operator's clutch.
+
+    The positioning takes a number of steps planned from the nominal path (where the last
+    stroke was meant to end), never from how well the robot follows, so every validation of
+    the same strokes makes the same number of moves: on twin simulated robots with one noise
+    seed, two compensators meet the same noise, step for step."""
     traces = []
+    nominal_mm: float | None = None  # where the previous stroke was meant to end
     for st in strokes:
         sign = 1.0 if st.steps_mm[0] > 0 else -1.0
         async with ScriptedMaster(target) as master:  # positioning: not part of the run
             hello = master.hello
             assert hello is not None
-            await master.move_to(
-                st.start_mm - sign * APPROACH_MM, VALIDATION_V_MM_S, hello.max_step_mm, tol_mm=0.05
-            )
-            approach = st.start_mm - master.position_mm
-            if approach * sign > 0:  # the last move in the run's own direction
-                await master.step(approach, sign * TAKE_UP_V_MM_S, st.start_mm)
+            goal = st.start_mm - sign * APPROACH_MM
+            origin = master.position_mm if nominal_mm is None else nominal_mm
+            moves_n = positioning_moves(goal - origin, hello.max_step_mm)
+            await master.move_in(goal, moves_n, VALIDATION_V_MM_S, hello.max_step_mm)
+            approach = st.start_mm - master.position_mm  # the last move, in the run's direction
+            await master.step(approach, math.copysign(TAKE_UP_V_MM_S, approach), st.start_mm)
+        nominal_mm = st.start_mm + float(np.sum(st.steps_mm))
         # a new master session, as an operator's stroke begins: the slave's window is fresh
         async with ScriptedMaster(target) as master:
             base = master.position_mm

@@ -5,8 +5,10 @@ model (the paper's in-RCS experiment) and deploy it to the slave's model store w
 better by more than run-to-run noise — without restarting the slave. `rcs model rollback`
 undoes it.
 
-`--loopback --plant FILE` starts a slave whose simulated robot is FILE (and one running the
-oracle, the inversion of the true plant) and runs the same loop on this machine.
+`--loopback --plant FILE` starts a slave whose simulated robot is FILE and runs the same loop
+on this machine; the validation is then repeated on twin robots that meet the same noise step
+for step — one with the current model, one with the candidate, one with the oracle (the
+inversion of the true plant) — so the three differ by their compensation alone.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--loopback",
         action="store_true",
-        help="start a simulated slave (and an oracle) on this machine",
+        help="start a simulated slave (and its twins, one with the oracle) on this machine",
     )
     p.add_argument(
         "--plant",
@@ -145,17 +147,15 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
-    b, a, o = result["before"], result["after"], result.get("oracle")
     print(
         f"recorded {result['steps_recorded']} steps; effects: "
         + (", ".join(e["name"] for e in result["effects"]) or "none")
     )
-    for name, m in (("current", b), ("candidate", a), ("oracle", o)):
-        if m:
-            print(
-                f"  {name:<9} per-step max {m['step_max_mm']:.4f} mm  median "
-                f"{m['step_median_mm']:.4f} mm  end-of-stroke max {m['end_max_mm']:.4f} mm"
-            )
+    _metrics(result)
+    same = result.get("same_noise")
+    if same:
+        print("  on twin robots meeting the same noise:")
+        _metrics(same, oracle=True)
     print(
         f"candidate {result['model_id']}: {'accepted' if result['accepted'] else 'refused'}"
         f"; active model {result['active_model_id_after']}"
@@ -165,3 +165,14 @@ def run(args: argparse.Namespace) -> int:
     if result.get("report"):
         print(f"  report: {result['report']}")
     return 0
+
+
+def _metrics(blocks: dict, oracle: bool = False) -> None:
+    names = ("current", "candidate", "oracle") if oracle else ("current", "candidate")
+    for name, key in zip(names, ("before", "after", "oracle"), strict=False):
+        m = blocks.get(key)
+        if m:
+            print(
+                f"  {name:<9} per-step max {m['step_max_mm']:.4f} mm  median "
+                f"{m['step_median_mm']:.4f} mm  end-of-stroke max {m['end_max_mm']:.4f} mm"
+            )
