@@ -99,3 +99,38 @@ def test_the_target_is_judged_in_actuator_steps() -> None:
     assert 0 < excess_steps(0.020, 0.014) < 1  # 1.43×: 0.53 of a step over
     assert excess_steps(0.030, 0.014) > 1  # 2.1×: not met
     assert excess_steps(0.040, 0.035) < 0  # a per-step max of 6–7 steps: 1.14×
+
+
+@pytest.mark.heavy  # ~15 s here: a slave process and a small calibration, in this process
+def test_a_twin_that_fails_leaves_the_calibrated_slave_on_its_old_model(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The candidate is active on the calibrated slave while its twins run: a twin that cannot
+    start ends the calibration in one line, and the slave is rolled back (its store says so)."""
+    from slave_daemon.compensation.store import ModelStore
+    from tools.calibrate.pipeline import CalibrationError, Options, calibrate_loopback
+
+    plant_file, _ = _plant(tmp_path)
+    real = Twins.slave
+
+    def failing(self: Twins, name: str, *args: object, **kwargs: object):  # type: ignore[no-untyped-def]
+        if name == "after":
+            raise CalibrationError("twin-after did not start: injected")
+        return real(self, name, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Twins, "slave", failing)
+    opts = Options(
+        work=tmp_path / "work",
+        steps_n=60,
+        epochs_n=1,
+        sim_steps_n=0,
+        validation_runs_n=2,
+        time_scale=50.0,
+        progress=False,
+        kind="gru",
+    )
+    with pytest.raises(CalibrationError, match="injected"):
+        calibrate_loopback(plant_file, opts)
+    state = ModelStore(opts.work / "store").state()
+    assert len(state["history"]) == 0 and state["active"] == "", state  # activated, rolled back
+    assert any((opts.work / "store" / "models").glob("gru-*.onnx"))  # it was uploaded

@@ -39,12 +39,13 @@ def _plots(traces: dict[str, list[RunTrace]], training: dict[str, Any], out: Pat
     # "oracle" is the oracle twin's validation under a second name
     names = [n for n in traces if not (n == "oracle" and "same_noise_oracle" in traces)]
     data = [np.concatenate([np.abs(t.step_error_mm) for t in traces[n]]) for n in names]
-    a.boxplot(data, tick_labels=[n.replace("same_noise_", "twin ") for n in names])
+    labels = [n.replace("same_noise_", "twin ") for n in names]
+    a.boxplot(data, tick_labels=labels)
     a.tick_params(axis="x", labelrotation=30, labelsize=7)
     a.set_yscale("log")
     a.set_ylabel("|slave displacement − command| per step (mm)")
     a.set_title("validation: per-step error", fontsize=9)
-    for n in names:
+    for n, label in zip(names, labels, strict=True):
         t = traces[n][0]
         b.plot(
             np.arange(1, len(t.cmd_mm) + 1),
@@ -52,7 +53,7 @@ def _plots(traces: dict[str, list[RunTrace]], training: dict[str, Any], out: Pat
             "o-",
             ms=3,
             color=colors.get(n),
-            label=n,
+            label=label,
         )
     b.axhline(0.0, color="k", lw=0.5)
     b.set_xlabel("step (run 0, 120 mm in 3–5 mm steps)")
