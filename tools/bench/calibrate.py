@@ -130,6 +130,14 @@ def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else math.inf
 
 
+def _ratios(m: dict[str, float], oracle: dict[str, float]) -> tuple[float, float]:
+    """Per-step and end-of-stroke max of `m` ÷ the oracle's."""
+    return (
+        _ratio(m["step_max_mm"], oracle["step_max_mm"]),
+        _ratio(m["end_max_mm"], oracle["end_max_mm"]),
+    )
+
+
 def excess_steps(after_mm: float, oracle_mm: float) -> float:
     """By how many actuator steps `after_mm` exceeds 1.2 × `oracle_mm` (≤ 0: the ratio is met).
     An end-of-stroke max of 0.014 mm is 2–3 steps of 0.006 mm and its 1.2 × a further 0.0028
@@ -181,19 +189,15 @@ def run(args: argparse.Namespace) -> BenchResult:
             b, a = res["before"], res["after"]
             same = res["same_noise"]  # the twins: the same noise step for step
             sb, sa, o = same["before"], same["after"], same["oracle"]
-            step_ratio = _ratio(sa["step_max_mm"], o["step_max_mm"])
-            end_ratio = _ratio(sa["end_max_mm"], o["end_max_mm"])
+            step_ratio, end_ratio = _ratios(sa, o)
             # on independent noise (the calibrated slave's own validation against the oracle's
             # twin), and the oracle against itself on new noise: the spread of such a ratio
-            free_step_ratio = _ratio(a["step_max_mm"], o["step_max_mm"])
-            free_end_ratio = _ratio(a["end_max_mm"], o["end_max_mm"])
+            free_step_ratio, free_end_ratio = _ratios(a, o)
             rep = res["oracle_repeat"]
-            oracle_step_ratio = _ratio(rep["step_max_mm"], o["step_max_mm"])
-            oracle_end_ratio = _ratio(rep["end_max_mm"], o["end_max_mm"])
+            oracle_step_ratio, oracle_end_ratio = _ratios(rep, o)
             # an oracle 1e-5 off, on the same noise: the spread that rounding alone leaves
             hair = res["oracle_hair"]
-            hair_step_ratio = _ratio(hair["step_max_mm"], o["step_max_mm"])
-            hair_end_ratio = _ratio(hair["end_max_mm"], o["end_max_mm"])
+            hair_step_ratio, hair_end_ratio = _ratios(hair, o)
             met = step_ratio <= RATIO_TARGET and end_ratio <= RATIO_TARGET
             over = {
                 "step_max": excess_steps(sa["step_max_mm"], o["step_max_mm"]),

@@ -210,7 +210,6 @@ def _validate_on_twins(
             out[f"same_noise_{name}"] = asyncio.run(run_validation(twin, strokes, progress))
             if name == "oracle" and opts.oracle_repeat:
                 out["oracle_repeat"] = asyncio.run(run_validation(twin, strokes, progress))
-    out["oracle"] = out["same_noise_oracle"]
     if opts.oracle_hair:
         with twins.slave("oracle-hair", ORACLE, compensation_plant=twins.hair_off()) as twin:
             out["oracle_hair"] = asyncio.run(run_validation(twin, strokes, progress))
@@ -346,9 +345,8 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
 
     for name, tr in traces.items():
         result[name] = metrics_block(tr)
-        if name != "oracle":  # the oracle is its twin's (same_noise_oracle)
-            write_steplog(work / f"validation-{name}.csv", traces_to_steplog(tr))
-    result.setdefault("oracle", None)
+        write_steplog(work / f"validation-{name}.csv", traces_to_steplog(tr))
+    result["oracle"] = None  # the true plant of a real robot is unknown
     cur, cand = per_run(traces["before"]), per_run(traces["after"])
     tests = {
         "step_max": paired_better(cur["step_max_mm"], cand["step_max_mm"]),
@@ -361,6 +359,7 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
         result["same_noise"] = {
             k: result.pop(f"same_noise_{k}") for k in ("before", "after", "oracle")
         }
+        result["oracle"] = result["same_noise"]["oracle"]
         orc, twin_after = per_run(traces["same_noise_oracle"]), per_run(traces["same_noise_after"])
         result["versus_oracle"] = {
             "step_max": paired_better(orc["step_max_mm"], twin_after["step_max_mm"]),

@@ -28,7 +28,6 @@ def _plots(traces: dict[str, list[RunTrace]], training: dict[str, Any], out: Pat
     colors = {
         "before": "tab:red",
         "after": "tab:blue",
-        "oracle": "tab:green",
         "oracle_repeat": "tab:olive",
         "oracle_hair": "tab:gray",
         "same_noise_before": "salmon",
@@ -36,8 +35,7 @@ def _plots(traces: dict[str, list[RunTrace]], training: dict[str, Any], out: Pat
         "same_noise_oracle": "tab:green",
     }
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    # "oracle" is the oracle twin's validation under a second name
-    names = [n for n in traces if not (n == "oracle" and "same_noise_oracle" in traces)]
+    names = list(traces)
     data = [np.concatenate([np.abs(t.step_error_mm) for t in traces[n]]) for n in names]
     labels = [n.replace("same_noise_", "twin ") for n in names]
     a.boxplot(data, tick_labels=labels)
