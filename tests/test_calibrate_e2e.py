@@ -127,3 +127,17 @@ def test_loopback_refuses_a_bad_candidate(tmp_path: Path) -> None:
         "deploy",
         "report",
     }
+
+
+def test_loopback_refuses_a_bad_plant_file_in_one_line(tmp_path: Path) -> None:
+    """Before any slave starts: an unknown effect, and a file that is not JSON."""
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"effects": [{"name": "warp"}]}')
+    junk = tmp_path / "junk.json"
+    junk.write_text("not json")
+    for path, why in ((bad, "not a plant file: effects.0"), (junk, "cannot read plant file")):
+        proc = rcs("calibrate", "--loopback", "--plant", str(path), cwd=tmp_path, timeout=60)
+        assert proc.returncode == 2, proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and why in lines[0], proc.stderr
+        assert not any(tmp_path.glob("calibrate-*"))  # no work directory: nothing started

@@ -66,7 +66,6 @@ def run(args: argparse.Namespace) -> int:
     if not (to_stdout or args.json_out or args.report):
         print("rcs analyze: give --json, --json-out OUT.json and/or --out DIR", file=sys.stderr)
         return 2
-    from pydantic import ValidationError
     from tqdm import tqdm
 
     from firmware_shims.world.plant import load_plant
@@ -78,14 +77,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         data = StepData.from_columns(read_steplog(args.steplog))
         baseline = load_plant(args.baseline) if args.baseline else None
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        where = ".".join(str(x) for x in err["loc"])
-        print(
-            f"rcs analyze: {args.baseline}: invalid plant file: {where}: {err['msg']}",
-            file=sys.stderr,
-        )
-        return 2
     except (StepLogError, ValueError) as exc:
         print(f"rcs analyze: {exc}", file=sys.stderr)
         return 2

@@ -123,12 +123,17 @@ def run(args: argparse.Namespace) -> int:
     quiet_logs()
     try:
         if args.loopback:
-            from firmware_shims.world.plant import reference_robot_path
+            from firmware_shims.world.plant import load_plant, reference_robot_path
 
             opts.time_scale = args.time_scale or 50.0
             plant = Path(args.plant) if args.plant else reference_robot_path()
             if not plant.is_file():
                 print(f"rcs calibrate: no plant file {plant}", file=sys.stderr)
+                return 2
+            try:
+                load_plant(plant)  # refused here, before any slave starts
+            except ValueError as exc:
+                print(f"rcs calibrate: {exc}", file=sys.stderr)
                 return 2
             result = calibrate_loopback(plant, opts)
         else:
@@ -155,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     same = result.get("same_noise")
     if same:
         print("  on twin robots meeting the same noise:")
-        _metrics(same, oracle=True)
+        _metrics(same, ("before", "after", "oracle"))
     print(
         f"candidate {result['model_id']}: {'accepted' if result['accepted'] else 'refused'}"
         f"; active model {result['active_model_id_after']}"
@@ -167,12 +172,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _metrics(blocks: dict, oracle: bool = False) -> None:
-    names = ("current", "candidate", "oracle") if oracle else ("current", "candidate")
-    for name, key in zip(names, ("before", "after", "oracle"), strict=False):
+NAMES = {"before": "current", "after": "candidate", "oracle": "oracle"}
+
+
+def _metrics(blocks: dict, keys: tuple[str, ...] = ("before", "after")) -> None:
+    for key in keys:
         m = blocks.get(key)
         if m:
             print(
-                f"  {name:<9} per-step max {m['step_max_mm']:.4f} mm  median "
+                f"  {NAMES[key]:<9} per-step max {m['step_max_mm']:.4f} mm  median "
                 f"{m['step_median_mm']:.4f} mm  end-of-stroke max {m['end_max_mm']:.4f} mm"
             )

@@ -46,17 +46,10 @@ def _artefact(path: Path) -> tuple[bytes, str]:
     """The bytes the store keeps and their content id; a bad file is refused here, before it
     is sent. A plant file is sent in its canonical form, which its id is the hash of."""
     if path.suffix in (".plant", ".json"):
-        from pydantic import ValidationError
-
         from firmware_shims.world.plant import load_plant
         from slave_daemon.compensation.plant_model import plant_id
 
-        try:
-            plant = load_plant(path)
-        except ValidationError as exc:
-            first = exc.errors()[0]
-            where = ".".join(str(x) for x in first["loc"])
-            raise ValueError(f"{path}: not a plant file: {where}: {first['msg']}") from None
+        plant = load_plant(path)
         return plant.model_dump_json().encode(), plant_id(plant)
     from slave_daemon.compensation.onnx import OnnxModel
 

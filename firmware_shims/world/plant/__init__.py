@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from firmware_shims.world.plant.effects import (
     AR1,
@@ -270,10 +270,17 @@ def baseline_plant(sigma_mm: float) -> PlantSpec:
 
 
 def load_plant(path: str | os.PathLike[str]) -> PlantSpec:
+    """A plant file, validated; any problem is one `ValueError` line naming the file."""
     try:
-        return PlantSpec.model_validate(json.loads(Path(path).read_text(encoding="utf-8")))
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"cannot read plant file {path}: {exc}") from exc
+    try:
+        return PlantSpec.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        raise ValueError(f"{path}: not a plant file: {where}: {first['msg']}") from None
 
 
 def reference_robot_path() -> Path:
