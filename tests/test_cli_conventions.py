@@ -263,3 +263,58 @@ def test_bench_prints_a_verdict_beside_every_target() -> None:
     ]
     for t in data["targets"]:
         assert t["met"] == (t["value"] >= t["limit"])
+
+
+def test_the_command_table_names_every_command_its_module_registers() -> None:
+    """`COMMANDS` is the one list of commands: every module in tools/commands that registers a
+    command is in it, and each name is registered by the module the table says."""
+    import importlib
+    import pkgutil
+
+    import tools.commands
+    from tools.commands import COMMANDS
+
+    found: dict[str, str] = {}
+    for info in pkgutil.iter_modules(tools.commands.__path__):
+        module = importlib.import_module(f"tools.commands.{info.name}")
+        sub = argparse.ArgumentParser().add_subparsers()
+        module.register(sub)
+        found.update(dict.fromkeys(sub.choices, info.name))
+    assert found == COMMANDS
+
+
+def test_a_command_imports_only_its_own_module() -> None:
+    """pip's lazy command table: `rcs config check` never imports the other commands' modules
+    (nor any benchmark), and `rcs bench protocol` imports that benchmark alone."""
+    probe = (
+        "import sys; from tools.cli import main; rc = main(sys.argv[1:]); "
+        "print(sorted(m for m in sys.modules if m.startswith(('tools.commands.', 'tools.bench.'))))"
+    )
+    example = str(ROOT / "systemd" / "slave.example.toml")
+    for argv, expected in (
+        (["config", "check", example], ["tools.commands.config"]),
+        (
+            ["bench", "protocol", "-n", "300", "--repeat", "1", "--json"],
+            ["tools.commands.bench", "tools.bench.protocol"],
+        ),
+    ):
+        out = subprocess.run(
+            [sys.executable, "-c", probe, *argv],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env=ENV,
+            cwd=ROOT,
+            check=False,
+        )
+        loaded = out.stdout.strip().splitlines()[-1]
+        assert loaded == repr(sorted(expected)), (argv, out.stdout[-500:], out.stderr[-500:])
+
+
+def test_every_benchmark_module_is_named_by_its_file() -> None:
+    from tools.bench import discover
+
+    benches = discover()
+    assert len(benches) >= 10
+    for name, module in benches.items():
+        assert module.NAME == name, module.__name__

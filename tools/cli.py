@@ -1,6 +1,7 @@
-"""`rcs`: one entry point, one module per sub-command in `tools/commands/` (each defines
-`register(subparsers)` and sets `func` on its parser), discovered at start-up so that adding a
-command never touches this file.
+"""`rcs`: one entry point; `tools.commands.COMMANDS` names the module of every sub-command (each
+module defines `register(subparsers)` and sets `func` on its parser). Only the module of the
+command being run is imported (as pip's command table does): `rcs status` does not load the
+analysis, training and benchmark code. `rcs --help` and the tests build the whole parser.
 
 Conventions every command follows (tests/test_cli_conventions.py checks them):
 - `--json` prints JSON on stdout; `--json-out PATH` writes it to a file; `--out PATH` is any
@@ -24,12 +25,13 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import importlib  # noqa: E402
-import pkgutil  # noqa: E402
 import sys  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
 from typing import Any, NoReturn  # noqa: E402
 
-import tools.commands  # noqa: E402
 from firmware_shims.daemon.config import package_version  # noqa: E402
+from tools import commands  # noqa: E402
+from tools.commands import COMMANDS  # noqa: E402
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_PIPE = 0, 1, 2, 130, 141
 
@@ -77,7 +79,15 @@ class RcsParser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_named(argv: Sequence[str]) -> str | None:
+    """The sub-command `argv` asks for (its first word that is not an option), if it is one."""
+    word = next((a for a in argv if not a.startswith("-")), None)
+    return word if word in COMMANDS else None
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The `rcs` parser: with `only`, just that command's module is imported and registered
+    (with the other commands that module registers); without, every command (for `--help`)."""
     parser = RcsParser(
         prog="rcs",
         description="Robotic catheter system: diagnostics, loopback, analysis.",
@@ -87,9 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(
         dest="command", metavar="COMMAND", required=True, parser_class=RcsParser
     )
-    for info in sorted(pkgutil.iter_modules(tools.commands.__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"tools.commands.{info.name}")
-        module.register(sub)
+    modules = [COMMANDS[only]] if only else sorted(set(COMMANDS.values()))
+    for name in modules:
+        importlib.import_module(f"tools.commands.{name}").register(sub)
     return parser
 
 
@@ -103,7 +113,8 @@ def missing_extra_message(exc: ModuleNotFoundError) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    commands.ARGV = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(command_named(commands.ARGV))
     args, extra = parser.parse_known_args(argv)
     if extra:
         (RcsParser.deepest or parser).error(f"unrecognized arguments: {' '.join(extra)}")

@@ -1,4 +1,5 @@
-"""Benchmarks behind `rcs bench NAME`: one module per benchmark, discovered by name.
+"""Benchmarks behind `rcs bench NAME`: one module per benchmark, found by its file name (`NAME`
+is the module's name with `-` for `_`), imported only when it runs.
 
 Each module defines `NAME`, `DESCRIPTION`, `add_arguments(parser)` and `run(args) -> BenchResult`.
 Targets are printed beside the figures, never asserted: a noisy machine must not fail a test.
@@ -122,10 +123,16 @@ def percentiles(samples: list[float] | np.ndarray, scale: float = 1.0) -> dict[s
     }
 
 
+def names() -> dict[str, str]:
+    """Benchmark name → module name, read off the package's files (nothing is imported)."""
+    return {info.name.replace("_", "-"): info.name for info in pkgutil.iter_modules(__path__)}
+
+
+def load(name: str) -> ModuleType:
+    """The module of benchmark `name` (one of `names()`)."""
+    return importlib.import_module(f"{__name__}.{names()[name]}")
+
+
 def discover() -> dict[str, ModuleType]:
-    found = {}
-    for info in pkgutil.iter_modules(__path__):
-        module = importlib.import_module(f"{__name__}.{info.name}")
-        if hasattr(module, "NAME") and hasattr(module, "run"):
-            found[module.NAME] = module
-    return found
+    """Every benchmark, imported (for `rcs bench --help` and the tests)."""
+    return {name: load(name) for name in names()}

@@ -1,10 +1,36 @@
-"""Sub-commands of `rcs`, one module each (discovered by tools.cli)."""
+"""Sub-commands of `rcs`: `COMMANDS` maps each command to the module that registers it (imported
+by tools.cli only when that command runs), and the option helpers every command shares."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 import sys
+
+#: command name → its module in this package (a module may register several: `status` also
+#: registers `reset` and `stop`); tests/test_cli_conventions.py checks it against the modules
+COMMANDS: dict[str, str] = {
+    "analyze": "analyze",
+    "bench": "bench",
+    "calibrate": "calibrate",
+    "config": "config",
+    "drive": "drive",
+    "evaluate": "evaluate",
+    "home": "jog",
+    "jog": "jog",
+    "loopback": "loopback",
+    "model": "model",
+    "reset": "status",
+    "status": "status",
+    "stop": "status",
+    "train": "train",
+    "watch": "watch",
+    "zero": "jog",
+}
+
+#: the words `rcs` is parsing (set by tools.cli.main): a command with sub-commands of its own
+#: (`rcs bench NAME`) imports only the one asked for
+ARGV: list[str] = []
 
 
 def require(*modules: str) -> None:

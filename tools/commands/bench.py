@@ -1,4 +1,6 @@
-"""`rcs bench NAME [--json]`: run one benchmark, print its table (or JSON figures)."""
+"""`rcs bench NAME [--json]`: run one benchmark, print its table (or JSON figures).
+
+Only the named benchmark's module is imported; `rcs bench --help` lists them all."""
 
 from __future__ import annotations
 
@@ -6,18 +8,28 @@ import argparse
 import json
 import os
 import sys
+from types import ModuleType
 
-from tools.bench import discover
+from tools import commands
+from tools.bench import discover, load, names
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("bench", help="run a benchmark and print its figures")
     bench_sub = parser.add_subparsers(dest="bench", metavar="NAME", required=True)
-    for name, module in sorted(discover().items()):
-        p = bench_sub.add_parser(name, help=module.DESCRIPTION)
-        p.add_argument("--json", action="store_true", help="print machine-readable figures")
-        module.add_arguments(p)
-        p.set_defaults(func=_run, module=module)
+    wanted = [a for a in commands.ARGV if not a.startswith("-")][1:2]
+    # the one asked for is imported; with none (help, or a name that is not one) every one is
+    only = wanted[0] if wanted and wanted[0] in names() else None
+    modules = {only: load(only)} if only else discover()
+    for name, module in sorted(modules.items()):
+        add_bench(bench_sub, name, module)
+
+
+def add_bench(bench_sub: argparse._SubParsersAction, name: str, module: ModuleType) -> None:
+    p = bench_sub.add_parser(name, help=module.DESCRIPTION)
+    p.add_argument("--json", action="store_true", help="print machine-readable figures")
+    module.add_arguments(p)
+    p.set_defaults(func=_run, module=module)
 
 
 def _run(args: argparse.Namespace) -> int:
