@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tools.procs import daemon_env, start_master, start_slave, stopping
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "RCS_CONFIG_DIR": "", "PYTHONUNBUFFERED": "1"}
 
@@ -36,13 +38,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def sets(values: list[str]) -> list[str]:
-    out: list[str] = []
-    for v in values:
-        out += ["--set", v]
-    return out
 
 
 @dataclass
@@ -86,76 +81,34 @@ def wait_for(what: str, check: Any, timeout_s: float = 60.0, every_s: float = 0.
 
 @contextmanager
 def daemon_pair(tmp: Path, master_set: list[str] = SLOW_STROKE) -> Iterator[Pair]:
-    ready = tmp / "slave.port"
-    slave_log = (tmp / "slave.jsonl").open("wb")
-    master_log = (tmp / "master.jsonl").open("wb")
-    slave = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "slave_daemon",
-            "--ready-file",
-            str(ready),
-            *sets(
-                [
-                    "link.port=0",
-                    "link.plaintext=true",
-                    'drive.backend="sim"',
-                    'force.backend="sim"',
-                ]
-            ),
-        ],
-        env=ENV,
-        cwd=ROOT,
-        stdout=slave_log,
-        stderr=subprocess.STDOUT,
+    env = daemon_env(PYTHONPATH=str(ROOT))
+    slave_sets = [
+        "link.port=0",
+        "link.plaintext=true",
+        'drive.backend="sim"',
+        'force.backend="sim"',
+    ]
+    slave, port = start_slave(
+        "slave", slave_sets, tmp / "slave.jsonl", tmp / "slave.port", env=env, cwd=ROOT
     )
-    master: subprocess.Popen[bytes] | None = None
-    try:
-        port = wait_for(
-            "the slave's port",
-            lambda: (ready.exists() and ready.read_text().strip()) or slave.poll() is not None,
-        )
-        assert slave.poll() is None, (tmp / "slave.jsonl").read_text()
+    with stopping(slave, timeout_s=15):
         status_port = free_port()
-        master = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "master_daemon",
-                *sets(
-                    [
-                        f"link.port={port}",
-                        "link.plaintext=true",
-                        f"status.port={status_port}",
-                        "reconnect.give_up_after_s=60",
-                        *master_set,
-                    ]
+        master_sets = [
+            f"link.port={port}",
+            "link.plaintext=true",
+            f"status.port={status_port}",
+            "reconnect.give_up_after_s=60",
+            *master_set,
+        ]
+        master = start_master("master", master_sets, tmp / "master.jsonl", env=env, cwd=ROOT)
+        with stopping(master, timeout_s=15):
+            pair = Pair(port, status_port, slave.proc, master.proc, tmp)
+            wait_for(
+                "the master's status endpoint",
+                lambda: (
+                    not master.alive()
+                    or rcs("status", "--master", "--port", str(status_port)).returncode == 0
                 ),
-            ],
-            env=ENV,
-            cwd=ROOT,
-            stdout=master_log,
-            stderr=subprocess.STDOUT,
-        )
-        pair = Pair(int(port), status_port, slave, master, tmp)
-        wait_for(
-            "the master's status endpoint",
-            lambda: (
-                master.poll() is not None
-                or rcs("status", "--master", "--port", str(status_port)).returncode == 0
-            ),
-        )
-        assert master.poll() is None, (tmp / "master.jsonl").read_text()[-3000:]
-        yield pair
-    finally:
-        for proc in (master, slave):
-            if proc is not None and proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(15)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(5)
-        slave_log.close()
-        master_log.close()
+            )
+            assert master.alive(), master.log_tail(3000)
+            yield pair

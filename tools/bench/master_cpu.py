@@ -8,14 +8,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 from tools.bench import BenchResult
-from tools.loopback import LoopbackRun, master_overrides, set_args, slave_overrides, wait_ready
+from tools.loopback import LoopbackRun, master_overrides, slave_overrides
+from tools.procs import start_master, start_slave, stopping
 
 NAME = "master-cpu"
 DESCRIPTION = "master daemon CPU share sampling both axes at 1 kHz (sim_hardware backend)"
@@ -74,40 +73,19 @@ def run(args: argparse.Namespace) -> BenchResult:
         'log_level="info"',
         'log_format="json"',
     ]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     with tempfile.TemporaryDirectory(prefix="rcs-bench-cpu-") as tmp:
-        ready = Path(tmp) / "port"
-        slave = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "slave_daemon",
-                "--ready-file",
-                str(ready),
-                *set_args(slave_overrides(spec)),
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            env=env,
+        slave, port = start_slave(
+            "slave", slave_overrides(spec), Path(tmp) / "slave.log", Path(tmp) / "port"
         )
-        try:
-            port = wait_ready(ready, slave, 30.0)
+        with stopping(slave):
             sets = master_overrides(spec, port, 0, Path(tmp) / "steps.csv") + extra
             t0 = time.monotonic()
             log_path = Path(tmp) / "master.jsonl"
-            with log_path.open("w") as log_file:
-                master = subprocess.Popen(
-                    [sys.executable, "-m", "master_daemon", *set_args(sets)],
-                    stdout=log_file,
-                    stderr=subprocess.STDOUT,
-                    env=env,
-                )
-                _, status, usage = os.wait4(master.pid, 0)
-            master.returncode = os.waitstatus_to_exitcode(status)
+            master = start_master("master", sets, log_path)
+            _, status, usage = os.wait4(master.pid, 0)  # its own CPU time, from the kernel
+            master.proc.returncode = os.waitstatus_to_exitcode(status)
+            master.stop()
             wall = time.monotonic() - t0
-        finally:
-            slave.terminate()
-            slave.wait(timeout=10)
         closed = [
             json.loads(line)
             for line in log_path.read_text().splitlines()

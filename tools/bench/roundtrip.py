@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -14,6 +12,7 @@ from pathlib import Path
 from protocol import MasterSession
 from protocol.messages import AckStatus, Axis, Step, StepAck
 from tools.bench import BenchResult, percentiles
+from tools.procs import start_slave, stopping
 
 NAME = "roundtrip"
 DESCRIPTION = "step round trip over TCP to the slave daemon process, motion time excluded"
@@ -57,43 +56,18 @@ async def _client(port: int, n: int) -> tuple[list[float], list[float]]:
 
 
 def run(args: argparse.Namespace) -> BenchResult:
+    sets = [
+        "link.port=0",
+        "link.plaintext=true",
+        "time_scale=1000",
+        "log_level=warning",
+        f"drive.backend={args.drive}",
+        "link.link_timeout_s=5.0",
+    ]
     with tempfile.TemporaryDirectory() as tmp:
-        ready = Path(tmp) / "port"
-        slave = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "slave_daemon",
-                "--ready-file",
-                str(ready),
-                "--set",
-                "link.port=0",
-                "--set",
-                "link.plaintext=true",
-                "--set",
-                "time_scale=1000",
-                "--set",
-                "log_level=warning",
-                "--set",
-                f"drive.backend={args.drive}",
-                "--set",
-                "link.link_timeout_s=5.0",
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
-        try:
-            deadline = time.monotonic() + 30
-            while not ready.exists():
-                if slave.poll() is not None or time.monotonic() > deadline:
-                    err = slave.stderr.read().decode() if slave.stderr else ""
-                    raise RuntimeError(f"slave did not start: {err}")
-                time.sleep(0.01)
-            port = int(ready.read_text())
+        slave, port = start_slave("slave", sets, Path(tmp) / "slave.log", Path(tmp) / "port")
+        with stopping(slave):
             rtt, overhead = asyncio.run(_client(port, args.n))
-        finally:
-            slave.terminate()
-            slave.wait(10)
     r, o = percentiles(rtt), percentiles(overhead)
     rows = [
         {"measure": "round trip (ms)", **{k: v for k, v in r.items() if k != "n"}},
