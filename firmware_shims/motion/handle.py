@@ -137,14 +137,6 @@ class Handle(MotionSource):
         if self.analog is not None:
             self.analog.show_force(force_n)
 
-    def rearm(self) -> bool:
-        """Clear the latched fault if its cause is gone (the operator's explicit re-arm)."""
-        if self.fault and not self._problem(self.clock.now(), rearming=True):
-            log.info("rearmed", was=self.fault)
-            self.fault = ""
-            self._errors.clear()
-        return not self.fault
-
     # -- sampling ------------------------------------------------------------------------------
     async def read(self) -> KnobSample:
         cfg = self.config

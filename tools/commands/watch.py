@@ -75,10 +75,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_watch)
 
 
-class WatchError(Exception):
-    pass
-
-
 def _watch(args: argparse.Namespace) -> int:
     if not 0.05 <= args.interval_s <= 60:
         print("rcs watch: --interval-s must be between 0.05 and 60", file=sys.stderr)
