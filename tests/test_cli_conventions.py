@@ -317,4 +317,4 @@ def test_every_benchmark_module_is_named_by_its_file() -> None:
     benches = discover()
     assert len(benches) >= 10
     for name, module in benches.items():
-        assert module.NAME == name, module.__name__
+        assert name == module.NAME, module.__name__
