@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 import structlog
 from pydantic import BaseModel, ConfigDict, Field
 
+from firmware_shims.daemon.tls import require_loopback_bound
 from protocol.errors import ProtocolError, Reason, RemoteProtocolError
 from protocol.messages import (
     MAX_ABS_POSITION_MU,
@@ -345,26 +346,7 @@ class StatusServer:
         stop the teleoperation)."""
         cfg = self.config
         if cfg.port is not None:
-            tls = self.ssl_context is not None
-            try:
-                server = await asyncio.start_server(
-                    lambda r, w: self._handle(r, w, "tls" if tls else "plaintext"),
-                    cfg.host,
-                    cfg.port,
-                    ssl=self.ssl_context,
-                    ssl_handshake_timeout=cfg.handshake_timeout_s if tls else None,
-                )
-                self._servers.append(server)
-                self.port = server.sockets[0].getsockname()[1]
-                log.info("status_listening", host=cfg.host, port=self.port, tls=tls)
-            except OSError as exc:
-                log.error(
-                    "status_endpoint_unavailable",
-                    where=f"{cfg.host}:{cfg.port}",
-                    error=exc.strerror or str(exc),
-                    hint="another master on this machine? set status.port (0: any free port)",
-                    action="teleoperation goes on without the status endpoint",
-                )
+            await self._start_tcp(cfg)
         if cfg.socket:
             path = Path(cfg.socket)
             try:
@@ -384,6 +366,45 @@ class StatusServer:
                     error=exc.strerror or str(exc),
                     action="teleoperation goes on without the status socket",
                 )
+
+    async def _start_tcp(self, cfg: StatusEndpointConfig) -> None:
+        """The TCP endpoint; plaintext only where the bound socket really is loopback (a
+        wildcard or a name resolving elsewhere is refused, logged, and not served)."""
+        assert cfg.port is not None
+        tls = self.ssl_context is not None
+        try:
+            server = await asyncio.start_server(
+                lambda r, w: self._handle(r, w, "tls" if tls else "plaintext"),
+                cfg.host,
+                cfg.port,
+                ssl=self.ssl_context,
+                ssl_handshake_timeout=cfg.handshake_timeout_s if tls else None,
+                start_serving=False,
+            )
+        except OSError as exc:
+            log.error(
+                "status_endpoint_unavailable",
+                where=f"{cfg.host}:{cfg.port}",
+                error=exc.strerror or str(exc),
+                hint="another master on this machine? set status.port (0: any free port)",
+                action="teleoperation goes on without the status endpoint",
+            )
+            return
+        if not tls:
+            try:
+                require_loopback_bound("status.host", server.sockets)
+            except OSError as exc:
+                server.close()
+                log.error(
+                    "status_endpoint_refused",
+                    error=str(exc),
+                    action="teleoperation goes on without the status endpoint",
+                )
+                return
+        await server.start_serving()
+        self._servers.append(server)
+        self.port = server.sockets[0].getsockname()[1]
+        log.info("status_listening", host=cfg.host, port=self.port, tls=tls)
 
     async def close(self) -> None:
         for server in self._servers:

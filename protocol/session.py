@@ -27,6 +27,7 @@ does.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import random
 import secrets
@@ -543,12 +544,14 @@ class SlaveSession:
     # -- receiving -----------------------------------------------------------------------------
     def receive_data(self, data: bytes) -> list[SlaveEvent]:
         """Bytes from the peer → events. After a Hello, the frames behind it stay buffered
-        until the Hello is answered; the next call (with `b""` or more data) delivers them."""
+        until the Hello is answered; the next call (with `b""` or more data) delivers them.
+        A violation after some events returns those events (never lost) and raises at the
+        next call; the connection is in ERROR from the violation on."""
         if self._conn.state is State.ERROR and self._conn.error is not None:
             raise self._conn.error
+        events: list[SlaveEvent] = []
         try:
             self._decoder.feed(data)
-            events: list[SlaveEvent] = []
             while self._conn.state is not State.HANDSHAKE:
                 frame = self._decoder.next_frame()
                 if frame is None:
@@ -560,7 +563,13 @@ class SlaveSession:
                 )
             return events
         except ProtocolError as exc:
-            self._conn.poison(exc)
+            if not events:
+                self._conn.poison(exc)
+            # the events before the violation stand (an action in them is started in the
+            # ledger: it must be executed and acknowledged); the next call raises the error
+            with contextlib.suppress(ProtocolError):
+                self._conn.poison(exc)
+            return events
 
     def _on_frame(self, frame: Frame) -> SlaveEvent:
         msg = frame.message

@@ -29,7 +29,12 @@ from pathlib import Path
 
 import structlog
 
-from firmware_shims.daemon.tls import peer_names, peer_role
+from firmware_shims.daemon.tls import (
+    AmbiguousRole,
+    peer_names,
+    peer_role,
+    require_loopback_bound,
+)
 from firmware_shims.drive import DriveFault
 from protocol.errors import ProtocolError, Reason, RemoteProtocolError
 from protocol.messages import (
@@ -68,6 +73,7 @@ from protocol.session import (
     PeerError,
     QueueAction,
     ReplayAck,
+    SlaveEvent,
     SlaveSession,
     StepLedger,
     error_frame,
@@ -105,6 +111,7 @@ class Connection:
     transport: str = "plaintext"  # "tls", "plaintext" or "unix"
     ceiling: Role = Role.MASTER  # the highest role this connection's credentials allow
     role: Role | None = None  # once admitted
+    overflow: bool = False  # admitted past every slot: Stop and Status only
     opened_at: float = 0.0
     tokens: float = 0.0  # StatusRequest budget
     tokens_at: float = 0.0
@@ -137,6 +144,11 @@ class LinkStats:
     unauthorised: int = 0
     status_throttled: int = 0
     floods_cut: int = 0
+    overflow_admitted: int = 0  # admin / local connections past their slots (Stop, Status)
+    idle_closed: int = 0
+    hellos_held: int = 0  # new master sessions held while the previous one could resume
+    actions_abandoned: int = 0  # started, then failed unexecuted (their batch broke the rules)
+    watchdog_failed: int = 0  # running actions the watchdog failed (orphaned or hung)
     last_error: str = ""
     reasons: dict[str, int] = field(default_factory=dict)
 
@@ -162,6 +174,10 @@ class SlaveServer:
         admin_socket_mode: int = 0o660,
         models: ModelAdmin | None = None,
         max_window: int = MAX_WINDOW,
+        max_local: int = 8,
+        max_overflow: int = 8,
+        admin_idle_s: float = 30.0,
+        action_timeout_s: float = 120.0,
     ) -> None:
         self.executor = executor
         self.max_window = max(1, min(max_window, MAX_WINDOW))
@@ -180,10 +196,18 @@ class SlaveServer:
         self.status_rate_hz = status_rate_hz
         self.status_burst = status_burst
         self.monitor_idle_s = monitor_idle_s
+        self.admin_idle_s = admin_idle_s
+        self.max_local = max_local  # slots of the admin socket, apart from the TCP monitors'
+        self.max_overflow = max_overflow
+        self.action_timeout_s = action_timeout_s
         self.admin_socket = admin_socket
         self.admin_socket_mode = admin_socket_mode
         self.master: Connection | None = None
-        self.monitors: set[Connection] = set()
+        self.monitors: set[Connection] = set()  # observers on TCP (monitor, admin certificate)
+        self.local: set[Connection] = set()  # observers on the admin socket
+        self.overflow: list[Connection] = []  # past their slots: Stop and Status, oldest first
+        self._master_left_at: float | None = None  # when the ledger's master was last seen
+        self._orphan_since: float | None = None  # a running action no task executes
         self.pending: list[Connection] = []  # accepted, not yet past the handshake
         self._unix_server: asyncio.base_events.Server | None = None
         self._status_cache: tuple[float, Status] | None = None
@@ -211,6 +235,13 @@ class SlaveServer:
             )
         except OSError as exc:
             raise OSError(f"link {self.host}:{self.port}: {exc.strerror or exc}") from exc
+        if not tls:
+            try:
+                require_loopback_bound("link.host", self._server.sockets)
+            except OSError:
+                self._server.close()
+                self._server = None
+                raise
         self.port = self._server.sockets[0].getsockname()[1]
         if self.admin_socket:
             await self._start_admin_socket(self.admin_socket)
@@ -250,7 +281,7 @@ class SlaveServer:
             with contextlib.suppress(OSError):
                 os.unlink(str(self.admin_socket))
         self._drop_queued("shutdown")
-        for conn in [self.master, *self.monitors, *self.pending]:
+        for conn in [self.master, *self.monitors, *self.local, *self.overflow, *self.pending]:
             if conn is not None:
                 conn.writer.close()
         if self._running is not None:
@@ -288,6 +319,7 @@ class SlaveServer:
                     self.stats.silent_masters_closed += 1
                     self._forget_master(master)
                     master.abort()
+            self._watch_running(now)
             for conn in [c for c in self.pending if now - c.opened_at > self.handshake_timeout_s]:
                 self.stats.handshake_timeouts += 1
                 conn.log.info("handshake_timeout", after_s=self.handshake_timeout_s, action="close")
@@ -318,7 +350,11 @@ class SlaveServer:
                 raise RemoteProtocolError(
                     Reason.UNAUTHORISED, f"peer certificate names {sorted(names)}"
                 )
-        role = peer_role(cert)
+        try:
+            role = peer_role(cert)
+        except AmbiguousRole as exc:
+            self.stats.unauthorised += 1
+            raise RemoteProtocolError(Reason.UNAUTHORISED, str(exc)) from exc
         if role is None:
             conn.log.warning(
                 "certificate_without_role",
@@ -349,17 +385,17 @@ class SlaveServer:
                     async with asyncio.timeout(self._read_timeout(conn)):
                         data = await reader.read(self._read_size(conn))
                 except TimeoutError:
-                    if conn.role is Role.MONITOR or conn.role is None:
-                        conn.log.info("idle", action="close")
+                    if conn.role is not Role.MASTER:
+                        self.stats.idle_closed += conn.role is not None
+                        conn.log.info("idle", role=getattr(conn.role, "name", None), action="close")
                         break
                     continue  # the master's silence is the deadman's to judge
                 if not data:
                     break
                 events = conn.session.receive_data(data)
                 while events:
-                    for event in events:
-                        await self._on_event(conn, event)
-                    events = conn.session.receive_data(b"")  # frames held behind the Hello
+                    await self._on_events(conn, events)
+                    events = conn.session.receive_data(b"")  # held behind the Hello; or the error
                 await writer.drain()
                 await self._throttle(conn)
         except ProtocolError as exc:
@@ -372,6 +408,9 @@ class SlaveServer:
             if self.master is conn:
                 self._forget_master(conn)
             self.monitors.discard(conn)
+            self.local.discard(conn)
+            if conn in self.overflow:
+                self.overflow.remove(conn)
             writer.close()
 
     @staticmethod
@@ -389,18 +428,23 @@ class SlaveServer:
             await asyncio.sleep(min(0.25, owed / self.status_rate_hz))
 
     def _read_timeout(self, conn: Connection) -> float:
+        """How long a connection may send nothing: the master's silence is the deadman's, an
+        observer's closes it (past its slots, soon)."""
         if conn.role is None:
             return self.handshake_timeout_s
-        if conn.role is Role.MONITOR:
-            return self.monitor_idle_s
-        return self.deadman.timeout_s
+        if conn.role is Role.MASTER:
+            return self.deadman.timeout_s
+        idle = self.monitor_idle_s if conn.role is Role.MONITOR else self.admin_idle_s
+        return min(idle, 4 * self.handshake_timeout_s) if conn.overflow else idle
 
     def _admit_pending(self, conn: Connection) -> None:
         """Count a new connection as pending; past the bound the oldest pending one goes (none
         of them has proved anything yet, and a real master says Hello at once)."""
         self.pending.append(conn)
-        while len(self.pending) > self.max_pending:
-            oldest = self.pending.pop(0)
+        local = conn.transport == "unix"  # a TCP flood never evicts the admin socket's
+        while sum((c.transport == "unix") == local for c in self.pending) > self.max_pending:
+            oldest = next(c for c in self.pending if (c.transport == "unix") == local)
+            self.pending.remove(oldest)
             self.stats.pending_evicted += 1
             oldest.log.info("pending_evicted", pending=self.max_pending, action="close")
             oldest.abort()
@@ -416,12 +460,84 @@ class SlaveServer:
     def _forget_master(self, conn: Connection) -> None:
         self._drop_queued("master disconnected")
         self.master = None
+        self._master_left_at = time.monotonic()
         if self.models is not None:
             self.models.master_left()
         idle = self.ledger.running is None
         if idle:  # nothing moving: nothing for the deadman to stop
             self.deadman.disarm()
         conn.log.info("master_disconnected", moving=not idle)
+
+    async def _on_events(self, conn: Connection, events: list[SlaveEvent]) -> None:
+        """Handle a batch in order. If one of them breaks a rule, the actions decoded behind
+        it (already started or queued in the ledger) are failed unexecuted, never left
+        running; then the error closes the connection."""
+        for i, event in enumerate(events):
+            try:
+                await self._on_event(conn, event)
+            except ProtocolError:
+                self._abandon(events[i + 1 :], "the connection broke the protocol before it")
+                raise
+
+    def _abandon(self, events: list[SlaveEvent], why: str) -> None:
+        for event in events:
+            if isinstance(event, QueueAction):
+                self._drop_queued(why)
+            elif isinstance(event, ExecuteAction) and self._running_seq() == event.seq:
+                self.stats.actions_abandoned += 1
+                log.warning("action_abandoned", seq=event.seq, why=why, moved=False)
+                self._deliver(event.seq, self._refusal(event.action, f"not started: {why}"))
+
+    def _running_seq(self) -> int | None:
+        return self.ledger.running[0] if self.ledger.running is not None else None
+
+    def _refusal(self, action: Step | Clamp, detail: str) -> StepAck | ClampAck:
+        """The ack of an action refused without touching the robot."""
+        if isinstance(action, Step):
+            return self.executor.refuse(action, AckReason.STOPPED, detail)
+        return ClampAck(
+            closed=self.executor.clamp.closed,
+            status=AckStatus.REJECTED,
+            reason=AckReason.STOPPED,
+            detail=detail[:500],
+        )
+
+    def _watch_running(self, now: float) -> None:
+        """The watchdog of the ledger: an action marked running that no task executes (it
+        was started, then lost) is failed after a grace, so that nothing waits on it for
+        ever. (A hung execution is bounded by `action_timeout_s` in `_execute`.)"""
+        running = self.ledger.running
+        if running is None or (self._running is not None and not self._running.done()):
+            self._orphan_since = None
+            return
+        if self._orphan_since is None:
+            self._orphan_since = now
+            return
+        if now - self._orphan_since < max(1.0, self.deadman.timeout_s):
+            return
+        self._orphan_since = None
+        self.stats.watchdog_failed += 1
+        seq, action = running
+        log.error("action_orphaned", seq=seq, action="failed unexecuted by the watchdog")
+        self._drop_queued("watchdog")
+        self._deliver(seq, self._refusal(action, "not executed: lost before it started"))
+
+    def _control_refusal(self, now: float, *, sessions: bool = True) -> str:
+        """Why the admin may not act now ("" if it may): a master in control, an action
+        running, or (`sessions`: for moving or re-referencing a drive) a master session
+        that may still resume (its link went down less than a link timeout ago)."""
+        if self.master is not None:
+            return f"refused: a master is in control ({self.master.peer})"
+        if sessions and self._session_live_for_s(now) > 0:
+            assert self._master_left_at is not None
+            return (
+                "refused: a master session is live (its link went down "
+                f"{now - self._master_left_at:.2f} s ago; it may resume within the link "
+                f"timeout of {self.deadman.timeout_s:g} s)"
+            )
+        if self.ledger.running is not None:
+            return "refused: an action is running"
+        return ""
 
     def _refuse(self, conn: Connection, reason: Reason, detail: str) -> None:
         self.stats.frames_rejected += 1
@@ -430,7 +546,7 @@ class SlaveServer:
         conn.log.warning("protocol_error", reason=reason.name, detail=detail, action="close")
         conn.send(error_frame(reason, detail, conn.session.session_id or 0))
 
-    async def _on_event(self, conn: Connection, event) -> None:
+    async def _on_event(self, conn: Connection, event: SlaveEvent) -> None:
         now = time.monotonic()
         session = conn.session
         if isinstance(event, HelloReceived):
@@ -486,6 +602,12 @@ class SlaveServer:
         elif isinstance(msg, StatusRequest):
             if self._status_allowed(conn, now):
                 conn.send(session.send(self._cached_status(now)))
+        elif conn.overflow and isinstance(msg, Reset | ModelCommand | ModelUpload | DriveCommand):
+            detail = (
+                f"refused: every slot of this kind ({self._slots_of(conn)}) is taken; Stop and "
+                "Status are answered, close an idle connection for the rest"
+            )
+            conn.send(session.send(self._refused_ack(msg, detail)))
         elif isinstance(msg, Reset):  # the session table admits it from the admin role only
             if self.ledger.running is not None:
                 conn.send(session.send(ResetAck(ok=False, detail="an action is running")))
@@ -500,11 +622,7 @@ class SlaveServer:
     async def _on_drive_command(self, conn: Connection, msg: DriveCommand) -> DriveCommandAck:
         """Home or zero a drive for the admin; never while a master is in control or an action
         runs (the master's frame would jump under it)."""
-        refuse = ""
-        if self.master is not None:
-            refuse = f"refused: a master is in control ({self.master.peer})"
-        elif self.ledger.running is not None:
-            refuse = "refused: an action is running"
+        refuse = self._control_refusal(time.monotonic())
         if refuse:
             return DriveCommandAck(action=msg.action, ok=False, detail=refuse)
         home = msg.action is DriveAction.HOME
@@ -530,12 +648,8 @@ class SlaveServer:
         """Model store requests (`rcs model`, `rcs calibrate`). The admin-role check is the
         server's authorisation's; here: never while a master is in control, and never while an
         action runs (the compensator is swapped between steps)."""
-        busy = ""
-        if self.master is not None:
-            busy = f"refused: a master is in control ({self.master.peer})"
-        elif self.ledger.running is not None:
-            busy = "refused: an action is running"
-        elif self.models is None:
+        busy = self._control_refusal(time.monotonic(), sessions=False)
+        if not busy and self.models is None:
             busy = "refused: this slave has no model administration"
         if isinstance(msg, ModelCommand):
             if busy and not (msg.action is ModelAction.QUERY and self.models is not None):
@@ -591,6 +705,57 @@ class SlaveServer:
             self._status_cache = cached
         return cached[1]
 
+    def _session_live_for_s(self, now: float) -> float:
+        """How much longer the ledger's master session may resume (0: it has lapsed, or a
+        master is connected)."""
+        left = self._master_left_at
+        if self.master is not None or left is None or self.ledger.session_id is None:
+            return 0.0
+        return max(0.0, left + self.deadman.timeout_s - now)
+
+    async def _hold_until_lapsed(self, conn: Connection) -> None:
+        """A new master session (a master restarted, `rcs jog`) is admitted only once the
+        previous one can no longer resume: until then its Hello is held, unanswered."""
+        while (wait_s := self._session_live_for_s(time.monotonic())) > 0:
+            if conn in self.pending:
+                self.pending.remove(conn)  # it said Hello: not an idle handshake
+            self.stats.hellos_held += 1
+            conn.log.info("hello_held", why="a master session may still resume", for_s=wait_s)
+            await asyncio.sleep(wait_s)
+
+    def _slots_of(self, conn: Connection) -> int:
+        return self.max_local if conn.transport == "unix" else self.max_monitors
+
+    def _admit_overflow(self, conn: Connection) -> None:
+        """An admin (or a local observer) past every slot is still admitted, for Stop and
+        Status only and with a short idle timeout; the oldest such connection goes when
+        there are too many."""
+        conn.overflow = True
+        self.stats.overflow_admitted += 1
+        self.overflow.append(conn)
+        while len(self.overflow) > self.max_overflow:
+            oldest = self.overflow.pop(0)
+            oldest.log.info("overflow_evicted", overflow=self.max_overflow, action="close")
+            oldest.abort()
+
+    def _refused_ack(
+        self, msg: Reset | ModelCommand | ModelUpload | DriveCommand, detail: str
+    ) -> ResetAck | ModelCommandAck | ModelUploadAck | DriveCommandAck:
+        """The refusal of an admin request, in its own ack type."""
+        if isinstance(msg, Reset):
+            return ResetAck(ok=False, detail=detail)
+        if isinstance(msg, ModelCommand):
+            return ModelCommandAck(
+                action=msg.action,
+                ok=False,
+                detail=detail,
+                active_model_id=self.executor.axes[Axis.TRANSLATION].compensator.model_id[:500],
+            )
+        if isinstance(msg, ModelUpload):
+            return ModelUploadAck(ok=False, detail=detail)
+        assert isinstance(msg, DriveCommand)
+        return DriveCommandAck(action=msg.action, ok=False, detail=detail)
+
     async def _on_hello(self, conn: Connection, event: HelloReceived) -> None:
         role = event.hello.role
         if ROLE_RANK[role] > ROLE_RANK[conn.ceiling]:
@@ -605,7 +770,14 @@ class SlaveServer:
         if takes_control and self.master is not None:
             self.stats.refused_busy += 1
             raise RemoteProtocolError(Reason.BUSY, f"a master is connected ({self.master.peer})")
-        if not takes_control and len(self.monitors) >= self.max_monitors:
+        if takes_control and event.session_id != self.ledger.session_id:
+            await self._hold_until_lapsed(conn)  # another master's session may still resume
+            if self.master is not None:
+                self.stats.refused_busy += 1
+                raise RemoteProtocolError(Reason.BUSY, f"a master resumed ({self.master.peer})")
+        pool = self.local if conn.transport == "unix" else self.monitors
+        full = not takes_control and len(pool) >= self._slots_of(conn)
+        if full and role is not Role.ADMIN and conn.transport != "unix":
             raise RemoteProtocolError(Reason.BUSY, "too many monitors")
         resumed = conn.session.admit()
         conn.role = role
@@ -618,8 +790,10 @@ class SlaveServer:
                 self.models.master_joined()
             if not resumed:
                 self.executor.new_master_session()
+        elif full:
+            self._admit_overflow(conn)
         else:
-            self.monitors.add(conn)
+            pool.add(conn)
         conn.log.info(
             "hello",
             role=role.name,
@@ -677,9 +851,18 @@ class SlaveServer:
 
     async def _execute(self, seq: int, action: Step | Clamp) -> StepAck | ClampAck:
         try:
-            if isinstance(action, Step):
-                return await self.executor.execute_step(action)
-            return await self.executor.execute_clamp(action)
+            async with asyncio.timeout(self.action_timeout_s):
+                if isinstance(action, Step):
+                    return await self.executor.execute_step(action)
+                return await self.executor.execute_clamp(action)
+        except TimeoutError:  # the watchdog: an action never stays running
+            self.stats.watchdog_failed += 1
+            log.error("action_hung", seq=seq, after_s=self.action_timeout_s, action="halt, fail")
+            self._drop_queued("watchdog")
+            await self.executor.halt("watchdog: action hung")
+            return self.executor.internal_error_ack(
+                action, f"did not complete within {self.action_timeout_s:g} s (watchdog)"
+            )
         except Exception as exc:  # a bug must still answer the master and stop the robot
             log.exception("action_crashed", seq=seq)
             self._drop_queued("internal error")

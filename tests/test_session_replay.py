@@ -259,9 +259,13 @@ def test_the_ledger_remembers_a_bounded_number_of_sessions() -> None:
 def test_a_flood_behind_an_unanswered_hello_is_refused() -> None:
     slave = SlaveSession(StepLedger())
     beats = b"".join(encode_frame(Heartbeat(sent_ns=i), session_id=X) for i in range(2000))
+    events = slave.receive_data(encode_frame(Hello(), session_id=X) + beats)
+    # the Hello before the flood is not lost; the connection is in ERROR and says so next
+    assert [type(e).__name__ for e in events] == ["HelloReceived"]
+    assert slave.state is State.ERROR
     with pytest.raises(RemoteProtocolError) as info:
-        slave.receive_data(encode_frame(Hello(), session_id=X) + beats)
-    assert info.value.reason is Reason.BAD_STATE and slave.state is State.ERROR
+        slave.receive_data(b"")
+    assert info.value.reason is Reason.BAD_STATE
 
 
 # ---- over real sockets ---------------------------------------------------------------------

@@ -5,18 +5,36 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import socket
 import ssl
+from collections.abc import Iterable
 
 from firmware_shims.daemon.config import TlsConfig
 
 
 def is_loopback(host: str) -> bool:
-    if host in ("localhost", ""):
+    """A loopback address or `localhost`; never the empty host (it means every interface)."""
+    if host == "localhost":
         return True
     try:
-        return ipaddress.ip_address(host).is_loopback
+        addr = ipaddress.ip_address(host.split("%", 1)[0])
     except ValueError:
         return False
+    if isinstance(addr, ipaddress.IPv6Address) and addr.ipv4_mapped is not None:
+        addr = addr.ipv4_mapped
+    return addr.is_loopback
+
+
+def require_loopback_bound(what: str, sockets: Iterable[socket.socket]) -> None:
+    """Plaintext listens only on loopback: checked on what each bound socket reports, not on
+    the configured host (a name can resolve anywhere). Raises OSError naming the address."""
+    for sock in sockets:
+        address = str(sock.getsockname()[0])
+        if not is_loopback(address):
+            raise OSError(
+                f"refusing plaintext: {what} is bound to {address or 'every interface'}, not "
+                "loopback; use 127.0.0.1 or ::1, or configure [link.tls]"
+            )
 
 
 def _mutual_context(protocol: int, tls: TlsConfig) -> ssl.SSLContext:
@@ -72,8 +90,10 @@ def require_tls_off_loopback(host: str, tls: TlsConfig | None, plaintext: bool =
     if tls is not None:
         return
     if not is_loopback(host):
+        where = repr(host) + (" (every interface)" if host in ("", "0.0.0.0", "::") else "")
         raise ValueError(
-            f"refusing plaintext on {host}: configure [link.tls] (mutual TLS) off loopback"
+            f"refusing plaintext on {where}: plaintext is for a loopback address only "
+            "(127.0.0.1, ::1); configure [link.tls] (mutual TLS) off loopback"
         )
     if not plaintext:
         raise ValueError(
@@ -86,12 +106,27 @@ def require_tls_off_loopback(host: str, tls: TlsConfig | None, plaintext: bool =
 CERT_ROLES = ("master", "monitor", "admin")
 
 
+class AmbiguousRole(ValueError):
+    """A certificate names more than one role: refused, whatever the order of its OUs."""
+
+
 def peer_role(cert: dict | None) -> str | None:
-    """The role the peer's certificate names (subject OU = master, monitor or admin)."""
+    """The one role the peer's certificate names (a subject OU of master, monitor or admin;
+    other OUs, e.g. a department, are ignored). None when it names none; `AmbiguousRole` when
+    it names several, since a role must never depend on the order of the OUs."""
     if not cert:
         return None
-    for rdn in cert.get("subject", ()):
-        for key, value in rdn:
-            if key == "organizationalUnitName" and str(value).lower() in CERT_ROLES:
-                return str(value).lower()
-    return None
+    roles = sorted(
+        {
+            str(value).lower()
+            for rdn in cert.get("subject", ())
+            for key, value in rdn
+            if key == "organizationalUnitName" and str(value).lower() in CERT_ROLES
+        }
+    )
+    if len(roles) > 1:
+        raise AmbiguousRole(
+            f"certificate names several roles ({', '.join('OU=' + r for r in roles)}): issue "
+            "it with exactly one role OU"
+        )
+    return roles[0] if roles else None

@@ -18,6 +18,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -81,6 +82,66 @@ def fit_json(value: Any, limit: int = DETAIL_JSON_MAX) -> str:
     return json.dumps({"omitted": "too long for one frame"})
 
 
+#: the validation set every model is run on before it may move anything: commanded steps
+#: (mm) of both signs from a fresh history, at a slow, a typical and a fast master speed
+VALIDATION_STEPS_MM = (-5.0, -2.0, -1.0, -0.5, -0.2, 0.2, 0.5, 1.0, 2.0, 5.0)
+VALIDATION_SPEEDS_MM_S = (1.0, 5.0, 20.0)
+VALIDATION_AT_POSITION_MM = 50.0
+#: a model that asks for the whole bound on more than this share of the set is refused
+AT_BOUND_MAX_SHARE = 0.25
+
+
+def validate_compensator(comp: Compensator, model_id: str) -> None:
+    """Run the model on the fixed validation set before it is stored or activated: every
+    correction it asks for (before the bound is applied) must be finite; it must not ask for
+    the full `max_correction_mm` (or more) on more than `AT_BOUND_MAX_SHARE` of the set, nor
+    for twice the command on that share of the steps of 1 mm or more — a model that does is
+    broken or hostile, and the bound would only hide it. Raises ValueError in one line; the
+    compensator's state is reset afterwards."""
+    solve = getattr(comp, "solve", None)
+    bound = getattr(comp, "max_correction_mm", None)
+    if solve is None or bound is None:
+        return  # no model (identity, feedback only): nothing to run
+    from protocol.messages import Axis
+    from slave_daemon.compensation import StepContext
+
+    at = VALIDATION_AT_POSITION_MM
+    corrections: list[float] = []
+    commands: list[float] = []
+    try:
+        for cmd in VALIDATION_STEPS_MM:
+            for speed in VALIDATION_SPEEDS_MM_S:
+                v = math.copysign(speed, cmd)
+                ctx = StepContext(Axis.TRANSLATION, cmd, at + cmd, v, at, at)
+                corrections.append(float(solve(ctx, cmd)) - cmd)
+                commands.append(cmd)
+    except Exception as exc:  # a model that cannot even run is refused, not crashed on
+        raise ValueError(f"model {model_id} fails on the validation set: {exc}") from exc
+    finally:
+        comp.reset()
+    n = len(corrections)
+    bad = sum(not math.isfinite(c) for c in corrections)
+    if bad:
+        raise ValueError(
+            f"model {model_id} gives a non-finite correction on {bad} of {n} validation inputs"
+        )
+    at_bound = sum(abs(c) >= bound * (1 - 1e-6) for c in corrections) if bound > 0 else 0
+    if at_bound > AT_BOUND_MAX_SHARE * n:
+        worst = max(corrections, key=abs)
+        raise ValueError(
+            f"model {model_id} asks for the full max_correction_mm ({bound:g} mm) or more on "
+            f"{at_bound} of {n} validation inputs (up to {worst:+.3g} mm): refused"
+        )
+    large = [(c, cmd) for c, cmd in zip(corrections, commands, strict=True) if abs(cmd) >= 1.0]
+    doubled = sum(abs(c) >= abs(cmd) for c, cmd in large)
+    if doubled > AT_BOUND_MAX_SHARE * len(large):
+        raise ValueError(
+            f"model {model_id} asks for at least twice the command on {doubled} of "
+            f"{len(large)} validation steps of 1 mm or more (it predicts the carriage barely "
+            "moves): refused"
+        )
+
+
 class ModelAdmin:
     """Owns the translation runner's compensator. `runner` is the executor's AxisRunner."""
 
@@ -138,9 +199,11 @@ class ModelAdmin:
         path = self.store.verified_path(model_id)
         build = build_with_plant if is_plant_id(model_id) else build_with_model
         try:
-            return build(self.config, str(path))
+            comp = build(self.config, str(path))
+            validate_compensator(comp, model_id)
         except ValueError as exc:
             raise StoreError(str(exc)) from exc
+        return comp
 
     def _build(self, stored_id: str) -> Compensator:
         return self._build_stored(stored_id) if stored_id else build_compensator(self.config)
@@ -258,6 +321,12 @@ class ModelAdmin:
             store = self._usable_store()
         except StoreError as exc:
             return ModelUploadAck(ok=False, detail=str(exc)[:500])
+        try:
+            store.check_id(msg.model_id)
+        except StoreError as exc:
+            self._upload = None
+            log.warning("model_upload_refused", error=str(exc))
+            return ModelUploadAck(ok=False, detail=f"{exc}; nothing written"[:500])
         up = self._upload
         fresh = up is None or up["id"] != msg.model_id or bool(up["data"])
         if msg.offset == 0 and (not msg.chunk_b64 or fresh):
@@ -307,19 +376,23 @@ class ModelAdmin:
         log.info("model_stored", model_id=up["id"], size_bytes=got)
         return ModelUploadAck(ok=True, received_bytes=got, stored=True, detail=f"stored {up['id']}")
 
-    @staticmethod
-    def _check_artefact(data: bytes, model_id: str) -> dict[str, Any]:
-        """Load it as the slave would (format, content id, features); its training summary."""
-        if is_plant_id(model_id):
-            return ModelAdmin._check_plant(data, model_id)
-        from slave_daemon.compensation.onnx import OnnxModel
-
+    def _check_artefact(self, data: bytes, model_id: str) -> dict[str, Any]:
+        """Load it as the slave would (format, content id, features), run it on the
+        validation set (`validate_compensator`); its training summary. The file goes to a
+        private temporary directory under a fixed name, never under the id."""
+        plant = is_plant_id(model_id)
+        summary = self._check_plant(data, model_id) if plant else {}
         with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / f"{model_id}.onnx"
+            path = Path(tmp) / ("model.plant" if plant else "model.onnx")
             path.write_bytes(data)
-            model = OnnxModel(path)
-        if model.model_id != model_id:
-            raise ValueError(f"the file's model id is {model.model_id}, not {model_id}")
+            comp = (build_with_plant if plant else build_with_model)(self.config, str(path))
+            predictor = getattr(comp, "predictor", None)
+            model = getattr(predictor, "model", None)
+            if model is not None and model.model_id != model_id:
+                raise ValueError(f"the file's model id is {model.model_id}, not {model_id}")
+            validate_compensator(comp, model_id)
+        if model is None:
+            return summary
         t = model.training
         return {
             "training": {

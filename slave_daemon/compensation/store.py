@@ -143,9 +143,15 @@ class ModelStore:
         return hist[-2] if len(hist) >= 2 else ""
 
     # -- models --------------------------------------------------------------------------------
+    def check_id(self, model_id: str) -> None:
+        """Refuse anything but a model id (a path, `..`, a newline): files are named by ids
+        only, so nothing is ever written outside the store."""
+        if not _ID_RE.fullmatch(model_id):
+            shown = model_id if len(model_id) <= 60 else model_id[:57] + "..."
+            raise self._error(f"{shown!r} is not a model id (<gru|lstm|plant>-<12 hex digits>)")
+
     def path(self, model_id: str) -> Path:
-        if not _ID_RE.match(model_id):
-            raise self._error(f"{model_id!r} is not a model id (<gru|lstm|plant>-<12 hex digits>)")
+        self.check_id(model_id)
         return self.models_dir / f"{model_id}.{'plant' if is_plant_id(model_id) else 'onnx'}"
 
     def has(self, model_id: str) -> bool:
