@@ -219,6 +219,16 @@ async def test_the_watchdog_fails_an_action_nothing_executes() -> None:
 
 
 # ---- Stop always gets through --------------------------------------------------------------
+async def _admin(path: str, session_id: int) -> RawClient:
+    """An admin connection on the admin socket, admitted."""
+    admin = RawClient(session_id)
+    admin.session = MasterSession(session_id, role=Role.ADMIN)
+    admin.reader, admin.writer = await asyncio.open_unix_connection(path)
+    admin.writer.write(admin.session.connect())
+    assert isinstance((await admin.frames())[0].message, HelloAck)
+    return admin
+
+
 def _rcs(*argv: str) -> tuple[int, str]:
     out, err = io.StringIO(), io.StringIO()
     with redirect_stdout(out), redirect_stderr(err):
@@ -236,11 +246,7 @@ async def test_stop_reset_and_status_answer_under_monitor_and_admin_floods() -> 
             assert isinstance(await mon.connect(server.port, Role.MONITOR), HelloAck)
             holders.append(mon)
         for i in range(4):  # idle admins on the admin socket
-            admin = RawClient(0x200 + i)
-            admin.session = MasterSession(0x200 + i, role=Role.ADMIN)
-            admin.reader, admin.writer = await asyncio.open_unix_connection(sock)
-            admin.writer.write(admin.session.connect())
-            assert isinstance((await admin.frames())[0].message, HelloAck)
+            admin = await _admin(sock, 0x200 + i)
             holders.append(admin)
         for argv in (("stop", "--socket", sock), ("reset", "--socket", sock)):
             code, text = await asyncio.to_thread(_rcs, *argv)
@@ -262,11 +268,7 @@ async def test_an_admin_past_every_slot_gets_stop_and_status_only() -> None:
     server, _ = await make_server()
     server.max_local = 0  # every admin-socket slot taken
     try:
-        admin = RawClient(0x400)
-        admin.session = MasterSession(0x400, role=Role.ADMIN)
-        admin.reader, admin.writer = await asyncio.open_unix_connection(str(server.admin_socket))
-        admin.writer.write(admin.session.connect())
-        assert isinstance((await admin.frames())[0].message, HelloAck)
+        admin = await _admin(str(server.admin_socket), 0x400)
         assert isinstance(await admin.request(StatusRequest(), Status), Status)
         ack = await admin.request(
             DriveCommand(axis=Axis.TRANSLATION, action=DriveAction.ZERO), DriveCommandAck
@@ -283,11 +285,7 @@ async def test_idle_admin_and_monitor_connections_time_out() -> None:
     try:
         mon = RawClient(0x500)
         assert isinstance(await mon.connect(server.port, Role.MONITOR), HelloAck)
-        admin = RawClient(0x501)
-        admin.session = MasterSession(0x501, role=Role.ADMIN)
-        admin.reader, admin.writer = await asyncio.open_unix_connection(str(server.admin_socket))
-        admin.writer.write(admin.session.connect())
-        assert isinstance((await admin.frames())[0].message, HelloAck)
+        admin = await _admin(str(server.admin_socket), 0x501)
         for conn in (mon, admin):
             assert await asyncio.wait_for(conn.reader.read(), 3.0) == b""  # closed
         assert server.stats.idle_closed == 2 and not server.monitors and not server.local
@@ -311,11 +309,7 @@ async def test_zero_during_a_master_outage_is_refused_until_the_session_lapses()
         (said,) = [ln for ln in text.splitlines() if ln.startswith("rcs zero:")]
         assert code != 0 and "master session is live" in said, text
         await asyncio.sleep(server.deadman.timeout_s)
-        admin = RawClient(0x600)
-        admin.session = MasterSession(0x600, role=Role.ADMIN)
-        admin.reader, admin.writer = await asyncio.open_unix_connection(str(server.admin_socket))
-        admin.writer.write(admin.session.connect())
-        await admin.frames()
+        admin = await _admin(str(server.admin_socket), 0x600)
         ack = await admin.request(zero, DriveCommandAck)
         # lapsed: the request reaches the drive (the simulated one cannot zero, and says so)
         assert "refused" not in ack.detail and "cannot be zeroed" in ack.detail, ack.detail

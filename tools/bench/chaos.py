@@ -10,11 +10,14 @@ from pathlib import Path
 from typing import Any
 
 from tools.bench import BenchResult
-from tools.chaos import scenarios
+from tools.chaos import safety, scenarios
 from tools.chaos.fuzz import fuzz
 
 NAME = "chaos"
-DESCRIPTION = "link cuts (windows 1, 2), kill -9, lock-out, replay, flood, fuzz, soak, with targets"
+DESCRIPTION = (
+    "link cuts (windows 1, 2), kill -9, lock-out, replay, flood, fuzz, soak, plaintext on a "
+    "wildcard, wedge, e-stop under floods, zero in an outage, upload attacks, with targets"
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kills", type=int, default=10, help="kill -9 of the slave")
     parser.add_argument("--fuzz-frames", type=int, default=1_000_000, help="fuzzed frames")
     parser.add_argument("--soak-runs", type=int, default=20, help="loopback runs in the soak")
+    parser.add_argument(
+        "--flood-pairs", type=int, default=5, help="quiet/flood run pairs of the monitor flood"
+    )
+    parser.add_argument("--stops", type=int, default=20, help="e-stops sent under the floods")
     parser.add_argument(
         "--only", default="", help=f"comma-separated scenarios to run, of {', '.join(SCENARIOS)}"
     )
@@ -42,6 +49,11 @@ SCENARIOS = (
     "flood",
     "fuzz",
     "soak",
+    "plaintext",
+    "wedge",
+    "estop-flood",
+    "zero-outage",
+    "upload",
 )
 
 
@@ -206,11 +218,13 @@ def run(args: argparse.Namespace) -> BenchResult:
                 _row("replay of session X after Y", "moves", r["moves"], "0", r["moves"] == 0)
             )
         if want("flood"):
-            r = figures["flood"] = scenarios.monitor_flood(work / "flood")
+            r = figures["flood"] = scenarios.monitor_flood(work / "flood", pairs=args.flood_pairs)
             rows += [
                 _row(
                     "monitor flood (4)",
-                    "step overhead p99 flood / quiet",
+                    f"step overhead p99 flood / quiet, {r['pairs']} pairs pooled "
+                    f"({r['steps_quiet']} / {r['steps_flood']} steps; per pair "
+                    f"{' '.join(f'{x:.2f}' for x in r['ratio_p99_pairs'])})",
                     round(r["ratio_p99"], 3),
                     "<= 1.5",
                     r["ratio_p99"] <= 1.5,
@@ -275,9 +289,96 @@ def run(args: argparse.Namespace) -> BenchResult:
                     r["master_peak_rss_kib_last"] <= r["master_peak_rss_kib_first"] + 4096,
                 ),
             ]
+        rows += _safety_rows(work, args, want, figures)
     return BenchResult(
         NAME,
         rows,
         figures=figures,
         notes=["targets: issue 9 (link safety); timing rows depend on the machine"],
     )
+
+
+def _safety_rows(
+    work: Path, args: argparse.Namespace, want: Any, figures: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """The second safety pass: plaintext on a wildcard, the wedge, the e-stop under floods,
+    zero during an outage, upload attacks."""
+    rows: list[dict[str, Any]] = []
+    lt = scenarios.LINK_TIMEOUT_S
+    if want("plaintext"):
+        r = figures["plaintext"] = safety.plaintext_wildcard(work / "plaintext")
+        rows.append(
+            _row(
+                "plaintext on '' and 0.0.0.0",
+                "refused in one line / started listening",
+                f"{r['refused']}/{len(r['hosts'])} / {r['started']}",
+                f"{len(r['hosts'])}/{len(r['hosts'])} / 0",
+                r["refused"] == len(r["hosts"]) and r["started"] == 0,
+            )
+        )
+    if want("wedge"):
+        r = figures["wedge"] = safety.wedge(work / "wedge", rounds=5)
+        rows += [
+            _row(
+                "Step + violation in one write",
+                f"wedged slaves ({', '.join(r['violations'])}, x5)",
+                f"{r['wedged']}/{r['tries']}",
+                "0",
+                r["wedged"] == 0,
+            ),
+            _row(
+                "Step + violation in one write",
+                "to a new master admitted, worst (s)",
+                round(r["recovered_worst_s"], 3),
+                f"<= link timeout {lt} + 1",
+                r["recovered_worst_s"] <= lt + 1.0,
+            ),
+        ]
+    if want("estop-flood"):
+        r = figures["estop_flood"] = safety.estop_flood(work / "estop", stops=args.stops)
+        rows += [
+            _row(
+                "e-stop, 4 monitors flooding + 4 idle admins",
+                "stop / reset / status answered",
+                f"{r['stops_answered']} / {r['resets_answered']} / {r['statuses_answered']}",
+                f"{r['stops']} each",
+                r["stops_answered"] == r["resets_answered"] == r["statuses_answered"] == r["stops"],
+            ),
+            _row(
+                "e-stop, 4 monitors flooding + 4 idle admins",
+                "stop latency p50 / max (ms, request to the slave's stop)",
+                f"{r['stop_latency_ms_p50']:.1f} / {r['stop_latency_ms_max']:.1f}",
+                "max <= 100",
+                r["stop_latency_ms_max"] <= 100.0,
+            ),
+        ]
+    if want("zero-outage"):
+        r = figures["zero_outage"] = safety.zero_outage(work / "zero")
+        rows.append(
+            _row(
+                "rcs zero during a master outage",
+                "refused while the session may resume",
+                f"{r['refused']}/{r['tries']}",
+                f"{r['tries']}/{r['tries']}",
+                r["refused"] == r["tries"],
+            )
+        )
+    if want("upload"):
+        r = figures["upload"] = safety.upload_attacks(work / "upload")
+        rows += [
+            _row(
+                "upload: id ../x, /abs, id/../../x",
+                "refused / files written outside the store",
+                f"{r['traversal_refused']}/{r['traversal_ids']} / {r['files_outside_store']}",
+                f"{r['traversal_ids']}/{r['traversal_ids']} / 0",
+                r["traversal_refused"] == r["traversal_ids"] and r["files_outside_store"] == 0,
+            ),
+            _row(
+                "upload: hostile model (predicts no motion)",
+                "stored",
+                r["hostile_stored"],
+                "False (refused by the validation set)",
+                not r["hostile_stored"],
+            ),
+        ]
+    return rows

@@ -499,96 +499,110 @@ def _frame_names(data: bytes) -> list[str]:
 
 
 # -- monitor flood -----------------------------------------------------------------------------
+async def flood_status(port: int, stop: list[bool], counts: dict[str, int]) -> None:
+    """One monitor asking for status as fast as it can until `stop[0]`; cut off, it
+    reconnects. Counts requests `sent`, frames `answered` and connections `cut`."""
+    from protocol import ClientSession
+
+    while not stop[0]:
+        session = ClientSession(random.getrandbits(32), role=Role.MONITOR)
+        try:
+            reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        except OSError:
+            await asyncio.sleep(0.01)
+            continue
+        writer.write(session.connect())
+        try:
+            data = await asyncio.wait_for(reader.read(65536), 5.0)
+            session.receive_data(data)
+            while not stop[0] and not writer.is_closing() and not reader.at_eof():
+                for _ in range(50):
+                    writer.write(session.send(StatusRequest()))
+                    counts["sent"] += 1
+                await writer.drain()
+                data = await asyncio.wait_for(reader.read(65536), 1.0)
+                if not data:
+                    break
+                counts["answered"] += data.count(b"\xca\x7e")
+        except (OSError, TimeoutError, ProtocolError):
+            pass
+        finally:
+            counts["cut"] += 1
+            writer.close()
+
+
 def monitor_flood(
-    workdir: Path, *, monitors: int = 4, distance_mm: float = 60.0, step_mm: float = 2.0
+    workdir: Path,
+    *,
+    monitors: int = 4,
+    distance_mm: float = 60.0,
+    step_mm: float = 2.0,
+    pairs: int = 1,
 ) -> dict[str, Any]:
-    """Step round trips with `monitors` monitors flooding StatusRequest, against a quiet run."""
+    """Step round trips with `monitors` monitors flooding StatusRequest, against quiet runs:
+    `pairs` quiet/flood pairs back to back on one slave (a quiet run alone spreads by several
+    times between runs on a shared machine, so the ratio is paired, then pooled over pairs)."""
     with Harness(workdir) as h:
         _slave, port = h.slave(_slave_sets(time_scale=5.0))
-        quiet = h.master(
-            _master_sets(
-                port,
-                workdir / "quiet.csv",
-                distance_mm=distance_mm,
-                step_mm=step_mm,
-                time_scale=5.0,
-            ),
-            name="master-quiet",
-        )
-        quiet_code = quiet.wait(120.0)
-        sent = [0]
-        answered = [0]
-        stop = [False]
+        counts = {"sent": 0, "answered": 0, "cut": 0}
+        codes: list[tuple[int, int]] = []
 
-        cut = [0]
-
-        async def flood_one() -> None:
-            """One monitor asking for status as fast as it can; cut off, it reconnects."""
-            from protocol import ClientSession
-
-            while not stop[0]:
-                session = ClientSession(random.getrandbits(32), role=Role.MONITOR)
-                try:
-                    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-                except OSError:
-                    await asyncio.sleep(0.01)
-                    continue
-                writer.write(session.connect())
-                try:
-                    data = await asyncio.wait_for(reader.read(65536), 5.0)
-                    session.receive_data(data)
-                    while not stop[0] and not writer.is_closing() and not reader.at_eof():
-                        for _ in range(50):
-                            writer.write(session.send(StatusRequest()))
-                            sent[0] += 1
-                        await writer.drain()
-                        data = await asyncio.wait_for(reader.read(65536), 1.0)
-                        if not data:
-                            break
-                        answered[0] += data.count(b"\xca\x7e")
-                except (OSError, TimeoutError, ProtocolError):
-                    pass
-                finally:
-                    cut[0] += 1
-                    writer.close()
-
-        async def flood() -> int:
-            tasks = [asyncio.create_task(flood_one()) for _ in range(monitors)]
-            loud = h.master(
+        def run_master(name: str, sign: float) -> Any:
+            return h.master(
                 _master_sets(
                     port,
-                    workdir / "loud.csv",
-                    distance_mm=-distance_mm,
+                    workdir / f"{name}.csv",
+                    distance_mm=sign * distance_mm,
                     step_mm=step_mm,
                     time_scale=5.0,
                 ),
-                name="master-loud",
+                name=f"master-{name}",
             )
+
+        async def flood(name: str) -> int:
+            stop = [False]
+            tasks = [asyncio.create_task(flood_status(port, stop, counts)) for _ in range(monitors)]
+            loud = run_master(name, -1.0)
             while loud.alive():
                 await asyncio.sleep(0.05)
             stop[0] = True
             await asyncio.gather(*tasks, return_exceptions=True)
             return loud.wait(5.0)
 
-        loud_code = asyncio.run(flood())
+        quiet_all: list[np.ndarray] = []
+        loud_all: list[np.ndarray] = []
+        pair_ratios: list[float] = []
+        for i in range(pairs):
+            quiet_code = run_master(f"quiet-{i}", 1.0).wait(120.0)
+            loud_code = asyncio.run(flood(f"loud-{i}"))
+            codes.append((quiet_code, loud_code))
+            q = read_steplog(workdir / f"quiet-{i}.csv")
+            lo = read_steplog(workdir / f"loud-{i}.csv")
+            quiet_all.append(q["rtt_ms"] - q["move_ms"])
+            loud_all.append(lo["rtt_ms"] - lo["move_ms"])
+            p99_pair_q = float(np.percentile(quiet_all[-1], 99))
+            p99_pair_l = float(np.percentile(loud_all[-1], 99))
+            pair_ratios.append(p99_pair_l / p99_pair_q if p99_pair_q > 0 else math.inf)
         st = status(port)
-        q = read_steplog(workdir / "quiet.csv")
-        lo = read_steplog(workdir / "loud.csv")
-        p99_q = float(np.percentile(q["rtt_ms"] - q["move_ms"], 99))
-        p99_l = float(np.percentile(lo["rtt_ms"] - lo["move_ms"], 99))
+        quiet, loud = np.concatenate(quiet_all), np.concatenate(loud_all)
+        p99_q = float(np.percentile(quiet, 99))
+        p99_l = float(np.percentile(loud, 99))
         return {
-            "quiet_exit": quiet_code,
-            "flood_exit": loud_code,
+            "quiet_exit": max(c[0] for c in codes),
+            "flood_exit": max(c[1] for c in codes),
+            "pairs": pairs,
             "quiet_overhead_p99_ms": p99_q,
             "flood_overhead_p99_ms": p99_l,
             "ratio_p99": p99_l / p99_q if p99_q > 0 else math.inf,
-            "requests_sent": sent[0],
-            "frames_answered": answered[0],
-            "flood_connections": cut[0],
+            "ratio_p99_pairs": pair_ratios,
+            "ratio_p99_median": float(np.median(pair_ratios)),
+            "requests_sent": counts["sent"],
+            "frames_answered": counts["answered"],
+            "flood_connections": counts["cut"],
             "drive_faults": st["steps_fault"],
             "fault": st["state"] == "fault",
-            "steps_quiet": int(q["cmd_mm"].size),
-            "steps_flood": int(lo["cmd_mm"].size),
+            "steps_quiet": int(quiet.size),
+            "steps_flood": int(loud.size),
         }
 
 
