@@ -20,8 +20,10 @@ import pytest
 from test_model_store import cmd, make_admin, one_line, upload
 from test_slave_server import RawClient, make_server
 
+from firmware_shims.daemon.config import TlsConfig
 from firmware_shims.daemon.tls import (
     AmbiguousRole,
+    client_ssl_context,
     is_loopback,
     peer_role,
     require_tls_off_loopback,
@@ -405,3 +407,72 @@ def test_a_model_with_non_finite_outputs_is_refused_and_the_shipped_one_passes()
     with pytest.raises(ValueError) as info:
         validate_compensator(comp, "nan-test")
     one_line(str(info.value), "non-finite", "validation inputs")
+
+
+def _two_ou_cert(tmp: Path, ca: object, ous: tuple[str, ...]) -> TlsConfig:
+    """A client certificate signed by `ca` (a trustme CA) whose subject has several OUs, in the
+    given order (trustme itself issues one)."""
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name(
+        [x509.NameAttribute(NameOID.COMMON_NAME, "rcs-master")]
+        + [x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, ou) for ou in ous]
+    )
+    now = datetime.datetime.now(datetime.UTC)
+    ca_cert, ca_key = ca._certificate, ca._private_key  # type: ignore[attr-defined]
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(hours=1))
+        .not_valid_after(now + datetime.timedelta(hours=1))
+        .add_extension(x509.SubjectAlternativeName([x509.DNSName("rcs-master")]), False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    pem = tmp / "two-ou.pem"
+    pem.write_bytes(
+        key.private_bytes(
+            serialization.Encoding.PEM,
+            serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption(),
+        )
+        + cert.public_bytes(serialization.Encoding.PEM)
+    )
+    return TlsConfig(
+        cert_file=str(pem), key_file=str(pem), ca_file=str(tmp / "ca.pem"), peer_name="rcs-slave"
+    )
+
+
+@pytest.mark.parametrize("ous", [("monitor", "admin"), ("admin", "monitor")])
+async def test_a_certificate_naming_two_roles_is_refused_over_tls(
+    tmp_path: Path, ous: tuple[str, ...]
+) -> None:
+    import trustme
+    from test_tls_and_units import _slave, _tls
+
+    ca = trustme.CA()
+    slave = await _slave(_tls(tmp_path, ca, "rcs-slave", peer="rcs-master"))
+    try:
+        tls = _two_ou_cert(tmp_path, ca, ous)
+        c = RawClient()
+        c.reader, c.writer = await asyncio.open_connection(
+            "127.0.0.1",
+            slave.server.port,
+            ssl=client_ssl_context(tls),
+            server_hostname="rcs-slave",
+        )
+        c.writer.write(c.session.connect())
+        (frame,) = await c.frames()
+        assert isinstance(frame.message, Error) and frame.message.reason is Reason.UNAUTHORISED
+        one_line(frame.message.detail, "several roles", "OU=admin", "OU=monitor")
+        c.close()
+    finally:
+        await slave.close()

@@ -218,7 +218,9 @@ def run(args: argparse.Namespace) -> BenchResult:
                 _row("replay of session X after Y", "moves", r["moves"], "0", r["moves"] == 0)
             )
         if want("flood"):
-            r = figures["flood"] = scenarios.monitor_flood(work / "flood", pairs=args.flood_pairs)
+            r = figures["flood"] = scenarios.monitor_flood(
+                work / "flood", step_mm=0.5, pairs=args.flood_pairs
+            )
             rows += [
                 _row(
                     "monitor flood (4)",

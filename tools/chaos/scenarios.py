@@ -19,7 +19,7 @@ from protocol import encode_frame
 from protocol.errors import ProtocolError
 from protocol.messages import Hello, Role, StatusRequest, Step
 from protocol.steplog import read_steplog
-from tools.chaos.harness import Harness, event_time, wait_until
+from tools.chaos.harness import Harness, HarnessError, event_time, wait_until
 from tools.chaos.proxy import (
     CUT_MODES,
     LOOKAHEAD_MODES,
@@ -578,6 +578,11 @@ def monitor_flood(
             codes.append((quiet_code, loud_code))
             q = read_steplog(workdir / f"quiet-{i}.csv")
             lo = read_steplog(workdir / f"loud-{i}.csv")
+            if "rtt_ms" not in q or "rtt_ms" not in lo:  # a run that logged no step
+                raise HarnessError(
+                    f"monitor flood pair {i}: a master logged no step (exits quiet "
+                    f"{quiet_code}, flood {loud_code}; logs in {workdir})"
+                )
             quiet_all.append(q["rtt_ms"] - q["move_ms"])
             loud_all.append(lo["rtt_ms"] - lo["move_ms"])
             p99_pair_q = float(np.percentile(quiet_all[-1], 99))
