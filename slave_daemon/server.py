@@ -774,7 +774,9 @@ class SlaveServer:
             await self._hold_until_lapsed(conn)  # another master's session may still resume
             if self.master is not None:
                 self.stats.refused_busy += 1
-                raise RemoteProtocolError(Reason.BUSY, f"a master resumed ({self.master.peer})")
+                raise RemoteProtocolError(
+                    Reason.BUSY, f"a master is connected ({self.master.peer})"
+                )
         pool = self.local if conn.transport == "unix" else self.monitors
         full = not takes_control and len(pool) >= self._slots_of(conn)
         if full and role is not Role.ADMIN and conn.transport != "unix":

@@ -219,7 +219,7 @@ def run(args: argparse.Namespace) -> BenchResult:
             )
         if want("flood"):
             r = figures["flood"] = scenarios.monitor_flood(
-                work / "flood", step_mm=0.5, pairs=args.flood_pairs
+                work / "flood", distance_mm=100.0, step_mm=1.0, pairs=args.flood_pairs
             )
             rows += [
                 _row(

@@ -576,13 +576,13 @@ def monitor_flood(
             quiet_code = run_master(f"quiet-{i}", 1.0).wait(120.0)
             loud_code = asyncio.run(flood(f"loud-{i}"))
             codes.append((quiet_code, loud_code))
-            q = read_steplog(workdir / f"quiet-{i}.csv")
-            lo = read_steplog(workdir / f"loud-{i}.csv")
-            if "rtt_ms" not in q or "rtt_ms" not in lo:  # a run that logged no step
+            logs = [workdir / f"quiet-{i}.csv", workdir / f"loud-{i}.csv"]
+            if not all(p.is_file() for p in logs):  # a master that never ran
                 raise HarnessError(
                     f"monitor flood pair {i}: a master logged no step (exits quiet "
-                    f"{quiet_code}, flood {loud_code}; logs in {workdir})"
+                    f"{quiet_code}, flood {loud_code}; its log is in {workdir})"
                 )
+            q, lo = (read_steplog(p) for p in logs)
             quiet_all.append(q["rtt_ms"] - q["move_ms"])
             loud_all.append(lo["rtt_ms"] - lo["move_ms"])
             p99_pair_q = float(np.percentile(quiet_all[-1], 99))
