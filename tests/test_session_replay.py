@@ -275,7 +275,7 @@ SCALE = 50.0
 async def start_slave() -> SlaveApp:
     app = SlaveApp(
         SlaveConfig(
-            link=LinkConfig(plaintext=True, port=0, link_timeout_s=2.0),
+            link=LinkConfig(plaintext=True, port=0, link_timeout_s=0.5),
             time_scale=SCALE,
             compensation=CompensationConfig(kind="none"),
         )
@@ -463,7 +463,7 @@ async def test_a_master_whose_id_was_retired_completes_its_run_under_a_new_id() 
             await peer.close()
             await asyncio.sleep(0.05)  # let the slave see the close before the next master
         cfg = MasterConfig(
-            link=LinkConfig(plaintext=True, port=app.server.port, link_timeout_s=2.0),
+            link=LinkConfig(plaintext=True, port=app.server.port, link_timeout_s=0.5),
             reconnect=ReconnectConfig(initial_s=0.02, give_up_after_s=10.0),
             time_scale=SCALE,
             exit_when_done=True,
