@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fuzz-frames", type=int, default=1_000_000, help="fuzzed frames")
     parser.add_argument("--soak-runs", type=int, default=20, help="loopback runs in the soak")
     parser.add_argument(
-        "--flood-pairs", type=int, default=5, help="quiet/flood run pairs of the monitor flood"
+        "--flood-runs", type=int, default=6, help="master runs of the interleaved monitor flood"
     )
     parser.add_argument("--stops", type=int, default=20, help="e-stops sent under the floods")
     parser.add_argument(
@@ -218,15 +218,15 @@ def run(args: argparse.Namespace) -> BenchResult:
                 _row("replay of session X after Y", "moves", r["moves"], "0", r["moves"] == 0)
             )
         if want("flood"):
-            r = figures["flood"] = scenarios.monitor_flood(
-                work / "flood", distance_mm=100.0, step_mm=1.0, pairs=args.flood_pairs
+            r = figures["flood"] = scenarios.monitor_flood_interleaved(
+                work / "flood", runs=args.flood_runs
             )
             rows += [
                 _row(
                     "monitor flood (4)",
-                    f"step overhead p99 flood / quiet, {r['pairs']} pairs pooled "
-                    f"({r['steps_quiet']} / {r['steps_flood']} steps; per pair "
-                    f"{' '.join(f'{x:.2f}' for x in r['ratio_p99_pairs'])})",
+                    f"step overhead p99 flood / quiet, paired step by step (on/off every 10 "
+                    f"steps; {r['steps_quiet']} / {r['steps_flood']} steps over {r['runs']} runs; "
+                    f"per run {' '.join(f'{x:.2f}' for x in r['ratio_p99_runs'])})",
                     round(r["ratio_p99"], 3),
                     "<= 1.5",
                     r["ratio_p99"] <= 1.5,

@@ -528,7 +528,7 @@ async def flood_status(port: int, stop: list[bool], counts: dict[str, int]) -> N
             pass
         finally:
             counts["cut"] += 1
-            writer.close()
+            writer.transport.abort()  # no backlog of requests left for the slave to read
 
 
 def monitor_flood(
@@ -608,6 +608,89 @@ def monitor_flood(
             "fault": st["state"] == "fault",
             "steps_quiet": int(quiet.size),
             "steps_flood": int(loud.size),
+        }
+
+
+def monitor_flood_interleaved(
+    workdir: Path, *, monitors: int = 4, runs: int = 4, steps: int = 90, block_steps: int = 10
+) -> dict[str, Any]:
+    """The flood's step overhead paired step by step: in each of `runs` master runs of
+    `steps` steps of 1 mm, the flood is switched on and off every `block_steps` steps
+    (watching the master's step log as it is written), so quiet and flooded steps meet the
+    same machine load; the first 3 steps of each block are left out (the switch itself), and
+    the first block (the connection's warm-up)."""
+    with Harness(workdir) as h:
+        _slave, port = h.slave(_slave_sets(time_scale=5.0))
+        counts = {"sent": 0, "answered": 0, "cut": 0}
+        quiet: list[float] = []
+        loud: list[float] = []
+        per_run: list[float] = []
+        codes: list[int] = []
+
+        async def one_run(i: int) -> None:
+            log = workdir / f"run-{i}.csv"
+            master = h.master(
+                _master_sets(
+                    port,
+                    log,
+                    distance_mm=(1.0 if i % 2 == 0 else -1.0) * steps,
+                    step_mm=1.0,
+                    time_scale=5.0,
+                ),
+                name=f"master-{i}",
+            )
+            stop = [True]
+            tasks: list[asyncio.Task] = []
+            while master.alive():
+                rows = max(0, len(log.read_bytes().splitlines()) - 1) if log.exists() else 0
+                on = (rows // block_steps) % 2 == 1
+                if on and not tasks:
+                    stop = [False]
+                    tasks = [
+                        asyncio.create_task(flood_status(port, stop, counts))
+                        for _ in range(monitors)
+                    ]
+                elif not on and tasks:
+                    stop[0] = True
+                    await asyncio.gather(*tasks, return_exceptions=True)
+                    tasks = []
+                await asyncio.sleep(0.005)
+            stop[0] = True
+            await asyncio.gather(*tasks, return_exceptions=True)
+            codes.append(master.wait(5.0))
+            cols = read_steplog(log) if log.exists() else {}
+            if "rtt_ms" not in cols:  # a master that executed no step
+                raise HarnessError(
+                    f"monitor flood run {i}: the master (exit {codes[-1]}) logged no step; "
+                    f"its log is in {workdir}"
+                )
+            overhead = np.asarray(cols["rtt_ms"] - cols["move_ms"], dtype=float)
+            idx = np.arange(overhead.size)
+            keep = (idx % block_steps >= 3) & (idx >= block_steps)  # not the warm-up block
+            flooded = (idx // block_steps) % 2 == 1
+            q, lo = overhead[keep & ~flooded], overhead[keep & flooded]
+            quiet.extend(q.tolist())
+            loud.extend(lo.tolist())
+            if q.size and lo.size:
+                per_run.append(float(np.percentile(lo, 99) / np.percentile(q, 99)))
+
+        for i in range(runs):
+            asyncio.run(one_run(i))
+        st = status(port)
+        p99_q = float(np.percentile(quiet, 99)) if quiet else math.inf
+        p99_l = float(np.percentile(loud, 99)) if loud else math.inf
+        return {
+            "exits": codes,
+            "runs": runs,
+            "quiet_overhead_p99_ms": p99_q,
+            "flood_overhead_p99_ms": p99_l,
+            "ratio_p99": p99_l / p99_q if p99_q > 0 else math.inf,
+            "ratio_p99_runs": per_run,
+            "steps_quiet": len(quiet),
+            "steps_flood": len(loud),
+            "requests_sent": counts["sent"],
+            "drive_faults": st["steps_fault"],
+            "fault": st["state"] == "fault",
         }
 
 
