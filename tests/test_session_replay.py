@@ -259,9 +259,13 @@ def test_the_ledger_remembers_a_bounded_number_of_sessions() -> None:
 def test_a_flood_behind_an_unanswered_hello_is_refused() -> None:
     slave = SlaveSession(StepLedger())
     beats = b"".join(encode_frame(Heartbeat(sent_ns=i), session_id=X) for i in range(2000))
+    events = slave.receive_data(encode_frame(Hello(), session_id=X) + beats)
+    # the Hello before the flood is not lost; the connection is in ERROR and says so next
+    assert [type(e).__name__ for e in events] == ["HelloReceived"]
+    assert slave.state is State.ERROR
     with pytest.raises(RemoteProtocolError) as info:
-        slave.receive_data(encode_frame(Hello(), session_id=X) + beats)
-    assert info.value.reason is Reason.BAD_STATE and slave.state is State.ERROR
+        slave.receive_data(b"")
+    assert info.value.reason is Reason.BAD_STATE
 
 
 # ---- over real sockets ---------------------------------------------------------------------
@@ -271,7 +275,7 @@ SCALE = 50.0
 async def start_slave() -> SlaveApp:
     app = SlaveApp(
         SlaveConfig(
-            link=LinkConfig(plaintext=True, port=0, link_timeout_s=2.0),
+            link=LinkConfig(plaintext=True, port=0, link_timeout_s=0.5),
             time_scale=SCALE,
             compensation=CompensationConfig(kind="none"),
         )
@@ -459,7 +463,7 @@ async def test_a_master_whose_id_was_retired_completes_its_run_under_a_new_id() 
             await peer.close()
             await asyncio.sleep(0.05)  # let the slave see the close before the next master
         cfg = MasterConfig(
-            link=LinkConfig(plaintext=True, port=app.server.port, link_timeout_s=2.0),
+            link=LinkConfig(plaintext=True, port=app.server.port, link_timeout_s=0.5),
             reconnect=ReconnectConfig(initial_s=0.02, give_up_after_s=10.0),
             time_scale=SCALE,
             exit_when_done=True,
