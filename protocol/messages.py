@@ -81,6 +81,10 @@ class AckReason(enum.IntEnum):
     MOVE_TIMEOUT = 25
     DRIVE_NOT_READY = 26
     CLAMP_FAULT = 27  # the tool clamp did not reach the commanded position
+    #: |measured − commanded position| past the axis's following-error limit (halted, latched)
+    FOLLOWING_ERROR = 28
+    #: the carriage was measured past a soft limit (halted, latched)
+    BEYOND_LIMIT = 29
     INTERNAL = 99
 
 
@@ -428,6 +432,7 @@ class ModelUploadAck(Message):
 class DriveAction(enum.IntEnum):
     HOME = 1  # the drive's own return to its home position (AZD-KD: ZHOME)
     ZERO = 2  # the present position becomes `position_mu` and the home (AZD-KD: P-PRESET)
+    HOME_PAST_LIMITS = 3  # HOME, allowed to end outside the soft limits (`rcs home --past-limits`)
 
 
 class DriveCommand(Message):

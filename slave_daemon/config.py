@@ -27,6 +27,10 @@ class AxisLimitsConfig(BaseModel):
     max_speed_mu_s: float = Field(gt=0.0, validation_alias=machine_units("max_speed", "_s"))
     #: a step may end this far past a limit (the carriage's position error band)
     limit_tolerance_mu: float = Field(ge=0.0, validation_alias=machine_units("limit_tolerance"))
+    #: |measured − commanded position| past which the slave halts and latches FOLLOWING_ERROR
+    following_error_mu: float = Field(
+        gt=0.0, allow_inf_nan=False, validation_alias=machine_units("following_error")
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> AxisLimitsConfig:
@@ -34,6 +38,8 @@ class AxisLimitsConfig(BaseModel):
             raise ValueError("min must be below max")
         if self.min_speed_mu_s > self.max_speed_mu_s:
             raise ValueError("min_speed must not exceed max_speed")
+        if self.following_error_mu > self.max_mu - self.min_mu:
+            raise ValueError("following_error must be within the soft-limit range (max − min)")
         return self
 
     def limits(self) -> AxisLimits:
@@ -44,12 +50,15 @@ class AxisLimitsConfig(BaseModel):
             min_speed_mu_s=self.min_speed_mu_s,
             max_speed_mu_s=self.max_speed_mu_s,
             tolerance_mu=self.limit_tolerance_mu,
+            following_error_mu=self.following_error_mu,
         )
 
 
 def translation_limits() -> AxisLimitsConfig:
     """The active stroke: the EAS4's 150 mm stroke less the 15 mm limit-sensor zones at both
-    ends, 120 mm active, one-to-one with the master's handle."""
+    ends, 120 mm active, one-to-one with the master's handle. The following-error limit (3 mm)
+    is docs/slave-hardware.md's "Following error": 3σ of the paper's noisiest plant (σ = 1 mm
+    per step), 30× the reference robot's compensated error, well short of the 15 mm zones."""
     return AxisLimitsConfig(
         min_mu=15.0,
         max_mu=135.0,
@@ -57,6 +66,7 @@ def translation_limits() -> AxisLimitsConfig:
         min_speed_mu_s=0.5,
         max_speed_mu_s=50.0,
         limit_tolerance_mu=0.5,
+        following_error_mu=3.0,
     )
 
 
@@ -68,6 +78,7 @@ def rotation_limits() -> AxisLimitsConfig:
         min_speed_mu_s=1.0,
         max_speed_mu_s=360.0,
         limit_tolerance_mu=1.0,
+        following_error_mu=10.0,
     )
 
 

@@ -38,11 +38,32 @@ class AxisLimits:
     #: how far past a soft limit a step may be expected to end: the carriage's own position
     #: error band, so that a stroke planned to end exactly on the limit is not refused
     tolerance_mu: float = 0.5
+    #: the largest |measured − commanded position| (the following error) before the slave
+    #: halts and latches FOLLOWING_ERROR; checked on each step's predicted end and its measured
+    #: one, the commanded position accumulated over the session from the slave's measured frame
+    following_error_mu: float = math.inf
+
+    def within(self, position_mu: float) -> bool:
+        """`position_mu` is inside the soft limits, with the tolerance."""
+        return self.min_mu - self.tolerance_mu <= position_mu <= self.max_mu + self.tolerance_mu
 
 
 def wire_reason(reason: FaultReason) -> AckReason:
     """The wire's reason for a drive fault (the drive layer names its own; the names match)."""
     return AckReason[reason.name]
+
+
+MOTION_FAULT_HINTS = {
+    AckReason.FOLLOWING_ERROR: "the carriage is not where it was commanded: check the "
+    "compensation model (rcs model), the plant and the drive, move it by hand if needed "
+    "(rcs jog), then rcs reset",
+    AckReason.BEYOND_LIMIT: "the carriage is past a soft limit: check the drive and the "
+    "compensation, jog it back inside (rcs jog) after rcs reset",
+}
+
+
+class ReferenceRefused(Exception):
+    """A home or zero the slave will not do in its present state (one line, why)."""
 
 
 @dataclass
@@ -55,7 +76,9 @@ class LatchedFault:
 
 
 class AxisRunner:
-    """One axis: its drive, its compensator, and the drive's commanded position."""
+    """One axis: its drive, its compensator, the drive's commanded position and the slave's
+    own commanded position (`target_mu`: where the executed steps say the carriage should be,
+    in the slave's measured frame — never a value a master sent)."""
 
     def __init__(self, drive: Drive, limits: AxisLimits, compensator: Compensator) -> None:
         self.drive = drive
@@ -64,7 +87,8 @@ class AxisRunner:
         self.compensator = compensator
         self.position_mu = math.nan  # last measured position
         self.command_mu = math.nan  # the drive's absolute commanded position
-        self.target_mu = math.nan  # the master's last commanded absolute position
+        self.target_mu = math.nan  # the commanded position: session start + executed steps
+        self.target_mismatch_n = 0  # steps whose master target was not in the slave's frame
 
     def status(self) -> dict[str, Any]:
         """Where the axis is and what drives it (Klipper's `get_status`)."""
@@ -73,11 +97,14 @@ class AxisRunner:
             "position_mu": self.position_mu,
             "target_mu": self.target_mu,
             "command_mu": self.command_mu,
+            "following_error_mu": self.position_mu - self.target_mu,
+            "target_mismatch_n": self.target_mismatch_n,
             "limits": {
                 "min_mu": lim.min_mu,
                 "max_mu": lim.max_mu,
                 "max_step_mu": lim.max_step_mu,
                 "max_speed_mu_s": lim.max_speed_mu_s,
+                "following_error_mu": lim.following_error_mu,
             },
             "model_id": self.compensator.model_id,
             "drive": self.drive.status(),
@@ -91,11 +118,16 @@ class AxisRunner:
         return old
 
     async def sync(self) -> None:
-        """Read where the axis really is (start-up, after a fault reset)."""
+        """Read where the axis really is (start-up, a fault reset, a new reference) and make it
+        the commanded position: what was commanded before no longer moves the carriage."""
         self.position_mu = await self.drive.read_position_mu()
+        self.anchor()
+
+    def anchor(self) -> None:
+        """The commanded position restarts where the carriage was last measured (a new master
+        session, a reset, a new reference); the compensator's trim with it."""
         self.command_mu = self.position_mu
-        if math.isnan(self.target_mu):
-            self.target_mu = self.position_mu
+        self.target_mu = self.position_mu
 
 
 class StepExecutor:
@@ -119,9 +151,12 @@ class StepExecutor:
         return self.axes[Axis.TRANSLATION].compensator.model_id
 
     def new_master_session(self) -> None:
-        """A new master (not a resumed one): forget the compensators' step history."""
+        """A new master (not a resumed one) starts from the slave's measured frame: nothing an
+        earlier master sent (its targets, the trim and step history they left) steers it."""
         for runner in self.axes.values():
             runner.compensator.reset()
+            if not math.isnan(runner.position_mu):
+                runner.target_mu = runner.position_mu
 
     def status(self) -> dict[str, Any]:
         fault = self.fault
@@ -251,30 +286,55 @@ class StepExecutor:
                 "clamp open: translating would let the tool slip",
                 t0,
             )
+        # the commanded position is the slave's own (its measured frame at the session start
+        # plus the executed steps): a target the master sent that disagrees moves nothing
+        commanded = runner.target_mu + step.delta_mu
+        self._check_master_target(runner, step, commanded)
+        if not lim.within(commanded) or not lim.within(runner.position_mu + step.delta_mu):
+            end = commanded if not lim.within(commanded) else runner.position_mu + step.delta_mu
+            return self._reject(
+                step,
+                AckReason.OUT_OF_LIMITS,
+                runner,
+                f"step would end at {end:.4f}, outside [{lim.min_mu}, {lim.max_mu}]",
+                t0,
+            )
         ctx = StepContext(
             axis=step.axis,
             cmd_delta_mu=step.delta_mu,
-            target_mu=step.target_mu,
+            target_mu=commanded,
             master_v_mu_s=step.master_v_mu_s,
             slave_position_mu=runner.position_mu,
             drive_command_mu=runner.command_mu,
         )
         tc = time.perf_counter()
-        sent = runner.compensator.compensate(ctx)
+        sent = self._within_limits(runner, step, runner.compensator.compensate(ctx))
         comp_ms = (time.perf_counter() - tc) * 1e3
-        drive_target = runner.command_mu + sent
-        # the soft limits guard the carriage: where it is expected to end up, from where it
-        # really is (the drive's command runs ahead of it on a robot that falls short)
-        expected = runner.position_mu + step.delta_mu
-        if not lim.min_mu - lim.tolerance_mu <= expected <= lim.max_mu + lim.tolerance_mu:
+        if sent is None:
             return self._reject(
                 step,
                 AckReason.OUT_OF_LIMITS,
                 runner,
-                f"step would end at {expected:.4f}, outside [{lim.min_mu}, {lim.max_mu}]",
+                f"the carriage at {runner.position_mu:.4f} is at a soft limit "
+                f"[{lim.min_mu}, {lim.max_mu}]",
                 t0,
             )
+        drive_target = runner.command_mu + sent
         before = runner.position_mu
+        # the following error of the step's predicted end (the drive doing what it is told):
+        # past the limit, nothing is sent
+        predicted_error = before + sent - commanded
+        if abs(predicted_error) > lim.following_error_mu:
+            return await self._latch_motion_fault(
+                step,
+                runner,
+                AckReason.FOLLOWING_ERROR,
+                f"the step would end {predicted_error:+.4f} from the commanded position "
+                f"{commanded:.4f} (limit ±{lim.following_error_mu:g}); nothing sent",
+                sent=0.0,
+                comp_ms=comp_ms,
+                t0=t0,
+            )
         tm = time.perf_counter()
         try:
             result = await runner.drive.move_absolute(drive_target, speed)
@@ -282,9 +342,21 @@ class StepExecutor:
             return await self._fault(step, runner, fault, sent, before, comp_ms, t0)
         move_ms = (time.perf_counter() - tm) * 1e3  # wall time in the drive call
         runner.command_mu = drive_target
-        runner.target_mu = step.target_mu
+        runner.target_mu = commanded
         runner.position_mu = result.position_mu
         runner.compensator.observe(ctx, sent, result.position_mu - before)
+        latched = self._measured_fault(runner, commanded)
+        if latched is not None:
+            return await self._latch_motion_fault(
+                step,
+                runner,
+                *latched,
+                sent=sent,
+                before=before,
+                comp_ms=comp_ms,
+                move_ms=move_ms,
+                t0=t0,
+            )
         return self._ack(
             step,
             AckStatus.DONE,
@@ -293,6 +365,89 @@ class StepExecutor:
             sent=sent,
             before=before,
             after=result.position_mu,
+            comp_ms=comp_ms,
+            move_ms=move_ms,
+            t0=t0,
+        )
+
+    def _check_master_target(self, runner: AxisRunner, step: Step, commanded: float) -> None:
+        """A master whose target is not in the slave's frame is buggy, hostile or re-anchored
+        late: said once per session in the log and counted in status, never obeyed."""
+        if abs(step.target_mu - commanded) <= runner.limits.tolerance_mu:
+            return
+        runner.target_mismatch_n += 1
+        if runner.target_mismatch_n == 1:
+            log.warning(
+                "master_target_not_in_slave_frame",
+                axis=step.axis.name,
+                master_target_mu=step.target_mu,
+                slave_commanded_mu=commanded,
+                action="the slave's own commanded position is used",
+            )
+
+    @staticmethod
+    def _within_limits(runner: AxisRunner, step: Step, sent: float) -> float | None:
+        """The sent step trimmed so that its predicted end (where the carriage is plus what is
+        sent) stays inside the soft limits; None when it can no longer move the commanded way.
+        """
+        if step.delta_mu == 0.0 or sent == 0.0:
+            return sent
+        lim = runner.limits
+        room = (lim.max_mu if step.delta_mu > 0 else lim.min_mu) - runner.position_mu
+        if room == 0.0 or math.copysign(1.0, room) != math.copysign(1.0, step.delta_mu):
+            return None
+        if abs(sent) > abs(room):
+            log.info("step_trimmed_at_soft_limit", axis=step.axis.name, sent_mu=sent, to_mu=room)
+            return room
+        return sent
+
+    @staticmethod
+    def _measured_fault(runner: AxisRunner, commanded: float) -> tuple[AckReason, str] | None:
+        """After a move: the carriage measured past a soft limit, or too far from its command."""
+        lim, pos = runner.limits, runner.position_mu
+        if not lim.within(pos):
+            return (
+                AckReason.BEYOND_LIMIT,
+                f"the carriage measured at {pos:.4f}, past the soft limits "
+                f"[{lim.min_mu}, {lim.max_mu}] ± {lim.tolerance_mu:g}",
+            )
+        error = pos - commanded
+        if abs(error) > lim.following_error_mu:
+            return (
+                AckReason.FOLLOWING_ERROR,
+                f"the carriage measured at {pos:.4f}, {error:+.4f} from the commanded position "
+                f"{commanded:.4f} (limit ±{lim.following_error_mu:g})",
+            )
+        return None
+
+    async def _latch_motion_fault(
+        self,
+        step: Step,
+        runner: AxisRunner,
+        reason: AckReason,
+        detail: str,
+        *,
+        sent: float,
+        before: float | None = None,
+        comp_ms: float = 0.0,
+        move_ms: float = 0.0,
+        t0: float,
+    ) -> StepAck:
+        """The carriage is (or would be) where nobody commanded it: halt, latch, say why."""
+        hint = MOTION_FAULT_HINTS[reason]
+        self.fault = LatchedFault(step.axis, reason, detail, hint=hint)
+        log.error(
+            "fault_latched", axis=step.axis.name, reason=reason.name, detail=detail, hint=hint
+        )
+        await self.halt(reason.name.lower())
+        return self._ack(
+            step,
+            AckStatus.FAULT,
+            reason,
+            runner,
+            sent=sent,
+            before=before,
+            detail=f"{detail} (hint: {hint})",
             comp_ms=comp_ms,
             move_ms=move_ms,
             t0=t0,
@@ -388,23 +543,27 @@ class StepExecutor:
         )
 
     async def drive_reference(
-        self, axis: Axis, home: bool, position_mu: float = 0.0
+        self, axis: Axis, home: bool, position_mu: float = 0.0, *, past_limits: bool = False
     ) -> tuple[float, float]:
         """`rcs home` / `rcs zero` through the slave: the drive's own return to home, or its
         present position made `position_mu`; then the axis re-reads where it is (its frame
-        changed under it). Raises DriveFault, or NotImplementedError for a drive without it."""
+        changed under it). Homing is a move: the clamp interlock holds, and a home outside the
+        soft limits is refused unless `past_limits` says the caller means it. Raises
+        ReferenceRefused, DriveFault, or NotImplementedError for a drive without it."""
         runner = self.axes[axis]
         drive: Any = runner.drive
         before = runner.position_mu
+        if not math.isfinite(position_mu):
+            raise ReferenceRefused(f"the position must be a finite number, not {position_mu}")
         if home:
             if not hasattr(drive, "home"):
                 raise NotImplementedError(f"the {axis.name.lower()} drive has no homing")
+            await self._may_home(runner, past_limits)
             await drive.home()
         else:
             if not hasattr(drive, "preset_position"):
                 raise NotImplementedError(f"the {axis.name.lower()} drive cannot be zeroed")
             await drive.preset_position(position_mu)
-        runner.target_mu = math.nan  # the reference moved: take the drive's word for it
         await runner.sync()
         log.info(
             "drive_reference",
@@ -412,8 +571,36 @@ class StepExecutor:
             action="home" if home else "zero",
             before_mu=before,
             after_mu=runner.position_mu,
+            past_limits=past_limits and home,
         )
         return before, runner.position_mu
+
+    async def _may_home(self, runner: AxisRunner, past_limits: bool) -> None:
+        """Refuse a return to home that would let the tool slip or leave the soft limits."""
+        if self.fault is not None:
+            raise ReferenceRefused(
+                f"refused: a fault is latched ({self.fault.reason.name}); rcs reset first"
+            )
+        if runner.axis is Axis.TRANSLATION and not self.clamp.closed:
+            raise ReferenceRefused(
+                "refused: the tool clamp is open (translating would let the tool slip); "
+                "close it first"
+            )
+        home_of = getattr(runner.drive, "home_position_mu", None)
+        lim = runner.limits
+        if home_of is None or past_limits:
+            if home_of is None and not past_limits:
+                raise ReferenceRefused(
+                    "refused: this drive does not say where its home is, so the return may "
+                    "leave the soft limits; rcs home --past-limits to home anyway"
+                )
+            return
+        home_mu = await home_of()
+        if not lim.within(home_mu):
+            raise ReferenceRefused(
+                f"refused: the home is at {home_mu:.3f}, outside the soft limits "
+                f"[{lim.min_mu:g}, {lim.max_mu:g}]; rcs home --past-limits to home anyway"
+            )
 
     async def halt(self, why: str) -> None:
         """Stop every axis now. Never raises: a stop must reach every drive it can."""

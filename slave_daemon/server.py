@@ -74,7 +74,7 @@ from protocol.session import (
 )
 from protocol.timers import Deadman
 from slave_daemon.compensation.admin import ModelAdmin
-from slave_daemon.executor import StepExecutor
+from slave_daemon.executor import ReferenceRefused, StepExecutor
 
 log = structlog.get_logger("slave.server")
 EXTRA_JSON_MAX = 1500
@@ -507,10 +507,13 @@ class SlaveServer:
             refuse = "refused: an action is running"
         if refuse:
             return DriveCommandAck(action=msg.action, ok=False, detail=refuse)
-        home = msg.action is DriveAction.HOME
+        past = msg.action is DriveAction.HOME_PAST_LIMITS
+        home = msg.action is DriveAction.HOME or past
         try:
-            before, after = await self.executor.drive_reference(msg.axis, home, msg.position_mu)
-        except (DriveFault, NotImplementedError) as exc:
+            before, after = await self.executor.drive_reference(
+                msg.axis, home, msg.position_mu, past_limits=past
+            )
+        except (DriveFault, NotImplementedError, ReferenceRefused) as exc:
             conn.log.warning("drive_command_failed", action=msg.action.name, error=str(exc))
             return DriveCommandAck(action=msg.action, ok=False, detail=str(exc)[:500])
         conn.log.info(

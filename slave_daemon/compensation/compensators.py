@@ -119,11 +119,17 @@ class PredictiveCompensator(Compensator):
         self.bounded_n = 0  # steps whose correction hit the bound (visible in tests/status)
 
     def desired_mm(self, ctx: StepContext) -> float:
-        """What this step must achieve: the command, plus (with feedback) the position error
-        measured before it (the master's target before the step minus where the slave is)."""
-        if not self.feedback or math.isnan(ctx.slave_position_mu) or math.isnan(ctx.target_mu):
-            return ctx.cmd_delta_mu
-        return ctx.target_mu - ctx.slave_position_mu
+        """What this step must achieve: the command, plus (with feedback) the trim, the
+        position error measured before it (the slave's commanded position before the step minus
+        where the carriage is). The trim is bounded per step by `max_correction_mm`; over a
+        session by the executor, whose commanded position restarts at the measured one with
+        every new session and which faults past the following-error limit."""
+        cmd = ctx.cmd_delta_mu
+        if not self.feedback or not math.isfinite(ctx.slave_position_mu + ctx.target_mu):
+            return cmd
+        trim = ctx.target_mu - ctx.slave_position_mu - cmd
+        bound = self.max_correction_mm
+        return cmd + min(max(trim, -bound), bound)
 
     def solve(self, ctx: StepContext, desired: float) -> float:
         p = self.predictor

@@ -16,6 +16,20 @@ import sys
 from tools.commands.status import _common, _target
 
 JOG_SPEED_MM_S = 5.0
+#: what frees a slave a master holds: ending that master (a Stop only halts and latches)
+MASTER_IN_CONTROL = (
+    "a master is in control of the slave: end that master (on the operator's Pi: "
+    "systemctl stop rcs-master, or end its rcs loopback run), then {what} (rcs stop would only "
+    "halt the motion and latch STOPPED)"
+)
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite number (nan and inf are refused in one line)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,8 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=__doc__,
     )
     p.add_argument("axis", choices=["translation"], help="the axis to move")
-    p.add_argument("distance_mm", type=float, help="signed distance, mm (+ inserts)")
-    p.add_argument("--speed-mm-s", type=float, default=JOG_SPEED_MM_S, help="jog speed")
+    p.add_argument("distance_mm", type=finite_float, help="signed distance, mm (+ inserts)")
+    p.add_argument("--speed-mm-s", type=finite_float, default=JOG_SPEED_MM_S, help="jog speed")
     _common(p)
     p.set_defaults(func=run)
     for name, help_text in (
@@ -35,10 +49,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     ):
         q = sub.add_parser(name, help=help_text, description=__doc__)
         q.add_argument("axis", choices=["translation", "rotation"], help="the axis")
+        if name == "home":
+            q.add_argument(
+                "--past-limits",
+                action="store_true",
+                help="home even when the home lies outside the soft limits (it says so)",
+            )
         if name == "zero":
             q.add_argument(
                 "--at",
-                type=float,
+                type=finite_float,
                 default=0.0,
                 help="the value the present position becomes (mm or degrees)",
             )
@@ -58,7 +78,7 @@ async def _jog(args: argparse.Namespace) -> dict[str, float]:
         lo, hi = hello.translation_min_mm, hello.translation_max_mm
         if not lo <= target <= hi:
             raise LinkError(
-                f"{target:.3f} mm is outside the soft limits [{lo:g}, {hi:g}] mm; nothing moved"
+                f"{target:.6g} mm is outside the soft limits [{lo:g}, {hi:g}] mm; nothing moved"
             )
         speed = min(args.speed_mm_s, hello.max_speed_mm_s)
         await master.move_to(target, speed, hello.max_step_mm, tol_mm=0.02)
@@ -85,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     except (LinkError, MonitorError) as exc:
         why = str(exc)
         if "BUSY" in why:
-            why = "a master is in control of the slave: stop it first (rcs stop), then jog"
+            why = MASTER_IN_CONTROL.format(what="jog")
         print(f"rcs jog: {why}", file=sys.stderr)
         return 1
     if args.json:
@@ -103,7 +123,9 @@ async def _reference(args: argparse.Namespace) -> tuple[bool, str, float, float]
     from tools.calibrate.link import AdminLink, Target
 
     host, port, ctx, name, socket_path = _target(args)
-    action = DriveAction.HOME if args.command == "home" else DriveAction.ZERO
+    action = DriveAction.ZERO
+    if args.command == "home":
+        action = DriveAction.HOME_PAST_LIMITS if args.past_limits else DriveAction.HOME
     async with AdminLink(Target(host, port, ctx, name, unix_path=socket_path)) as admin:
         ack = await admin.drive(Axis[args.axis.upper()], action, getattr(args, "at", 0.0))
     return ack.ok, ack.detail, ack.before_mu, ack.after_mu
@@ -119,13 +141,16 @@ def run_reference(args: argparse.Namespace) -> int:
         print(f"rcs {args.command}: {exc}", file=sys.stderr)
         return 1
     if not ok:
+        if "a master is in control" in detail:
+            detail = MASTER_IN_CONTROL.format(what=f"rcs {args.command}")
         print(f"rcs {args.command}: {detail}", file=sys.stderr)
         return 1
     unit = "mm" if args.axis == "translation" else "deg"
     if args.json:
         print(json.dumps({"axis": args.axis, "before": before, "after": after}))
     elif args.command == "home":
-        print(f"homed {args.axis}: {before:.3f} → {after:.3f} {unit} (measured by the slave)")
+        past = " — past the soft limits, as --past-limits allowed" if args.past_limits else ""
+        print(f"homed {args.axis}: {before:.3f} → {after:.3f} {unit} (measured by the slave){past}")
     else:
         print(
             f"zeroed {args.axis}: the position that read {before:.3f} {unit} now reads "
