@@ -388,12 +388,14 @@ class StepExecutor:
     @staticmethod
     def _within_limits(runner: AxisRunner, step: Step, sent: float) -> float | None:
         """The sent step trimmed so that its predicted end (where the carriage is plus what is
-        sent) stays inside the soft limits; None when it can no longer move the commanded way.
-        """
+        sent) stays inside the soft limits and their tolerance (a correction may reach into
+        that band, as a robot that falls short needs at the end of a stroke); None when it can
+        no longer move the commanded way."""
         if step.delta_mu == 0.0 or sent == 0.0:
             return sent
         lim = runner.limits
-        room = (lim.max_mu if step.delta_mu > 0 else lim.min_mu) - runner.position_mu
+        edge = lim.max_mu + lim.tolerance_mu if step.delta_mu > 0 else lim.min_mu - lim.tolerance_mu
+        room = edge - runner.position_mu
         if room == 0.0 or math.copysign(1.0, room) != math.copysign(1.0, step.delta_mu):
             return None
         if abs(sent) > abs(room):

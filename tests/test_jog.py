@@ -41,6 +41,8 @@ def test_jog_moves_the_carriage_through_the_slave_within_its_limits(tmp_path: Pa
         assert out.returncode == 1 and "outside the soft limits" in out.stderr
         assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
         assert status(port)["translation_mm"] == end
+        out = rcs("jog", "translation", "1e308", "--port", str(port))  # one short line
+        assert out.returncode == 1 and out.stderr.count("\n") == 1 and len(out.stderr) < 200
         # while a master is in control: refused
         master = h.master(
             _master_sets(
@@ -58,6 +60,7 @@ def test_jog_moves_the_carriage_through_the_slave_within_its_limits(tmp_path: Pa
             time.sleep(0.05)
         out = rcs("jog", "translation", "1", "--port", str(port))
         assert out.returncode == 1 and "a master is in control" in out.stderr, out.stderr
+        assert "end that master" in out.stderr  # a Stop would latch STOPPED and free nothing
         master.stop()
 
 

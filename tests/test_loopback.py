@@ -87,7 +87,8 @@ def test_varying_increments_do_not_depend_on_the_machines_load(tmp_path: Path) -
 
 def test_errors_match_the_in_silico_model(tmp_path: Path) -> None:
     """Paper Eq. 5 with sigma = 0.5 mm: the per-step errors must be N(0, 0.5^2). The strokes
-    stay 10 mm clear of the soft limits, so the random walk of the carriage never meets them."""
+    stay 10 mm clear of the soft limits, so the random walk of the carriage never meets them;
+    open loop, the walk is a following error by design, so its limit is lifted."""
     sigma = 0.5
     summary, cols = loopback(
         tmp_path,
@@ -106,6 +107,8 @@ def test_errors_match_the_in_silico_model(tmp_path: Path) -> None:
         "100",
         "--slave-set",
         "drive.start_mm=25",
+        "--slave-set",
+        "translation.following_error_mm=50",
     )
     n = summary["steps"]
     assert n == 4 * 20 and summary["runs"] == 4
@@ -135,13 +138,21 @@ def test_plain_loopback_needs_no_options(tmp_path: Path) -> None:
 
 
 def test_loopback_runs_the_simulated_driver_with_a_plant_file(tmp_path: Path) -> None:
-    """`--plant FILE` reaches the register-level simulated drive: 0.3 mm lost on every step."""
+    """`--plant FILE` reaches the register-level simulated drive: 0.3 mm lost on every step
+    (7 mm over the stroke, open loop: past the following-error limit, here lifted)."""
     from firmware_shims.world.plant import PlantSpec, make_effect
 
     plant = tmp_path / "stiction.json"
     PlantSpec(sigma_mm=0.01, effects=[make_effect("stiction", loss_mm=0.3)]).dump(plant)
     summary, cols = loopback(
-        tmp_path, "--plant", str(plant), "--compensator", "none", "--no-feedback"
+        tmp_path,
+        "--plant",
+        str(plant),
+        "--compensator",
+        "none",
+        "--no-feedback",
+        "--slave-set",
+        "translation.following_error_mm=20",
     )
     err = (cols["slave_after_mm"] - cols["slave_before_mm"]) - cols["cmd_mm"]
     assert summary["steps"] == 24
