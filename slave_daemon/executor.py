@@ -306,6 +306,7 @@ class StepExecutor:
             master_v_mu_s=step.master_v_mu_s,
             slave_position_mu=runner.position_mu,
             drive_command_mu=runner.command_mu,
+            max_trim_mu=lim.following_error_mu,
         )
         tc = time.perf_counter()
         sent = self._within_limits(runner, step, runner.compensator.compensate(ctx))

@@ -37,8 +37,9 @@ def test_state_from_an_earlier_session_does_not_steer_the_next() -> None:
 
 
 def test_a_correction_never_carries_the_carriage_past_a_soft_limit() -> None:
+    """The step asks 6 mm from 130.4 mm (136.4, past the limit and its 0.5 mm band): trimmed."""
     fig = asyncio.run(motion.beyond_limit())
-    assert fig.moved_mm > 100.0  # it did reach the limit
+    assert fig.commanded_mm == 5.0 and fig.moved_mm > 4.9  # it did move, to the band's edge
     assert fig.beyond_mm <= LIMITS.tolerance_mu + 1e-9, fig.detail
 
 

@@ -18,6 +18,7 @@ in sibling modules (`onnx.py`, `plant_model.py`); nothing heavy is imported for 
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -36,6 +37,9 @@ class StepContext:
     master_v_mu_s: float  # the master's velocity during the step (signed)
     slave_position_mu: float  # measured position before the step
     drive_command_mu: float  # the drive's commanded (absolute) position before the step
+    #: the largest feedback trim (|target − measured| before the step): the axis's following-
+    #: error limit, past which the executor has already faulted
+    max_trim_mu: float = math.inf
 
 
 class Compensator(abc.ABC):

@@ -121,15 +121,14 @@ class PredictiveCompensator(Compensator):
     def desired_mm(self, ctx: StepContext) -> float:
         """What this step must achieve: the command, plus (with feedback) the trim, the
         position error measured before it (the slave's commanded position before the step minus
-        where the carriage is). The trim is bounded per step by `max_correction_mm`; over a
-        session by the executor, whose commanded position restarts at the measured one with
-        every new session and which faults past the following-error limit."""
+        where the carriage is). The trim is bounded by the axis's following-error limit at
+        every step (`ctx.max_trim_mu`) and so over the session, whose commanded position starts
+        at the measured one; the sent step stays within `max_correction_mm` of the command."""
         cmd = ctx.cmd_delta_mu
         if not self.feedback or not math.isfinite(ctx.slave_position_mu + ctx.target_mu):
             return cmd
-        trim = ctx.target_mu - ctx.slave_position_mu - cmd
-        bound = self.max_correction_mm
-        return cmd + min(max(trim, -bound), bound)
+        trim = ctx.target_mu - cmd - ctx.slave_position_mu
+        return cmd + min(max(trim, -ctx.max_trim_mu), ctx.max_trim_mu)
 
     def solve(self, ctx: StepContext, desired: float) -> float:
         p = self.predictor

@@ -2,8 +2,8 @@
 127.0.0.1 (its TCP link and admin socket) over a simulated drive, returning its figure: how far
 the carriage went beyond what was commanded or allowed, and how long until a fault latched.
 
-    beyond_limit     a stroke to the soft maximum with a compensator that always asks for the
-                     full max_correction: how far past the limit the carriage ends
+    beyond_limit     the last step to the soft maximum with a compensator that always asks
+                     for the full max_correction: how far past the limit the carriage ends
     poisoned_session a master whose step target is not in the slave's frame, then an honest
                      one: how much more than commanded the honest one moves
     hostile_model    a learned model that predicts a constant shortfall (so the correction is
@@ -67,9 +67,9 @@ class MotionFigure:
 
 class ConstantShortfall(Predictor):
     """A hostile learned model: predicts the carriage always falls `shortfall_mm` short, so the
-    inversion always asks for the full correction."""
+    inversion always asks for the full correction, whatever the feedback trim."""
 
-    def __init__(self, shortfall_mm: float = 2.0) -> None:
+    def __init__(self, shortfall_mm: float = 50.0) -> None:
         self.shortfall_mm = shortfall_mm
 
     def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
@@ -224,20 +224,22 @@ def _fault(slave: Slave) -> str:
 
 
 async def beyond_limit() -> MotionFigure:
-    """120 mm from 15 mm to the 135 mm soft maximum, every correction at its bound (the
-    following-error limit lifted, so that only the soft limit stands in the way)."""
+    """The last step of a stroke to the soft maximum: 5 mm commanded to 135.4 mm (inside the
+    tolerance), the model asking for its full correction (the following-error limit lifted,
+    so that only the soft limit stands in the way). Figure: how far past the limit it ends."""
     limits = replace(translation_limits().limits(), following_error_mu=math.inf)
-    slave = await start_slave(hostile_compensator(), limits=limits)
+    start = limits.max_mu + 0.4 - STEP_MM
+    slave = await start_slave(hostile_compensator(), limits=limits, start_mm=start)
     try:
         master = Master(0x51)
         await master.connect(slave.server.port)
-        commanded, _ = await _stroke(master, 24)
+        commanded, _ = await _stroke(master, 1)
         await master.close()
         end = slave.position_mm
         return MotionFigure(
             "carriage beyond a limit",
             commanded,
-            end - 15.0,
+            end - start,
             max(0.0, end - limits.max_mu),
             _fault(slave),
             detail=f"ended at {end:.3f} mm; limit {limits.max_mu:g} ± {limits.tolerance_mu:g}",
