@@ -132,18 +132,25 @@ class Teleoperation:
         self.clamp_closed = ack.clamp_closed
         self.slave_mm = ack.translation_mm
         lost = 0.0
+        targets = {
+            Axis.TRANSLATION: ack.translation_target_mm,
+            Axis.ROTATION: ack.rotation_target_deg,
+        }
         if not ack.resumed:
             self._abandon_in_flight()  # the slave lost it: given up below with the rest
-            targets = {
-                Axis.TRANSLATION: ack.translation_target_mm,
-                Axis.ROTATION: ack.rotation_target_deg,
-            }
             for axis, seg in self.segmenters.items():
                 if not first:  # what we meant for the lost slave never moves the new one
                     given_up = seg.rebase("SLAVE_RESTARTED")
                     if axis is Axis.TRANSLATION:
                         lost = given_up
                 seg.frame.anchor(targets[axis])
+        else:
+            # the slave's frame may have moved meanwhile (a reset, a new reference): continue
+            # at its commanded position, unless a step of that axis is still to be answered
+            busy = {e.action.axis for e in self._in_flight if isinstance(e.action, Step)}
+            for axis, seg in self.segmenters.items():
+                if axis not in busy:
+                    seg.frame.anchor(targets[axis])
         if self._outage is not None:
             self._log_outage(
                 self._outage,

@@ -191,6 +191,35 @@ def test_loopback_fails_naming_the_run_whose_travel_was_not_executed(tmp_path: P
     assert set(cols["run"].tolist()) == {0} and cols["run"].size > 0
 
 
+def test_a_carriage_that_drifts_from_its_command_latches_a_following_error(
+    tmp_path: Path,
+) -> None:
+    """Open loop on a plant that loses 0.3 mm a step the carriage drifts from the command; at
+    the 3 mm following-error limit the slave halts and latches FOLLOWING_ERROR, and the master
+    says so (its exit line, the step log's status and reason)."""
+    from firmware_shims.world.plant import PlantSpec, make_effect
+
+    plant = tmp_path / "stiction.json"
+    PlantSpec(sigma_mm=0.01, effects=[make_effect("stiction", loss_mm=0.3)]).dump(plant)
+    line, out = _fail(
+        tmp_path,
+        "--plant",
+        str(plant),
+        "--compensator",
+        "none",
+        "--no-feedback",
+        "--time-scale",
+        "50",
+    )
+    assert "FAULT/FOLLOWING_ERROR" in line, line
+    cols = read_steplog(out)
+    assert cols["status"][-1] == "FAULT" and cols["reason"][-1] == "FOLLOWING_ERROR"
+    assert (cols["status"][:-1] == "DONE").all()
+    drift = cols["target_mm"] - cols["slave_after_mm"]
+    assert np.abs(drift[:-1]).max() <= 3.0  # no step ended past the limit before the fault
+    assert abs(drift[-1]) <= 3.0 + 0.3 + 0.05  # the faulting step: one step's loss past it
+
+
 def test_loopback_fails_on_a_run_with_no_steps(tmp_path: Path) -> None:
     line, _ = _fail(tmp_path, "--master-set", "motion.distance_mm=0.0")  # the hand never moves
     assert line.startswith("rcs loopback: run 0: missing, no step in its step log"), line

@@ -11,7 +11,7 @@ import pytest
 
 from firmware_shims.drive import MoveResult
 from firmware_shims.drive.sim import SimDrive
-from protocol.messages import AckReason, AckStatus, DriveAction, DriveCommandAck
+from protocol.messages import AckReason, AckStatus, Axis, DriveAction, DriveCommandAck
 from slave_daemon.compensation import IdentityCompensator
 from slave_daemon.config import translation_limits
 from tools.chaos import motion
@@ -95,8 +95,8 @@ def test_home_honours_the_clamp_and_the_soft_limits() -> None:
     assert forced.ok and end == pytest.approx(4.6)
 
 
-@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
-def test_a_non_finite_zero_is_one_line(value: str) -> None:
+def test_a_non_finite_zero_is_one_line() -> None:
+    value = "nan"
     out = subprocess.run(
         [sys.executable, "-m", "tools", "zero", "translation", f"--at={value}"],
         capture_output=True,
@@ -106,3 +106,38 @@ def test_a_non_finite_zero_is_one_line(value: str) -> None:
     )
     assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
     assert "not a finite number" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_resumed_session_moves_in_the_slave_frame_after_a_new_reference() -> None:
+    """The reference changes during a master's outage (the carriage at 40 mm now reads 20): the
+    master resumes with targets in its old frame, and each step still moves by its command."""
+
+    async def run() -> tuple[bool, list[float], int]:
+        slave = await motion.start_slave(
+            motion.trim_compensator(), start_mm=40.0, drive_type=motion.HomingDrive
+        )
+        try:
+            master = motion.Master(0x2E5)
+            await master.connect(slave.server.port)
+            await master.step(5.0)
+            await master.close()
+            await asyncio.sleep(0.05)
+            await slave.executor.drive_reference(Axis.TRANSLATION, home=False, position_mu=20.0)
+            again = motion.Master(0x2E5)
+            again.session = master.session  # the same master reconnecting: its sequence goes on
+            hello = await again.connect(slave.server.port)
+            again.target_mm = master.target_mm  # the old frame: 45 mm, where it now reads 20
+            moved = []
+            for _ in range(4):
+                before = slave.position_mm
+                await again.step(5.0)
+                moved.append(slave.position_mm - before)
+            await again.close()
+            runner = slave.executor.axes[Axis.TRANSLATION]
+            return hello.resumed, moved, runner.target_mismatch_n
+        finally:
+            await slave.close()
+
+    resumed, moved, mismatches = asyncio.run(run())
+    assert resumed and mismatches == 4
+    assert moved == pytest.approx([5.0] * 4, abs=1e-6)

@@ -92,7 +92,7 @@ def trim_compensator() -> PredictiveCompensator:
 
 
 class HomingDrive(SimDrive):
-    """A simulated drive with the AZD-KD's return to home (ZHOME) to a preset position."""
+    """A simulated drive with the AZD-KD's return to home (ZHOME) and position preset."""
 
     def __init__(self, *a, home_mu: float = 4.6, **kw) -> None:
         super().__init__(*a, **kw)
@@ -104,6 +104,13 @@ class HomingDrive(SimDrive):
     async def home(self) -> float:
         result = await self.move_absolute(self.home_mu, 20.0)
         return result.position_mu
+
+    async def preset_position(self, position_mu: float = 0.0) -> tuple[float, float]:
+        """P-PRESET: the present position reads `position_mu` and becomes the home."""
+        before = self.sim.position_mm
+        self.sim.command_mm += position_mu - before
+        self.sim.position_mm = self.home_mu = position_mu
+        return before, position_mu
 
 
 @dataclass
