@@ -4,16 +4,18 @@ through a real slave server on 127.0.0.1, and the faults they must latch."""
 from __future__ import annotations
 
 import asyncio
+import math
 import subprocess
 import sys
 
 import pytest
+from pydantic import ValidationError
 
 from firmware_shims.drive import MoveResult
 from firmware_shims.drive.sim import SimDrive
 from protocol.messages import AckReason, AckStatus, Axis, DriveAction, DriveCommandAck
 from slave_daemon.compensation import IdentityCompensator
-from slave_daemon.config import translation_limits
+from slave_daemon.config import SlaveConfig, translation_limits
 from tools.chaos import motion
 
 LIMITS = translation_limits().limits()
@@ -141,3 +143,9 @@ def test_a_resumed_session_moves_in_the_slave_frame_after_a_new_reference() -> N
     resumed, moved, mismatches = asyncio.run(run())
     assert resumed and mismatches == 4
     assert moved == pytest.approx([5.0] * 4, abs=1e-6)
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0, math.inf, 500.0])
+def test_a_following_error_limit_that_cannot_hold_is_refused(value: float) -> None:
+    with pytest.raises(ValidationError, match="following_error"):
+        SlaveConfig.model_validate({"translation": {"following_error_mm": value}})

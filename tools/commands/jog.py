@@ -2,8 +2,10 @@
 carriage by hand and find or set its reference, through the running slave daemon. A jog is a
 master's step (its soft limits, speed limits, deadman and clamp interlock apply); home and zero
 are admin requests (the local admin socket or an admin certificate) that the slave refuses while
-a master is in control. With the slave stopped, `rcs drive jog|home|zero` talk to the drive
-directly (docs/slave-hardware.md: what the AZD-KD offers for homing and zeroing)."""
+a master is in control. Home is a move too: refused with the tool clamp open, and when the home
+lies outside the soft limits unless `--past-limits` (then it says it left them). With the slave
+stopped, `rcs drive jog|home|zero` talk to the drive directly (docs/slave-hardware.md: what the
+AZD-KD offers for homing and zeroing)."""
 
 from __future__ import annotations
 
