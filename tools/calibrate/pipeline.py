@@ -395,7 +395,13 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
 #: margin is 5 ms of this machine's time): both are widened for the loopback slaves so that a
 #: loaded machine is not taken for a drive fault (a 2.5 s margin, 50 ms here, was once
 #: overrun with two benchmarks on the 2 cores: 10 s is 0.2 s)
-LOOPBACK_SETS = ("drive.timeout_s=1.0", "drive.translation.timeout_margin_s=10.0")
+LOOPBACK_SETS = (
+    "drive.timeout_s=1.0",
+    "drive.translation.timeout_margin_s=10.0",
+    # a robot not yet calibrated drifts from the command during excitation (19 mm was seen):
+    # a following error by design here (docs/slave-hardware.md, "Following error")
+    "translation.following_error_mm=50",
+)
 
 
 @contextlib.contextmanager
