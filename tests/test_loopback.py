@@ -87,7 +87,8 @@ def test_varying_increments_do_not_depend_on_the_machines_load(tmp_path: Path) -
 
 def test_errors_match_the_in_silico_model(tmp_path: Path) -> None:
     """Paper Eq. 5 with sigma = 0.5 mm: the per-step errors must be N(0, 0.5^2). The strokes
-    stay 10 mm clear of the soft limits, so the random walk of the carriage never meets them."""
+    stay 10 mm clear of the soft limits, so the random walk of the carriage never meets them;
+    open loop, the walk is a following error by design, so its limit is lifted."""
     sigma = 0.5
     summary, cols = loopback(
         tmp_path,
@@ -106,6 +107,8 @@ def test_errors_match_the_in_silico_model(tmp_path: Path) -> None:
         "100",
         "--slave-set",
         "drive.start_mm=25",
+        "--slave-set",
+        "translation.following_error_mm=50",
     )
     n = summary["steps"]
     assert n == 4 * 20 and summary["runs"] == 4
@@ -135,13 +138,21 @@ def test_plain_loopback_needs_no_options(tmp_path: Path) -> None:
 
 
 def test_loopback_runs_the_simulated_driver_with_a_plant_file(tmp_path: Path) -> None:
-    """`--plant FILE` reaches the register-level simulated drive: 0.3 mm lost on every step."""
+    """`--plant FILE` reaches the register-level simulated drive: 0.3 mm lost on every step
+    (7 mm over the stroke, open loop: past the following-error limit, here lifted)."""
     from firmware_shims.world.plant import PlantSpec, make_effect
 
     plant = tmp_path / "stiction.json"
     PlantSpec(sigma_mm=0.01, effects=[make_effect("stiction", loss_mm=0.3)]).dump(plant)
     summary, cols = loopback(
-        tmp_path, "--plant", str(plant), "--compensator", "none", "--no-feedback"
+        tmp_path,
+        "--plant",
+        str(plant),
+        "--compensator",
+        "none",
+        "--no-feedback",
+        "--slave-set",
+        "translation.following_error_mm=20",
     )
     err = (cols["slave_after_mm"] - cols["slave_before_mm"]) - cols["cmd_mm"]
     assert summary["steps"] == 24
@@ -178,6 +189,35 @@ def test_loopback_fails_naming_the_run_whose_travel_was_not_executed(tmp_path: P
     assert "1 of 3 run(s)" in line
     cols = read_steplog(out)
     assert set(cols["run"].tolist()) == {0} and cols["run"].size > 0
+
+
+def test_a_carriage_that_drifts_from_its_command_latches_a_following_error(
+    tmp_path: Path,
+) -> None:
+    """Open loop on a plant that loses 0.3 mm a step the carriage drifts from the command; at
+    the 3 mm following-error limit the slave halts and latches FOLLOWING_ERROR, and the master
+    says so (its exit line, the step log's status and reason)."""
+    from firmware_shims.world.plant import PlantSpec, make_effect
+
+    plant = tmp_path / "stiction.json"
+    PlantSpec(sigma_mm=0.01, effects=[make_effect("stiction", loss_mm=0.3)]).dump(plant)
+    line, out = _fail(
+        tmp_path,
+        "--plant",
+        str(plant),
+        "--compensator",
+        "none",
+        "--no-feedback",
+        "--time-scale",
+        "50",
+    )
+    assert "FAULT/FOLLOWING_ERROR" in line, line
+    cols = read_steplog(out)
+    assert cols["status"][-1] == "FAULT" and cols["reason"][-1] == "FOLLOWING_ERROR"
+    assert (cols["status"][:-1] == "DONE").all()
+    drift = cols["target_mm"] - cols["slave_after_mm"]
+    assert np.abs(drift[:-1]).max() <= 3.0  # no step ended past the limit before the fault
+    assert abs(drift[-1]) <= 3.0 + 0.3 + 0.05  # the faulting step: one step's loss past it
 
 
 def test_loopback_fails_on_a_run_with_no_steps(tmp_path: Path) -> None:
