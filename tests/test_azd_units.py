@@ -102,6 +102,7 @@ def test_bit_table_is_configurable() -> None:
         "sys_bsy": False,
         "move": False,
         "in_pos": True,
+        "home_end": False,
     }
     moved = R.BitTable(in_pos=3)
     assert moved.status(1 << 3)["in_pos"] and not default.status(1 << 3)["in_pos"]

@@ -109,6 +109,9 @@ class AzdKdSimConfig(AzdKdBusConfig, _PlantChoice):
     byte_timing: bool = False  # emulate 115200 8E1 character times on the line
     pty: Literal["relay", "socat"] = "relay"
     link: str | None = None  # also name the client end (symlink), e.g. for mbpoll
+    # the drivers' transmission waiting time: every reply waits this long more (the AZ's
+    # parameter; Oriental's node manual's example uses 3 ms)
+    reply_delay_s: float = Field(default=0.0, ge=0.0, le=0.1)
 
 
 def _backend_of(value: Any) -> str:

@@ -36,6 +36,7 @@ import time
 import tty
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import structlog
 
@@ -94,11 +95,21 @@ class LineRecord:
     delivered: float
 
 
+class FrameGate(Protocol):
+    """The device's receiver (e.g. `rtu.RtuReceiver`): which of the characters reaching end B
+    make frames it takes, given their line times; told when end B's own transmissions end."""
+
+    def feed(self, data: bytes, start: float, end: float) -> list[bytes]: ...
+
+    def transmitted(self, end: float) -> None: ...
+
+
 class RelayPty(PtyPair):
     """Two ptys joined by an in-process relay thread, optionally with line byte timing.
 
     `turnaround_s`: the least silence end B (the device's) keeps after the last byte it
-    received before it answers. `record`: keep a `LineRecord` of every chunk (tests)."""
+    received before it answers. `gate`: end B's receiver, which decides what it takes (called
+    from the relay thread). `record`: keep a `LineRecord` of every chunk (tests)."""
 
     def __init__(
         self,
@@ -106,9 +117,11 @@ class RelayPty(PtyPair):
         char_s: float = 0.0,
         links: tuple[str | None, str | None] = (None, None),
         turnaround_s: float = 0.0,
+        gate: FrameGate | None = None,
         record: bool = False,
     ) -> None:
         self.char_s = char_s
+        self.gate = gate
         self.links = links
         self.turnaround_s = turnaround_s
         self.records: list[LineRecord] | None = [] if record else None
@@ -173,6 +186,8 @@ class RelayPty(PtyPair):
         self._line_free_at = end
         if not from_device:
             self._device_heard_at = end
+        elif self.gate is not None:
+            self.gate.transmitted(end)
         self._seq += 1
         heapq.heappush(queue, (end, self._seq, self._peer[src], data, start))
 
@@ -216,9 +231,13 @@ class RelayPty(PtyPair):
             now = time.monotonic()
             while queue and queue[0][0] <= now:
                 due, _, dst, data, start = heapq.heappop(queue)
-                self._write_all(dst, data)
+                to_device = dst == self._device_fd
+                if to_device and self.gate is not None:
+                    for frame in self.gate.feed(data, start, due):
+                        self._write_all(dst, frame)
+                else:
+                    self._write_all(dst, data)
                 if self.records is not None:
-                    to_device = dst == self._device_fd
                     self.records.append(LineRecord(to_device, len(data), start, due, now))
 
     def _write_all(self, fd: int, data: bytes) -> None:
@@ -297,9 +316,10 @@ def make_pty_pair(
     char_s: float = 0.0,
     links: tuple[str | None, str | None] = (None, None),
     turnaround_s: float = 0.0,
+    gate: FrameGate | None = None,
 ) -> PtyPair:
     if kind == "relay":
-        return RelayPty(char_s=char_s, links=links, turnaround_s=turnaround_s)
+        return RelayPty(char_s=char_s, links=links, turnaround_s=turnaround_s, gate=gate)
     if kind == "socat":
         if char_s:
             raise ValueError("byte timing needs the in-process relay, not socat")

@@ -41,6 +41,7 @@ from pymodbus.pdu import ModbusPDU
 from firmware_shims.drive import DriveFault, DriveStats, FaultReason
 from firmware_shims.drive.azd_kd import registers as R
 from firmware_shims.serial_line import char_time_s
+from firmware_shims.serial_line.rtu import silences_s
 
 log = structlog.get_logger("azd_kd.bus")
 
@@ -95,6 +96,7 @@ class ModbusBus:
         timeout_s: float = 0.1,
         read_retries: int = 2,
         frame_gap_s: float | None = None,
+        broadcast_gap_s: float = 5e-3,
     ) -> None:
         self.line = line
         self.baudrate = baudrate
@@ -105,8 +107,11 @@ class ModbusBus:
         self.char_s = char_time_s(baudrate, parity, stopbits)
         #: the real time of a character on the line, for timing predictions (0: no line time)
         self.line_char_s = float(getattr(line, "char_s", self.char_s))
-        gap_char_s = self.line_char_s or self.char_s
-        self.frame_gap_s = 3.5 * gap_char_s if frame_gap_s is None else frame_gap_s
+        # Modbus over Serial Line V1.02 §2.5.1.1: t3.5, fixed at 1.75 ms above 19200 baud
+        spec_gap_s = silences_s(baudrate, parity, stopbits)[1]
+        self.frame_gap_s = spec_gap_s if frame_gap_s is None else frame_gap_s
+        self.broadcast_gap_s = broadcast_gap_s
+        self._broadcast_at = -1e9
         self.port = ""
         self._client: AsyncModbusSerialClient | None = None
         self._lock = asyncio.Lock()
@@ -259,6 +264,35 @@ class ModbusBus:
             ),
         )
 
+    async def broadcast(self, address: int, values: list[int], stats: DriveStats) -> None:
+        """FC16 to id 0: every driver on the bus executes it, none answers. The bus then stays
+        quiet `broadcast_gap_s` (the drivers' processing, unknown for the AZ: 5 ms, as
+        Oriental's own master waits around each transaction)."""
+        client = self._need_client()
+        async with self._lock:
+            if (quiet := self._quiet_until - time.monotonic()) > 0:
+                await asyncio.sleep(quiet)
+            await self._gap()
+            stats.requests += 1
+            try:
+                await client.write_registers(
+                    address, values, device_id=0, no_response_expected=True
+                )
+            except ModbusException as exc:
+                raise DriveFault(
+                    FaultReason.DRIVE_TIMEOUT,
+                    f"broadcast write 0x{address:04X} on {self.port}: {exc}",
+                    hint="check the serial port",
+                ) from exc
+            request_s = self.wire_s(R.write_frame_bytes(len(values))[0])
+            self._free_at = time.monotonic() + request_s
+            self._quiet_until = self._free_at + self.broadcast_gap_s
+            self._broadcast_at = time.monotonic()
+
+    def broadcast_recent(self, within_s: float) -> bool:
+        """A broadcast went out less than `within_s` ago (one STOP frame serves every axis)."""
+        return time.monotonic() - self._broadcast_at < within_s
+
     def _need_client(self) -> AsyncModbusSerialClient:
         if self._client is None:
             raise DriveFault(
@@ -344,12 +378,15 @@ class ModbusBus:
                     return rr
                 reason, detail = error
                 if attempt >= retries:
-                    hint = (
-                        "check the RS485 wiring, termination, baud rate and parity"
-                        if reason is FaultReason.DRIVE_CRC
-                        else "check the driver's power, its device id and the RS485 cable"
+                    if reason is FaultReason.DRIVE_CRC:
+                        hint = "check the RS485 wiring, termination, baud rate and parity"
+                        raise DriveFault(reason, f"{what} on id {device_id}: {detail}", hint=hint)
+                    raise DriveFault(
+                        reason,
+                        f"no drive answers as id {device_id} on {self.port} ({what}: {detail})",
+                        hint=f"check that a driver is set to id {device_id} (its ID switch), "
+                        "powered, and on this RS485 cable, at this baud rate and parity",
                     )
-                    raise DriveFault(reason, f"{what} on id {device_id}: {detail}", hint=hint)
                 attempt += 1
                 stats.retries += 1
                 log.warning(

@@ -39,6 +39,10 @@ log = structlog.get_logger("azd_kd.drive")
 #: the last part of the wait for the first poll that `sleep_until` leaves to a worker thread
 #: (more than the loop's timers can overshoot: ~1.5 ms at worst here)
 COARSE_S = 2e-3
+#: a halt stops both axes one after the other: the first one's broadcast STOP serves both
+BROADCAST_STOP_SHARED_S = 0.05
+#: how long a ZHOME may take to show MOVE (or HOME-END, when already home) after its pulse
+HOME_START_S = 0.05
 
 
 class AzdKdAxisConfig(AxisUnits):
@@ -263,11 +267,18 @@ class AzdKdDrive(Drive):
         )
 
     async def stop(self) -> None:
+        """STOP to every driver on the bus in one broadcast frame (unless one just went out:
+        the other axis' stop of the same halt), then to this one by id, which confirms it."""
         self._stop_requested = True
         if not self._open:
             return
         self._command_steps = None
-        await self._pulse_input(self.bits.stop)
+        try:
+            if not self.bus.broadcast_recent(BROADCAST_STOP_SHARED_S):
+                for word in (1 << self.bits.stop, 0):
+                    await self.bus.broadcast(R.INPUT_COMMAND, [0, word], self.stats)
+        finally:  # whatever became of the broadcast, the addressed STOP still goes
+            await self._pulse_input(self.bits.stop)
 
     async def reset_alarm(self) -> None:
         self._command_steps = None
@@ -285,7 +296,6 @@ class AzdKdDrive(Drive):
         its ZHOME speed and rate parameters. Waits for the end of the motion; returns the
         measured position."""
         await self._require_idle("return to home")
-        home_mu = await self.home_position_mu()
         self.stats.moves += 1
         self._stop_requested = False
         self._command_steps = None
@@ -302,11 +312,15 @@ class AzdKdDrive(Drive):
                     position_mu=await self._position_or_none(),
                 )
             if state["alm_a"]:
-                await self._raise_alarm(home_mu)
+                await self._homing_failed(state, seen_move)
             if state["move"]:
                 seen_move = True
-            elif state["in_pos"] and state["ready"] and (seen_move or elapsed >= 0.05):
-                break  # moved and stopped, or was home already
+            elif state["home_end"] and state["in_pos"] and state["ready"]:
+                if await self._alarm_code():
+                    await self._homing_failed(state, seen_move)
+                break  # the driver says the return to home ended
+            elif not state["move"] and (seen_move or elapsed >= HOME_START_S):
+                await self._homing_failed(state, seen_move)
             if elapsed > timeout_s:
                 raise DriveFault(
                     FaultReason.MOVE_TIMEOUT,
@@ -318,6 +332,31 @@ class AzdKdDrive(Drive):
         await self._sync_command()
         assert self._feedback_steps is not None
         return self.cfg.to_mu(self._feedback_steps)
+
+    async def _homing_failed(self, state: dict[str, bool], seen_move: bool) -> None:
+        """The motion ended (or never began) without HOME-END: say what the driver shows."""
+        code = await self._alarm_code()
+        self._command_steps = None
+        if code:
+            self.stats.alarms += 1
+            why = f"alarm 0x{code:02X} ({R.alarm_name(code)})"
+            hint = R.alarm_hint(code)
+        elif seen_move:
+            why = f"the motion ended without HOME-END ({_flags(state)})"
+            hint = (
+                "something stopped the return to home; check that HOME-END is assigned to "
+                f"output bit {self.bits.home_end} (or set [drive.bits] home_end) and retry"
+            )
+        else:
+            why = f"the driver did not start it ({_flags(state)})"
+            hint = "check ZHOME's input assignment, the STOP input and the alarm, then retry"
+        raise DriveFault(
+            FaultReason.DRIVE_ALARM if code else FaultReason.DRIVE_NOT_READY,
+            f"return to home failed on drive {self.device_id}: {why}",
+            alarm_code=code,
+            hint=hint,
+            position_mu=await self._position_or_none(),
+        )
 
     async def home_position_mu(self) -> float:
         """Where ZHOME goes: the preset position parameter."""

@@ -39,7 +39,10 @@ DIRECT_COUNT = 16
 FC_READ_HOLDING = 0x03
 FC_WRITE_SINGLE = 0x06
 FC_WRITE_MULTIPLE = 0x10
-FUNCTION_CODES = frozenset({FC_READ_HOLDING, FC_WRITE_SINGLE, FC_WRITE_MULTIPLE})
+#: read/write multiple registers (write first, then read, in one transaction): Oriental's
+#: Modbus RTU node uses it for the AZ generation (its AZ "ID share" samples)
+FC_READ_WRITE = 0x17
+FUNCTION_CODES = frozenset({FC_READ_HOLDING, FC_WRITE_SINGLE, FC_WRITE_MULTIPLE, FC_READ_WRITE})
 
 OP_ABSOLUTE = 1
 OP_INCREMENTAL_COMMAND = 2
@@ -53,8 +56,10 @@ ALARM_CODE = 0x0080  # present alarm code
 COMMAND_POSITION = 0x00C6  # steps, signed
 FEEDBACK_POSITION = 0x00CC  # steps, signed
 ALARM_RESET = 0x0180  # maintenance command: 0 then 1 resets the alarm
-# Reference setting (rcs drive zero). UNVERIFIED against HM-60262E: check both addresses in the
-# manual's maintenance-command and parameter lists (and with mbpoll) before the first real use.
+# Reference setting (rcs drive zero). Not read in HM-60262E itself: the same addresses hold on
+# the sister AR and CVD drives (HM-60506E register lists) and in Oriental's BLV-R CANopen manual
+# HP-5143 p.94 (40C5h = 018Ah "presets the demand position"); a third-party AZ driver cites the
+# neighbouring 0386h-038Ah block from HM-60262-6E p.404. Check with mbpoll before first use.
 P_PRESET = 0x018A  # maintenance command P-PRESET: 0 then 1 makes the present position PRESET
 PRESET_POSITION = 0x038C  # parameter "preset position", steps (signed); factory value 0
 
@@ -87,13 +92,14 @@ class BitTable(BaseModel):
     stop: int = Field(default=5, ge=0, le=31)  # input
     alm_rst: int = Field(default=7, ge=0, le=31)  # input
     zhome: int = Field(default=4, ge=0, le=31)  # input: return to home (ZHOME)
+    # output "at the end of return-to-home and when position preset is executed": bit 4 in
+    # the sister CVD's default output table; no AZ-specific source found (assign it to bit 4
+    # on the driver, or set this to where it is)
+    home_end: int = Field(default=4, ge=0, le=31)
 
     def status(self, word: int) -> dict[str, bool]:
         """Output status by name."""
-        return {
-            name: bool(word >> getattr(self, name) & 1)
-            for name in ("ready", "alm_a", "sys_bsy", "move", "in_pos")
-        }
+        return {name: bool(word >> getattr(self, name) & 1) for name in OUTPUT_NAMES}
 
     def word(self, **bits: bool) -> int:
         return sum(1 << getattr(self, name) for name, on in bits.items() if on)
@@ -101,7 +107,10 @@ class BitTable(BaseModel):
     @property
     def outputs_in_lower_word(self) -> bool:
         """Every output bit read is in 0x007F, so one register of status is enough."""
-        return all(getattr(self, n) < 16 for n in ("ready", "alm_a", "sys_bsy", "move", "in_pos"))
+        return all(getattr(self, n) < 16 for n in OUTPUT_NAMES)
+
+
+OUTPUT_NAMES = ("ready", "alm_a", "sys_bsy", "move", "in_pos", "home_end")
 
 
 def read_frame_bytes(count: int) -> tuple[int, int]:
@@ -115,18 +124,30 @@ def write_frame_bytes(count: int) -> tuple[int, int]:
     return 9 + 2 * count, 8
 
 
+def read_write_frame_bytes(read_count: int, write_count: int) -> tuple[int, int]:
+    """FC17 (23): request (id, fc, read address/count, write address/count, byte count, data,
+    CRC) and reply (id, fc, byte count, data, CRC) sizes."""
+    return 13 + 2 * write_count, 5 + 2 * read_count
+
+
 def wire_time_s(
     frames: list[tuple[int, int]] | tuple[tuple[int, int], ...],
     char_s: float,
     *,
     silences: bool = True,
+    silence_s: float | None = None,
+    reply_delay_s: float = 0.0,
 ) -> float:
     """The least time these transactions can take on the line: every character, plus (with
-    `silences`) the 3.5-character silence RTU requires before each request and each reply."""
+    `silences`) the silence RTU requires before each request and each reply (`silence_s`, the
+    spec's t3.5; by default 3.5 characters), plus the driver's transmission waiting time
+    before each reply (`reply_delay_s`)."""
     chars = float(sum(req + rep for req, rep in frames))
+    t = chars * char_s
     if silences:
-        chars += 2 * 3.5 * len(frames)
-    return chars * char_s
+        gap = 3.5 * char_s if silence_s is None else silence_s
+        t += 2 * gap * len(frames)
+    return t + reply_delay_s * len(frames)
 
 
 def to_registers(value: int) -> list[int]:

@@ -35,8 +35,9 @@ from firmware_shims.daemon.clock import Clock
 from firmware_shims.drive import Drive
 from firmware_shims.drive.azd_kd import registers as R
 from firmware_shims.drive.azd_kd.drive import azd_kd_drives
-from firmware_shims.drive.azd_kd.units import AxisUnits, Trapezoid
+from firmware_shims.drive.azd_kd.units import AxisUnits, Deceleration, Trapezoid
 from firmware_shims.serial_line import char_time_s
+from firmware_shims.serial_line.rtu import RtuReceiver, silences_s
 from firmware_shims.serial_line.sim_pty import PtyPair, RelayPty, make_pty_pair
 from firmware_shims.world.plant import PlantSpec, baseline_plant
 from protocol.messages import Axis
@@ -51,6 +52,12 @@ log = structlog.get_logger("azd_kd.sim")
 #: thread, woken by the bytes, reads them at once (a timed sleep lasts ~50 µs more than asked)
 HANDOFF_S = 20e-6
 ALARM_OVERTRAVEL = 0x66
+#: how far past a stroke end a move may be computed to stop and still be at the end (float
+#: rounding of clock times; far below a step)
+STROKE_TOLERANCE_MU = 1e-6
+#: the stored direct-data field a negative trigger updates in the running operation (public
+#: AZ libraries: −1 current … −7 data No.), as register offsets in the block
+NEGATIVE_TRIGGER_FIELD = {-1: 12, -2: 10, -3: 8, -4: 6, -5: 4, -6: 2, -7: 0}
 ALARM_OPERATION_DATA = 0x70
 ALARM_OVERLOAD = 0x30
 
@@ -92,9 +99,11 @@ class _Move:
     t0: float
     start_mu: float
     travel_mu: float  # what the carriage really covers (plant, clamped to the stroke)
-    profile: Trapezoid  # the commanded move's timing, in machine units
+    profile: Trapezoid | Deceleration  # the commanded move's timing, in machine units
     alarm_at: float | None  # absolute time of an alarm that stops the move, if any
     alarm_code: int = 0
+    command_start_steps: float = 0.0  # the command position when the profile began
+    homing: bool = False  # a ZHOME: HOME-END comes on when it ends as planned
 
     @property
     def t_end(self) -> float:
@@ -127,6 +136,8 @@ class SimAzdKd:
         self.preset_steps = 0  # parameter "preset position": the coordinate P-PRESET assigns
         self.p_preset_reg = 0
         self.presets_n = 0
+        self.home_end = False  # HOME-END output: after a ZHOME or P-PRESET, until the next move
+        self.running_block: list[int] | None = None  # the direct data of the running operation
         self.device = SimDevice(
             id=axis.device_id,
             simdata=[
@@ -149,12 +160,24 @@ class SimAzdKd:
             return
         if move.alarm_at is not None and now >= move.alarm_at:
             self.carriage_mu = move.position(move.alarm_at)
+            if move.alarm_code == ALARM_OVERTRAVEL:  # stopped at the end, not a hair past it
+                lo, hi = self.axis.stroke_mu
+                c = self.carriage_mu
+                self.carriage_mu = lo if abs(c - lo) < abs(c - hi) else hi
             self._halt(alarm=move.alarm_code)
         elif now >= move.t_end:
             self.carriage_mu = move.start_mu + move.travel_mu
             self.move = None
+            self.home_end = move.homing
         else:
             self.carriage_mu = move.position(now)
+
+    def present_command_steps(self, now: float) -> int:
+        """Command position (0x00C6): where the profile has got to, not the move's target."""
+        move = self.move
+        if move is None:
+            return self.command_steps
+        return round(move.command_start_steps + move.profile.travelled(now - move.t0) * self.k)
 
     def _halt(self, alarm: int = 0) -> None:
         """Stop where the carriage is; the command follows it (as after STOP or an alarm)."""
@@ -179,9 +202,59 @@ class SimAzdKd:
             alm_a=bool(self.alarm_code),
             move=moving,
             in_pos=not moving,
+            home_end=self.home_end and not moving,
         )
 
-    def _start_move(self, block: list[int]) -> None:
+    def _launch(
+        self,
+        now: float,
+        profile: Trapezoid | Deceleration,
+        travel_mu: float,
+        *,
+        alarm_at: float | None = None,
+        alarm_code: int = 0,
+        homing: bool = False,
+    ) -> None:
+        """Run `profile` from the present position (the carriage covers `travel_mu`): stops at
+        a stroke end with hardware overtravel."""
+        command_start = self.present_command_steps(now)
+        lo, hi = self.axis.stroke_mu
+        end = self.carriage_mu + travel_mu
+        if not lo - STROKE_TOLERANCE_MU <= end <= hi + STROKE_TOLERANCE_MU:
+            bound = min(max(end, lo), hi)
+            frac = max(0.0, (bound - self.carriage_mu) / travel_mu) if travel_mu else 0.0
+            at = now + profile.time_at(frac * profile.distance)
+            if alarm_at is None or at < alarm_at:
+                alarm_at, alarm_code = at, ALARM_OVERTRAVEL
+        self.home_end = False
+        self.move = _Move(
+            now, self.carriage_mu, travel_mu, profile, alarm_at, alarm_code, command_start, homing
+        )
+        if profile.duration == 0.0 and alarm_at is None:
+            self.carriage_mu += travel_mu
+            self.move = None
+            self.home_end = homing
+
+    def _decelerate(self, now: float) -> None:
+        """STOP: from the present speed to rest at the running operation's stop rate."""
+        move = self.move
+        assert move is not None
+        speed = move.profile.speed_at(now - move.t0)
+        block = self.running_block or []
+        stop_rate = R.from_registers(block, 10) if block else self.axis.home_rate_hz_s
+        ratio = move.travel_mu / move.profile.distance if move.profile.distance else 1.0
+        command = self.present_command_steps(now)
+        self.move = None
+        self.plant.reset(self.carriage_mu)
+        if speed == 0.0 or stop_rate <= 0:
+            self.command_steps = self.feedback_steps
+            return
+        profile = Deceleration(speed, stop_rate / self.k)
+        self.command_steps = command
+        self._launch(now, profile, profile.distance * ratio)
+        self.command_steps = round(command + profile.distance * self.k)
+
+    def _start_move(self, block: list[int], *, homing: bool = False) -> None:
         op_type = R.from_registers(block, 2)
         position = R.from_registers(block, 4)
         speed_hz = R.from_registers(block, 6)
@@ -190,7 +263,9 @@ class SimAzdKd:
         now = self.clock.now()
         if self.move is not None:  # a new trigger mid-move starts from where the carriage is
             self.carriage_mu = self.move.position(now)
+            command = self.present_command_steps(now)
             self._halt()
+            self.command_steps = command
         if self.alarm_code or self.inputs >> self.axis.bits.stop & 1:
             log.info(
                 "sim_move_refused",
@@ -218,35 +293,39 @@ class SimAzdKd:
         self.pending_stall = False
         profile = Trapezoid(u_mu, v_mu_s / slow, rate / self.k / slow, stop_rate / self.k / slow)
         self.moves_n += 1
-        self.command_steps = target
         travel = self.plant.step(u_mu, math.copysign(v_mu_s, u_mu) if u_mu else 0.0)
         alarm_at: float | None = None
         alarm_code = 0
-        lo, hi = self.axis.stroke_mu
-        end = self.carriage_mu + travel
-        if not lo <= end <= hi:  # stops at the stroke end, then overtravel
-            bound = min(max(end, lo), hi)
-            frac = max(0.0, (bound - self.carriage_mu) / travel) if travel else 0.0
-            alarm_at = now + profile.time_at(frac * u_mu)
-            alarm_code = ALARM_OVERTRAVEL
         if self.pending_alarm and profile.duration > 0:
-            at = now + profile.duration / 2.0
-            if alarm_at is None or at < alarm_at:
-                alarm_at, alarm_code = at, self.pending_alarm
+            alarm_at, alarm_code = now + profile.duration / 2.0, self.pending_alarm
             self.pending_alarm = 0
-        self.move = _Move(now, self.carriage_mu, travel, profile, alarm_at, alarm_code)
-        if profile.duration == 0.0 and alarm_at is None:
-            self.carriage_mu += travel
-            self.move = None
+        self.running_block = list(block)
+        self._launch(now, profile, travel, alarm_at=alarm_at, alarm_code=alarm_code, homing=homing)
+        self.command_steps = target
+
+    def _retrigger(self, trigger: int, written: list[int]) -> None:
+        """A negative trigger: the one field it names goes into the running operation (which
+        carries on from where it is, to its target); at rest nothing starts."""
+        if self.move is None or self.running_block is None:
+            return
+        block = list(self.running_block)
+        i = NEGATIVE_TRIGGER_FIELD[trigger]
+        block[i : i + 2] = written[i : i + 2]
+        if i != 4:  # the target stays where the running operation was going
+            block[2:4] = R.to_registers(R.OP_ABSOLUTE)
+            block[4:6] = R.to_registers(self.command_steps)
+        homing = self.move.homing
+        self._start_move(block, homing=homing)
 
     def _inputs(self, word: int) -> None:
         bits = self.axis.bits
         rising = word & ~self.inputs
         self.inputs = word
         if rising >> bits.stop & 1 and self.move is not None:
-            self.update(self.clock.now())
+            now = self.clock.now()
+            self.update(now)
             if self.move is not None:
-                self._halt()
+                self._decelerate(now)
                 log.info(
                     "sim_stopped",
                     device_id=self.axis.device_id,
@@ -271,7 +350,8 @@ class SimAzdKd:
                 rate_hz_s=a.home_rate_hz_s,
                 stop_rate_hz_s=a.home_rate_hz_s,
                 current_permille=1000,
-            )
+            ),
+            homing=True,
         )
 
     def preset(self) -> None:
@@ -288,6 +368,7 @@ class SimAzdKd:
         self.command_steps = self.preset_steps
         self.plant.reset(self.carriage_mu)
         self.presets_n += 1
+        self.home_end = True
         log.info("sim_position_preset", device_id=self.axis.device_id, position_mu=round(new_mu, 4))
 
     def reset_alarm(self) -> None:
@@ -302,7 +383,7 @@ class SimAzdKd:
 
         put(R.OUTPUT_STATUS, self.status_word())
         put(R.ALARM_CODE, self.alarm_code)
-        put(R.COMMAND_POSITION, self.command_steps)
+        put(R.COMMAND_POSITION, self.present_command_steps(self.clock.now()))
         put(R.FEEDBACK_POSITION, self.feedback_steps)
 
     async def _action(
@@ -333,8 +414,12 @@ class SimAzdKd:
                 for i, v in enumerate(new):
                     if R.DIRECT_BLOCK <= address + i < R.DIRECT_BLOCK + R.DIRECT_COUNT:
                         block[address + i - R.DIRECT_BLOCK] = v
-                if R.from_registers(block, 14):
+                trigger = R.from_registers(block, 14)
+                if trigger in NEGATIVE_TRIGGER_FIELD:
+                    self._retrigger(trigger, block)
+                elif trigger > 0:
                     self._start_move(block)
+                if trigger:
                     for reg in (R.DIRECT_TRIGGER, R.DIRECT_TRIGGER + 1):
                         if written(reg):  # the trigger reads back 0 once reflected
                             values[reg - address] = 0  # type: ignore[call-overload]
@@ -443,6 +528,7 @@ class SimAzdKdServer:
         self._injections: dict[int, list[_Injection]] = {}
         self._current: dict[int, Fault] = {}
         self._server: ModbusSerialServer | None = None
+        self.receiver: RtuReceiver | None = None  # the line's framing gate, if it has one
 
     def driver(self, device_id: int) -> SimAzdKd:
         return self.drivers[device_id]
@@ -521,6 +607,7 @@ class SimAzdKdServer:
             bytesize=8,
             trace_packet=self._trace_packet,
             trace_pdu=self._trace_pdu,
+            broadcast_enable=True,  # id 0: every driver executes it, none answers
         )
         await self._server.serve_forever(background=True)
         log.info("sim_azd_kd_listening", port=self.port, device_ids=sorted(self.drivers))
@@ -544,6 +631,7 @@ class SimLine:
         byte_timing: bool = False,
         pty_kind: str = "relay",
         links: tuple[str | None, str | None] = (None, None),
+        reply_delay_s: float = 0.0,
     ) -> None:
         self.axes = axes
         self.clock = clock
@@ -556,10 +644,17 @@ class SimLine:
         self._client_link = links[0] if pty_kind == "relay" else None
         if self._client_link is not None:
             links = (None, links[1])
-        # a Modbus RTU slave answers no sooner than 3.5 characters after the request's last
-        # byte (HM-60262E, communication timing): the line keeps that for the simulated ones
+        # the drivers' receiver keeps RTU framing at the configured baud rate (what breaks it
+        # is discarded, and ids nobody serves get silence) ...
+        t15_s, t35_s = silences_s(baudrate, "E")
+        ids = frozenset(a.device_id for a in axes)
+        self.receiver = RtuReceiver(t15_s, t35_s, serves=ids.__contains__)
+        # ... and answers no sooner than t3.5 after the request's last byte (the end of a frame
+        # is known only then) plus its transmission waiting time, on an emulated line
+        self.reply_delay_s = reply_delay_s
+        turnaround_s = (t35_s if byte_timing else 0.0) + reply_delay_s
         self.pty: PtyPair = make_pty_pair(
-            pty_kind, char_s=char_s, links=links, turnaround_s=3.5 * char_s
+            pty_kind, char_s=char_s, links=links, turnaround_s=turnaround_s, gate=self.receiver
         )
         self.server: SimAzdKdServer | None = None
         #: the relay thread shares the client's process: see `ModbusBus.handoff_s`
@@ -572,6 +667,7 @@ class SimLine:
         self.server = SimAzdKdServer(
             self.axes, self.clock, port=device_end, baudrate=self.baudrate, transmit=transmit
         )
+        self.server.receiver = self.receiver if isinstance(self.pty, RelayPty) else None
         try:
             await self.server.start()
         except Exception:
@@ -625,5 +721,6 @@ def build_sim_azd_kd_drives(config: AzdKdSimConfig, clock: Clock) -> dict[Axis, 
         byte_timing=config.byte_timing,
         pty_kind=config.pty,
         links=(config.link, None),
+        reply_delay_s=config.reply_delay_s,
     )
     return azd_kd_drives(config, config.bus(line, config.parity), clock)

@@ -73,8 +73,59 @@ class StepCounter:
         return delta_steps
 
 
+class _Profile:
+    """A monotonic motion profile: `distance` (signed), `duration`, `travelled(t)`."""
+
+    distance: float
+
+    @property
+    def duration(self) -> float:
+        raise NotImplementedError
+
+    def travelled(self, t: float) -> float:
+        raise NotImplementedError
+
+    def time_at(self, covered: float) -> float:
+        """When the move has covered `covered` (same sign as `distance`): the inverse of
+        `travelled`, by bisection (the profile is monotonic)."""
+        lo, hi = 0.0, self.duration
+        target = min(abs(covered), abs(self.distance))
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if abs(self.travelled(mid)) < target:
+                lo = mid
+            else:
+                hi = mid
+        return hi
+
+
 @dataclass(frozen=True, slots=True)
-class Trapezoid:
+class Deceleration(_Profile):
+    """From `speed` (signed) to rest at `decel`: what STOP does to a running move."""
+
+    speed: float
+    decel: float
+
+    @property
+    def distance(self) -> float:  # type: ignore[override]
+        return math.copysign(self.speed * self.speed / (2.0 * self.decel), self.speed)
+
+    @property
+    def duration(self) -> float:
+        return abs(self.speed) / self.decel
+
+    def travelled(self, t: float) -> float:
+        t = min(max(t, 0.0), self.duration)
+        return math.copysign(abs(self.speed) * t - 0.5 * self.decel * t * t, self.speed)
+
+    def speed_at(self, t: float) -> float:
+        if not 0.0 < t < self.duration:
+            return 0.0
+        return math.copysign(abs(self.speed) - self.decel * t, self.speed)
+
+
+@dataclass(frozen=True, slots=True)
+class Trapezoid(_Profile):
     """Rest-to-rest move: accelerate at `accel`, cruise at `speed`, decelerate at `decel`
     (triangular when the distance is too short to reach `speed`). Any consistent units."""
 
@@ -117,15 +168,11 @@ class Trapezoid:
             s = d - 0.5 * self.decel * r * r
         return math.copysign(min(s, d), self.distance)
 
-    def time_at(self, covered: float) -> float:
-        """When the move has covered `covered` (same sign as `distance`): the inverse of
-        `travelled`, by bisection (the profile is monotonic)."""
-        lo, hi = 0.0, self.duration
-        target = min(abs(covered), abs(self.distance))
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            if abs(self.travelled(mid)) < target:
-                lo = mid
-            else:
-                hi = mid
-        return hi
+    def speed_at(self, t: float) -> float:
+        """Signed speed `t` after the start."""
+        total = self.duration
+        if t <= 0.0 or t >= total:
+            return 0.0
+        v = self.peak
+        s = min(v, self.accel * t, self.decel * (total - t))
+        return math.copysign(s, self.distance)
