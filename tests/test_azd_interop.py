@@ -9,7 +9,8 @@
   a direct-data move, the speed changed mid-move with trigger −4 (OperatingSpeedUpdate), the
   status word, the present alarm, ALM-RST;
 - `sciglob`'s `RS485Tracker` (package index, 0.3.0): move both axes, read positions, home
-  (it waits for HOME-END), check alarms.
+  (it waits for HOME-END), check alarms — through its own serial connection, given (by its
+  `connection=` parameter) the spec's t3.5 before each request, which it does not keep.
 
 Differences from each client's own expectations are documented in docs/slave-hardware.md
 ("Third-party clients")."""
@@ -29,7 +30,7 @@ import pytest
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive.azd_kd import registers as R
 from firmware_shims.drive.azd_kd.sim import SimAxis, SimAzdKdServer, SimLine
-from firmware_shims.serial_line.rtu import crc_ok, with_crc
+from firmware_shims.serial_line.rtu import crc_ok, silences_s, with_crc
 
 pytestmark = pytest.mark.timeout(60)
 T = TypeVar("T")
@@ -162,12 +163,34 @@ def test_minimalmodbus_runs_the_arduino_library_sequence() -> None:
 
 # -- sciglob's RS485Tracker ---------------------------------------------------------------------
 def sciglob_session(port: str, server: SimAzdKdServer) -> dict[str, Any]:
+    from sciglob.core.connection import SerialConnection
     from sciglob.core.protocols import SerialConfig
     from sciglob.devices.rs485_tracker import RS485Tracker
 
+    t35_s = silences_s(19200, "E")[1]
+
+    class SilentConnection(SerialConnection):  # type: ignore[misc]
+        """sciglob's own connection, keeping t3.5 after each reply before the next request:
+        the tracker writes its next request as soon as it has read a reply, and a strict
+        receiver discards it whenever the reply came in just before its 8 ms receive poll."""
+
+        last_rx = 0.0
+
+        def read_exact(self, size: int, timeout: float = 1.0) -> bytes:
+            data: bytes = super().read_exact(size, timeout)
+            self.last_rx = time.monotonic()
+            return data
+
+        def write_frame(self, frame: bytes, drain_first: bool = True) -> None:
+            time.sleep(max(0.0, self.last_rx + t35_s - time.monotonic()))
+            super().write_frame(frame, drain_first)
+
     # parity N: a pty refuses even parity (the tracker's own default is 8E1)
     config = SerialConfig(port=port, baudrate=19200, parity="N", stopbits=1, timeout=0)
-    tracker = RS485Tracker(port=port, baudrate=19200, timeout=0.5, serial_config=config)
+    connection = SilentConnection(port=port, config=config)
+    tracker = RS485Tracker(
+        port=port, baudrate=19200, timeout=0.5, serial_config=config, connection=connection
+    )
     tracker._motion_start_grace = 0.2
     out: dict[str, Any] = {}
     tracker.connect()
