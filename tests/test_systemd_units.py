@@ -195,3 +195,17 @@ def test_both_daemons_run_under_memory_deny_write_execute(tmp_path: Path) -> Non
     assert comp and comp[0]["model_id"].startswith("gru-")  # the ONNX model, run under MDWE
     rows = steplog.read_text().splitlines()
     assert len(rows) - 1 == 4 and all(",DONE," in r for r in rows[1:])
+
+
+def test_the_master_unit_allows_both_counter_chips_the_default_config_opens() -> None:
+    from firmware_shims.motion.config import HardwareMotionConfig
+
+    unit = (ROOT / "systemd" / "rcs-master.service").read_text()
+    allowed = {
+        line.split("=", 1)[1].split()[0]
+        for line in unit.splitlines()
+        if line.startswith("DeviceAllow=")
+    }
+    cfg = HardwareMotionConfig(backend="hardware")
+    for cs in (cfg.translation_cs, cfg.rotation_cs):
+        assert f"/dev/spidev{cfg.spi_bus}.{cs}" in allowed
