@@ -87,6 +87,18 @@ def test_show_reports_every_setting_with_its_source(tmp_path: Path) -> None:
     assert "time_scale" in human.stdout and "[file]" in human.stdout
 
 
+def test_show_labels_values_spelled_in_the_axis_unit_by_their_source(tmp_path: Path) -> None:
+    cfg = tmp_path / "slave.toml"
+    cfg.write_text("[translation]\nmax_mm = 120.0\nmax_step_mm = 8.0\n")
+    out = rcs("config", "show", "--config", str(cfg), "--set", "translation.min_mm=20", "--json")
+    assert out.returncode == 0, out.stderr
+    s = json.loads(out.stdout)["settings"]
+    assert s["translation.max_mu"] == {"value": 120.0, "source": "file"}
+    assert s["translation.max_step_mu"] == {"value": 8.0, "source": "file"}
+    assert s["translation.min_mu"] == {"value": 20, "source": "--set"}
+    assert s["rotation.max_mu"]["source"] == "default"
+
+
 def test_default_config_directory_is_read_by_rcs_and_the_daemons(tmp_path: Path) -> None:
     (tmp_path / "slave.toml").write_text("[link]\nport = 5799\n[translation]\nmax_mm = 99.0\n")
     out = rcs("config", "show", "--json", config_dir=tmp_path)

@@ -176,6 +176,43 @@ def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: value}
 
 
+def _field_keys(model: Any, data: Any, prefix: str = "") -> set[str]:
+    """The dotted field names `data` sets in the loaded `model`: a key spelled as one of a
+    field's aliases (`min_mm` for `min_mu`) counts as that field."""
+    if not isinstance(data, dict):
+        return {prefix[:-1]} if prefix else set()
+    fields = type(model).model_fields if isinstance(model, BaseModel) else {}
+    out: set[str] = set()
+    for key, value in data.items():
+        name = key
+        for field_name, info in fields.items():
+            alias = info.validation_alias
+            choices = getattr(alias, "choices", [alias] if isinstance(alias, str) else [])
+            if key == field_name or key in choices or key == info.alias:
+                name = field_name
+                break
+        sub = getattr(model, name, None) if isinstance(model, BaseModel) else None
+        if isinstance(value, dict) and value and isinstance(sub, BaseModel):
+            out |= _field_keys(sub, value, f"{prefix}{name}.")
+        elif isinstance(value, dict) and value:
+            out |= {f"{prefix}{name}.{k}" for k in _flatten(value)}
+        else:
+            out.add(f"{prefix}{name}")
+    return out
+
+
+def _nest(flat: dict[str, Any]) -> dict[str, Any]:
+    """{"a.b": v} → {"a": {"b": v}}."""
+    out: dict[str, Any] = {}
+    for dotted, value in flat.items():
+        node = out
+        *parents, last = dotted.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[last] = value
+    return out
+
+
 def _source(key: str, file_keys: set[str], set_keys: set[str]) -> str:
     def under(keys: set[str]) -> bool:
         return any(key == k or key.startswith(k + ".") for k in keys)
@@ -193,8 +230,8 @@ def _show(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         return _fail(args, exc)
     values = _flatten(loaded.config.model_dump(mode="json"))
-    file_keys = set(_flatten(loaded.file_data))
-    set_keys = set(loaded.overrides)
+    file_keys = _field_keys(loaded.config, loaded.file_data)
+    set_keys = _field_keys(loaded.config, _nest(loaded.overrides))
     rows = [(k, v, _source(k, file_keys, set_keys)) for k, v in values.items()]
     bounds = boundaries(loaded.daemon, loaded.config)
     if args.json:
