@@ -75,3 +75,28 @@ def test_ctrl_c_writes_the_step_log_of_what_ran(tmp_path: Path) -> None:
     cols = read_steplog(tmp_path / "x.csv")
     assert steps == cols["run"].size >= 24  # the whole first stroke at least
     assert set(cols["run"].tolist()) <= {0, 1}
+
+
+def test_a_bad_step_size_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    proc = _rcs(tmp_path, "--step-mm", "50", "--out", str(tmp_path / "s.csv"))
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert "translation.step_mm must be 1–10 mm" in proc.stderr
+    assert list(tmp_path.iterdir()) == []  # no step log, no daemon logs
+
+
+def test_the_operator_profile_starts_inside_the_limits_it_retracts_to() -> None:
+    from firmware_shims.daemon.config import load_config
+    from firmware_shims.motion.config import OperatorParams
+    from slave_daemon.config import SlaveConfig
+    from tools.loopback import LoopbackRun, slave_overrides
+
+    spec = LoopbackRun(profile="operator", slave_set=["compensation.kind=none"])
+    cfg = load_config(SlaveConfig, None, slave_overrides(spec))
+    start = cfg.drive.start_mm  # type: ignore[union-attr]
+    lost_motion_mm = 0.7  # the default plant's shortfall on the way back (no feedback)
+    assert start - lost_motion_mm > cfg.translation.min_mu
+    op = OperatorParams()
+    longest = max(op.targets_mm) - op.knob_start_mm
+    assert start + longest + lost_motion_mm < cfg.translation.max_mu
+    mine = LoopbackRun(profile="operator", slave_set=["drive.start_mm=20"])
+    assert "drive.start_mm=17.0" not in slave_overrides(mine)  # an explicit start wins

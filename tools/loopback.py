@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from firmware_shims.daemon.config import load_config
 from protocol.steplog import (
     EVENT_STATUSES,
     LINK_DOWN,
@@ -66,6 +67,11 @@ class LoopbackResult:
     summary: dict[str, Any]
 
 
+#: where the simulated carriage starts for the operator profile: 2 mm inside the lower soft
+#: limit (15 mm), with the longest operator target (115 mm) still 3 mm short of the upper one
+OPERATOR_START_MM = 17.0
+
+
 def _python() -> list[str]:
     return [sys.executable, "-m"]
 
@@ -95,6 +101,13 @@ def slave_overrides(spec: LoopbackRun) -> list[str]:
     if not any(s.startswith("drive.backend") for s in spec.slave_set):
         # the simulated AZD-KD shares a loaded machine: its answers get 0.5 s, not 100 ms
         sets.append("drive.timeout_s=0.5")
+    if spec.profile == "operator" and not any(
+        s.startswith("drive.start_mm") for s in spec.slave_set
+    ):
+        # the operator retracts to where it started: without compensation or feedback the
+        # carriage comes back short by the plant's lost motion (~0.7 mm), so it starts that far
+        # and more inside the lower soft limit, not on it
+        sets.append(f"drive.start_mm={OPERATOR_START_MM}")
     if spec.sigma_mm is not None:
         sets.append(f"drive.sigma_mm={spec.sigma_mm}")
     if spec.plant_file is not None:
@@ -167,6 +180,17 @@ def run_failure(run: int, code: int, part: Path, master_log: Path) -> str | None
     return None
 
 
+def check_configs(spec: LoopbackRun) -> None:
+    """Both daemons' configurations as the runs will give them (there and back), validated
+    here before anything starts or any file is made: raises `ConfigError`."""
+    from master_daemon.config import MasterConfig
+    from slave_daemon.config import SlaveConfig
+
+    load_config(SlaveConfig, None, slave_overrides(spec))
+    for run in range(min(spec.runs, 2)):
+        load_config(MasterConfig, None, master_overrides(spec, 1, run, Path("steps.csv")))
+
+
 def run_loopback(
     spec: LoopbackRun,
     out: Path,
@@ -178,6 +202,7 @@ def run_loopback(
     A run that is missing or faulted stops the series: the step logs so far are still merged
     into `out`, then `LoopbackError` names the run and the reason. On Ctrl-C the steps that ran
     are merged into `out` all the same (`LoopbackInterrupted`)."""
+    check_configs(spec)
     out = Path(out)
     logs_dir = Path(logs_dir) if logs_dir else out.with_suffix(".logs")
     logs_dir.mkdir(parents=True, exist_ok=True)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from firmware_shims.daemon.config import ConfigError
 from tools.commands import positive_float, positive_int
 from tools.loopback import LoopbackError, LoopbackInterrupted, LoopbackRun, run_loopback
 
@@ -147,6 +148,12 @@ def _run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
+    except ConfigError as exc:  # refused before anything started: no daemon, no file
+        bar.close()
+        detail = str(exc).replace("invalid configuration (defaults):\n", "")
+        detail = detail.replace("(top): ", "").replace("Value error, ", "")
+        print(f"rcs loopback: {' '.join(detail.split())}", file=sys.stderr)
+        return 2
     except LoopbackError as exc:
         bar.close()
         text = str(exc)
