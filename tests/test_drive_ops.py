@@ -85,11 +85,17 @@ def test_jog_reaches_the_position_and_says_so(link: str) -> None:
     s = state(link)
     assert s["feedback_mu"] == pytest.approx(25.0, abs=STEP_MM)
     assert s["command_mu"] == pytest.approx(25.0, abs=STEP_MM) and s["in_pos"]
-    out = drive(link, "jog", "rotation", "-90", "--speed", "360", "--json")
+    out = drive(link, "jog", "rotation", "-90", "--speed-deg-s", "360", "--json")
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["feedback_mu"] == pytest.approx(-90.0, abs=0.4)
     assert state(link, "rotation")["feedback_mu"] == pytest.approx(-90.0, abs=0.4)
     assert state(link)["feedback_mu"] == pytest.approx(25.0, abs=STEP_MM)  # untouched
+    # the spellings of `rcs jog` / `rcs zero`: AXIS positional, --speed-mm-s
+    out = drive(link, "status", "rotation", "--json")
+    assert json.loads(out.stdout)["feedback_mu"] == pytest.approx(-90.0, abs=0.4)
+    assert drive(link, "jog", "translation", "1", "--speed-mm-s", "40").returncode == 0
+    out = drive(link, "status", "rotation", "--axis", "translation")
+    assert out.returncode == 1 and "disagree" in out.stderr and out.stderr.count("\n") == 1
 
 
 def test_jogs_beyond_the_soft_limits_are_refused_and_nothing_moves(link: str) -> None:

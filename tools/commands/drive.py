@@ -62,10 +62,16 @@ def _connection_options(p: argparse.ArgumentParser, *, axis_option: bool = True)
         help="serial device of the RS485 bus, e.g. /dev/ttyAMA0 (default: [drive] "
         "port of the configuration)",
     )
-    if axis_option:
+    if axis_option:  # `rcs drive zero rotation`, as `rcs zero rotation`; --axis kept
         p.add_argument(
-            "--axis", choices=sorted(AXES), default="translation", help="which driver on the bus"
+            "axis_name",
+            metavar="AXIS",
+            nargs="?",
+            choices=sorted(AXES),
+            default=None,
+            help="which driver on the bus (default: translation)",
         )
+        p.add_argument("--axis", choices=sorted(AXES), default=None, help="the same as AXIS")
     p.add_argument(
         "--device-id",
         type=int,
@@ -87,6 +93,14 @@ def _connection_options(p: argparse.ArgumentParser, *, axis_option: bool = True)
     )
     p.add_argument("--timeout-s", type=float, default=0.2, help="per request")
     p.add_argument("--json", action="store_true", help="print JSON on stdout")
+
+
+def _axis_name(args: argparse.Namespace) -> str:
+    """AXIS or --axis (one of them, or both the same; translation when neither)."""
+    given = [a for a in (args.axis_name, getattr(args, "axis", None)) if a is not None]
+    if len(set(given)) > 1:
+        raise DriveCommandError(f"AXIS {given[0]} and --axis {given[1]} disagree: give one")
+    return given[0] if given else "translation"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -116,6 +130,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--speed",
+        "--speed-mm-s",
+        "--speed-deg-s",
+        dest="speed",
         type=float,
         default=None,
         help="mm/s or deg/s (default: 5 mm/s, 30 deg/s; at most the configured max speed)",
@@ -144,6 +161,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sigma-mm", type=float, default=None, help="plant: paper Eq. 5 sigma")
     p.add_argument(
         "--pty", choices=["relay", "socat"], default="relay", help="how the pty pair is made"
+    )
+    p.add_argument(
+        "--reply-delay-ms",
+        type=float,
+        default=0.0,
+        help="the drivers' transmission waiting time before every reply",
     )
     p.add_argument("--log-level", default="info", help="structlog level")
     p.set_defaults(func=_sim)
@@ -198,7 +221,7 @@ def _target(args: argparse.Namespace) -> _Target:
         parity = "N" if isinstance(drive_cfg, AzdKdSimConfig) and not args.device else "E"
     if isinstance(drive_cfg, AzdKdConfig):
         _refuse_if_a_slave_runs(cfg.link.host, cfg.link.port)
-    axis = AXES[args.axis_name if args.action == "jog" else args.axis]
+    axis = AXES[_axis_name(args)]
     axis_cfg: AzdKdAxisConfig = (
         bus_cfg.translation if axis is Axis.TRANSLATION else bus_cfg.rotation
     )
@@ -379,6 +402,7 @@ def _sim(args: argparse.Namespace) -> int:
             byte_timing=args.byte_timing,
             pty_kind=args.pty,
             links=links,
+            reply_delay_s=args.reply_delay_ms / 1e3,
         )
         try:
             await line.open()
