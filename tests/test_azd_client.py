@@ -122,3 +122,17 @@ def test_a_missing_drive_is_silence_named_by_id_and_port() -> None:
         assert t.stats.exceptions == 0
 
     run(body, timeout_s=0.03, read_retries=0)
+
+
+def test_the_wire_limit_counts_the_specs_silences_and_the_reply_delay() -> None:
+    from firmware_shims.drive.azd_kd.drive import step_frames
+    from firmware_shims.serial_line import char_time_s
+
+    char_s = char_time_s(115200, "E")
+    frames = step_frames(R.BitTable())
+    bare = R.wire_time_s(frames, char_s, silences=False)
+    assert bare == pytest.approx(81 * char_s)
+    spec = R.wire_time_s(frames, char_s, silence_s=1.75e-3, reply_delay_s=3e-3)
+    assert spec == pytest.approx(bare + 3 * (2 * 1.75e-3 + 3e-3))
+    rw = R.read_write_frame_bytes(1, 16)
+    assert rw == (45, 7)  # one FC17 against FC16 (41 + 8) and FC03 (8 + 7)

@@ -4,8 +4,9 @@ on the line at a time.
 
 The client runs with `retries=0`: this class retries reads itself (and counts them), and never
 retries a write unless asked, so a move trigger whose answer was lost is never sent twice. It
-also keeps the 3.5-character silence between frames, which pymodbus does not, and tells a lost
-answer (timeout) from a garbled one (bytes arrived but no frame passed its CRC).
+also keeps the spec's silence between frames (t3.5: 1.75 ms above 19200 baud), which pymodbus
+does not, and tells a lost answer (timeout) from a garbled one (bytes arrived but no frame
+passed its CRC).
 
 RTU has no transaction ids, so a late answer to a timed-out request could pass for the next
 request's reply: after a timeout the bus stays quiet a moment (20 ms at most, so the STOP that
@@ -16,8 +17,8 @@ garbled frame, never data.
 The silence is kept where it matters, on the line: it is counted from the moment the last
 reply byte arrived and waited out in pymodbus' packet hook, just before the request's bytes
 are written, so building the request and decoding the reply overlap it instead of adding to it
-(Modbus RTU framing: a frame starts after at least 3.5 characters of silence; HM-60262E's
-Modbus RTU chapter, communication timing, has the driver keep the same rule). The request is
+(Modbus RTU framing: a frame starts after at least t3.5 of silence; HM-60262E's Modbus RTU
+chapter, communication timing, has the driver keep the same rule). The request is
 then written at once: pymodbus' serial transport would only register a writer and write on
 the loop's next turn, a delay after the silence that the line pays for.
 """
@@ -263,6 +264,37 @@ class ModbusBus:
                 and getattr(rr, "count", None) == len(values)
             ),
         )
+
+    async def write_read(
+        self,
+        device_id: int,
+        write_address: int,
+        values: list[int],
+        read_address: int,
+        read_count: int,
+        stats: DriveStats,
+    ) -> list[int]:
+        """FC17: write, then read, in one transaction (never resent: it may carry a move)."""
+        client = self._need_client()
+        rr = await self._transact(
+            lambda: client.readwrite_registers(
+                read_address=read_address,
+                read_count=read_count,
+                write_address=write_address,
+                values=values,
+                device_id=device_id,
+            ),
+            stats,
+            retries=0,
+            what=f"write 0x{write_address:04X}x{len(values)} + read 0x{read_address:04X}",
+            device_id=device_id,
+            check=lambda rr: (
+                rr.dev_id == device_id
+                and rr.function_code == R.FC_READ_WRITE
+                and len(getattr(rr, "registers", ())) == read_count
+            ),
+        )
+        return list(rr.registers)
 
     async def broadcast(self, address: int, values: list[int], stats: DriveStats) -> None:
         """FC16 to id 0: every driver on the bus executes it, none answers. The bus then stays
