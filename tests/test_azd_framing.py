@@ -1,8 +1,9 @@
 """Raw RTU frames against the simulated drivers on their pty, as a third-party master sends
 them: broadcast (id 0) executed by every driver and answered by none, silence for an id that is
 not on the bus, FC 0x17 writing and reading in one transaction, the receive-side framing
-(two requests with no silence between them, or a 20 ms pause inside one, are discarded), and
-the transmission waiting time before every reply."""
+(two requests with no silence between them, or a 20 ms pause inside one, are discarded, on an
+emulated line; on a bare pty, requests are taken by their length), and the transmission waiting
+time before every reply."""
 
 from __future__ import annotations
 
@@ -61,7 +62,12 @@ class Port:
 def run(body: Callable[[Port, SimAzdKdServer], Awaitable[None]], **line: float) -> None:
     async def main() -> None:
         clock = ScaledClock(1.0)
-        sim = SimLine([SimAxis(1), SimAxis(2)], clock, **line)  # type: ignore[arg-type]
+        sim = SimLine(  # an emulated 115200 8E1 line: timing is what framing is judged on
+            [SimAxis(1), SimAxis(2)],
+            clock,
+            byte_timing=True,
+            **line,  # type: ignore[arg-type]
+        )
         path = await sim.open()
         port = Port(path)
         try:
@@ -167,3 +173,23 @@ def test_every_reply_waits_the_transmission_waiting_time() -> None:
             await asyncio.sleep(QUIET_S)
 
     run(body, reply_delay_s=0.010)
+
+
+def test_on_a_bare_pty_requests_are_taken_by_their_length() -> None:
+    async def body(port: Port, server: SimAzdKdServer) -> None:
+        frame = read_frame(R.FEEDBACK_POSITION, 2)
+        port.send(read_frame(R.FEEDBACK_POSITION, 2, 9) + frame)  # 9 is absent, 1 is not
+        reply = await port.answer()
+        assert len(reply) == 9 and crc_ok(reply) and reply[0] == 1
+
+    async def main() -> None:
+        sim = SimLine([SimAxis(1)], ScaledClock(1.0))
+        port = Port(await sim.open())
+        try:
+            assert sim.server is not None
+            await body(port, sim.server)
+        finally:
+            os.close(port.fd)
+            await sim.close()
+
+    asyncio.run(main())

@@ -7,6 +7,11 @@ character times. A frame that breaks either rule, fails its CRC, or is not exact
 is discarded without a reply, and so is a frame for a device id nobody on this end serves:
 the master sees silence (a timeout), as it would from a real bus.
 
+Timing is judged only on an emulated line (`timing`): on a bare pty the chunks' times are when
+a thread got round to reading them, not line times (a starved reader would see two well-spaced
+requests as one), so there requests are taken by their length, one after the other, and only
+a bad CRC, an unknown function code or an absent id is discarded.
+
 The receiver decides on a frame as soon as its last byte is in (the request length follows
 from the function code), so a simulated slave answers no later than a real one. A real slave
 also discards a frame followed within t3.5 by more characters; here the frame has already run
@@ -81,8 +86,14 @@ class RtuReceiver:
     `serves(device_id)` says which ids are on this end (0, broadcast, always is)."""
 
     def __init__(
-        self, t15_s: float, t35_s: float, serves: Callable[[int], bool] = lambda _id: True
+        self,
+        t15_s: float,
+        t35_s: float,
+        serves: Callable[[int], bool] = lambda _id: True,
+        *,
+        timing: bool = True,
     ) -> None:
+        self.timing = timing
         self.t15_s = t15_s
         self.t35_s = t35_s
         self.serves = serves
@@ -103,6 +114,8 @@ class RtuReceiver:
         self._bad = False
 
     def feed(self, data: bytes, start: float, end: float) -> list[bytes]:
+        if not self.timing:
+            return self._split(data)
         gap = start - self._line_quiet_from
         if self._buf or self._bad:
             if gap > self.t35_s:  # silence: what came before is over
@@ -132,6 +145,9 @@ class RtuReceiver:
         if len(frame) < need:
             return []
         self._buf.clear()
+        return self._take(frame)
+
+    def _take(self, frame: bytes) -> list[bytes]:
         if not crc_ok(frame):
             self.discarded["bad CRC"] += 1
             log.info("rtu_frame_discarded", why="bad CRC", nbytes=len(frame))
@@ -141,3 +157,19 @@ class RtuReceiver:
             return []
         self.frames += 1
         return [frame]
+
+    def _split(self, data: bytes) -> list[bytes]:
+        """Without line time (a bare pty, where the chunks' times are only when a thread got
+        round to reading them): requests by their length, one after the other."""
+        self._buf += data
+        out: list[bytes] = []
+        while (need := request_length(bytes(self._buf))) is not None:
+            if need < 0:
+                self._drop("unknown function code")
+                break
+            if len(self._buf) < need:
+                break
+            frame = bytes(self._buf[:need])
+            del self._buf[:need]
+            out += self._take(frame)
+        return out

@@ -644,11 +644,11 @@ class SimLine:
         self._client_link = links[0] if pty_kind == "relay" else None
         if self._client_link is not None:
             links = (None, links[1])
-        # the drivers' receiver keeps RTU framing at the configured baud rate (what breaks it
-        # is discarded, and ids nobody serves get silence) ...
+        # the drivers' receiver keeps RTU framing at the configured baud rate on an emulated
+        # line (what breaks it is discarded), and ids nobody serves get silence ...
         t15_s, t35_s = silences_s(baudrate, "E")
         ids = frozenset(a.device_id for a in axes)
-        self.receiver = RtuReceiver(t15_s, t35_s, serves=ids.__contains__)
+        self.receiver = RtuReceiver(t15_s, t35_s, serves=ids.__contains__, timing=byte_timing)
         # ... and answers no sooner than t3.5 after the request's last byte (the end of a frame
         # is known only then) plus its transmission waiting time, on an emulated line
         self.reply_delay_s = reply_delay_s
