@@ -59,14 +59,20 @@ class Port:
         return data
 
 
-def run(body: Callable[[Port, SimAzdKdServer], Awaitable[None]], **line: float) -> None:
+def run(
+    body: Callable[[Port, SimAzdKdServer], Awaitable[None]],
+    *,
+    byte_timing: bool = True,
+    reply_delay_s: float = 0.0,
+) -> None:
+    """On an emulated 115200 8E1 line by default: timing is what framing is judged on."""
+
     async def main() -> None:
-        clock = ScaledClock(1.0)
-        sim = SimLine(  # an emulated 115200 8E1 line: timing is what framing is judged on
+        sim = SimLine(
             [SimAxis(1), SimAxis(2)],
-            clock,
-            byte_timing=True,
-            **line,  # type: ignore[arg-type]
+            ScaledClock(1.0),
+            byte_timing=byte_timing,
+            reply_delay_s=reply_delay_s,
         )
         path = await sim.open()
         port = Port(path)
@@ -182,14 +188,4 @@ def test_on_a_bare_pty_requests_are_taken_by_their_length() -> None:
         reply = await port.answer()
         assert len(reply) == 9 and crc_ok(reply) and reply[0] == 1
 
-    async def main() -> None:
-        sim = SimLine([SimAxis(1)], ScaledClock(1.0))
-        port = Port(await sim.open())
-        try:
-            assert sim.server is not None
-            await body(port, sim.server)
-        finally:
-            os.close(port.fd)
-            await sim.close()
-
-    asyncio.run(main())
+    run(body, byte_timing=False)

@@ -16,7 +16,9 @@ A simulated device living in the relay's process may also put its bytes on the l
 (`transmit`, stamped when called) instead of through its pty, whose hop to the relay thread is
 emulation plumbing, not line time; and the relay can keep the device's turnaround (the least
 silence between the last byte the device received and its answer: a Modbus RTU slave's 3.5
-characters), so a fast simulated device still answers no sooner than a real one may.
+characters), so a fast simulated device still answers no sooner than a real one may. A `gate`
+(the device's receiver, e.g. `rtu.RtuReceiver`) decides what of the bytes reaching end B it
+takes, given their line times: a real slave's receive-side framing.
 """
 
 from __future__ import annotations

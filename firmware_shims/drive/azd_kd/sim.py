@@ -8,8 +8,12 @@ never called in pymodbus 3.16). The carriage moves over simulated time
 ticks in the background. A direct-data trigger asks the plant model how far the carriage really
 goes (pluggable: the default robot for translation, ideal for rotation) and moves it along a
 trapezoidal profile at the written speed and rates. Travel beyond the stroke stops at the end and
-raises hardware overtravel (0x66). Faults are injected on demand per device: no answer, a corrupted
-CRC, an exception code, an alarm in the middle of the next move."""
+raises hardware overtravel (0x66). As the device: broadcast (id 0) is executed by every driver
+and answered by none, an absent id gets silence, RTU framing is kept on receive (`SimLine`'s
+`rtu.RtuReceiver`), every reply waits the transmission waiting time, HOME-END follows ZHOME and
+P-PRESET, negative triggers update the running operation, STOP decelerates at the stop rate
+(docs/slave-hardware.md). Faults are injected on demand per device: no answer, a corrupted CRC,
+an exception code, an alarm in the middle of the next move."""
 
 from __future__ import annotations
 
