@@ -30,12 +30,14 @@ def _rcs(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_a_failed_run_prints_its_reason(tmp_path: Path) -> None:
-    out = _rcs(tmp_path, "--step-mm", "20")
+    # valid as configuration, fails when the slave starts (a bad value is refused before:
+    # test_a_bad_step_size_is_refused_before_anything_starts)
+    out = _rcs(tmp_path, "--slave-set", f'drive.plant_file="{tmp_path / "none.json"}"')
     assert out.returncode == 1 and out.stdout == ""
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
-    assert "run 0: master exited with 2" in lines[0]
-    assert "translation.step_mm must be 1–10 mm" in lines[0]
+    assert "slave exited with 1 before listening" in lines[0]
+    assert "cannot read plant file" in lines[0] and "none.json" in lines[0]
 
 
 def test_a_good_run_labels_its_signs_and_leaves_no_logs(tmp_path: Path) -> None:

@@ -76,7 +76,10 @@ class AzdKdBusConfig(BaseModel):
     stopbits: Literal[1, 2] = 1
     timeout_s: float = Field(default=0.1, gt=0.0, le=5.0)  # per request
     read_retries: int = Field(default=2, ge=0, le=10)  # writes of a move are never resent
-    frame_gap_s: float | None = Field(default=None, ge=0.0, le=0.1)  # None: 3.5 characters
+    # None: the spec's t3.5 (1.75 ms above 19200 baud); lower only for a measured driver
+    frame_gap_s: float | None = Field(default=None, ge=0.0, le=0.1)
+    # quiet after a broadcast (the drivers process it unanswered; the AZ's time is unknown)
+    broadcast_gap_s: float = Field(default=5e-3, ge=0.0, le=0.1)
     bits: BitTable = BitTable()
     translation: AzdKdAxisConfig = Field(default_factory=_translation)
     rotation: AzdKdAxisConfig = Field(default_factory=_rotation)
@@ -90,6 +93,7 @@ class AzdKdBusConfig(BaseModel):
             timeout_s=self.timeout_s,
             read_retries=self.read_retries,
             frame_gap_s=self.frame_gap_s,
+            broadcast_gap_s=self.broadcast_gap_s,
         )
 
 
