@@ -379,6 +379,9 @@ def _sim(args: argparse.Namespace) -> int:
     from firmware_shims.drive.config import AzdKdSimConfig
 
     configure_logging("console", args.log_level)
+    if not 0.0 <= args.reply_delay_ms <= 100.0:
+        print("rcs drive sim: --reply-delay-ms must be 0 to 100", file=sys.stderr)
+        return 2
     folder = Path(args.link).parent
     if not folder.is_dir():  # said before anything starts (the link is made once drivers listen)
         print(
