@@ -6,11 +6,11 @@ never overwritten without --force."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import io
 import os
 import ssl
 import stat
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -23,20 +23,22 @@ from firmware_shims.daemon.tls import (
     peer_role,
     server_ssl_context,
 )
+from tools.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(60)
 
 
-def certs(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "tools", "certs", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-        check=False,
-    )
+class Out:
+    def __init__(self, returncode: int, stderr: str) -> None:
+        self.returncode, self.stderr = returncode, stderr
+
+
+def certs(*args: str) -> Out:
+    """`rcs certs ARGS` in this process (the command is a few key generations)."""
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = main(["certs", *args])
+    return Out(code, err.getvalue())
 
 
 def test_certs_make_a_ca_the_slave_and_three_roles_the_link_accepts(tmp_path: Path) -> None:
