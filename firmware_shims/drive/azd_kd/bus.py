@@ -4,8 +4,9 @@ on the line at a time.
 
 The client runs with `retries=0`: this class retries reads itself (and counts them), and never
 retries a write unless asked, so a move trigger whose answer was lost is never sent twice. It
-also keeps the 3.5-character silence between frames, which pymodbus does not, and tells a lost
-answer (timeout) from a garbled one (bytes arrived but no frame passed its CRC).
+also keeps the spec's silence between frames (t3.5: 1.75 ms above 19200 baud), which pymodbus
+does not, and tells a lost answer (timeout) from a garbled one (bytes arrived but no frame
+passed its CRC).
 
 RTU has no transaction ids, so a late answer to a timed-out request could pass for the next
 request's reply: after a timeout the bus stays quiet a moment (20 ms at most, so the STOP that
@@ -16,8 +17,8 @@ garbled frame, never data.
 The silence is kept where it matters, on the line: it is counted from the moment the last
 reply byte arrived and waited out in pymodbus' packet hook, just before the request's bytes
 are written, so building the request and decoding the reply overlap it instead of adding to it
-(Modbus RTU framing: a frame starts after at least 3.5 characters of silence; HM-60262E's
-Modbus RTU chapter, communication timing, has the driver keep the same rule). The request is
+(Modbus RTU framing: a frame starts after at least t3.5 of silence; HM-60262E's Modbus RTU
+chapter, communication timing, has the driver keep the same rule). The request is
 then written at once: pymodbus' serial transport would only register a writer and write on
 the loop's next turn, a delay after the silence that the line pays for.
 """
@@ -41,6 +42,7 @@ from pymodbus.pdu import ModbusPDU
 from firmware_shims.drive import DriveFault, DriveStats, FaultReason
 from firmware_shims.drive.azd_kd import registers as R
 from firmware_shims.serial_line import char_time_s
+from firmware_shims.serial_line.rtu import silences_s
 
 log = structlog.get_logger("azd_kd.bus")
 
@@ -95,6 +97,7 @@ class ModbusBus:
         timeout_s: float = 0.1,
         read_retries: int = 2,
         frame_gap_s: float | None = None,
+        broadcast_gap_s: float = 5e-3,
     ) -> None:
         self.line = line
         self.baudrate = baudrate
@@ -105,8 +108,11 @@ class ModbusBus:
         self.char_s = char_time_s(baudrate, parity, stopbits)
         #: the real time of a character on the line, for timing predictions (0: no line time)
         self.line_char_s = float(getattr(line, "char_s", self.char_s))
-        gap_char_s = self.line_char_s or self.char_s
-        self.frame_gap_s = 3.5 * gap_char_s if frame_gap_s is None else frame_gap_s
+        # Modbus over Serial Line V1.02 §2.5.1.1: t3.5, fixed at 1.75 ms above 19200 baud
+        spec_gap_s = silences_s(baudrate, parity, stopbits)[1]
+        self.frame_gap_s = spec_gap_s if frame_gap_s is None else frame_gap_s
+        self.broadcast_gap_s = broadcast_gap_s
+        self._broadcast_at = -1e9
         self.port = ""
         self._client: AsyncModbusSerialClient | None = None
         self._lock = asyncio.Lock()
@@ -259,6 +265,66 @@ class ModbusBus:
             ),
         )
 
+    async def write_read(
+        self,
+        device_id: int,
+        write_address: int,
+        values: list[int],
+        read_address: int,
+        read_count: int,
+        stats: DriveStats,
+    ) -> list[int]:
+        """FC17: write, then read, in one transaction (never resent: it may carry a move)."""
+        client = self._need_client()
+        rr = await self._transact(
+            lambda: client.readwrite_registers(
+                read_address=read_address,
+                read_count=read_count,
+                write_address=write_address,
+                values=values,
+                device_id=device_id,
+            ),
+            stats,
+            retries=0,
+            what=f"write 0x{write_address:04X}x{len(values)} + read 0x{read_address:04X}",
+            device_id=device_id,
+            check=lambda rr: (
+                rr.dev_id == device_id
+                and rr.function_code == R.FC_READ_WRITE
+                and len(getattr(rr, "registers", ())) == read_count
+            ),
+        )
+        return list(rr.registers)
+
+    async def broadcast(self, address: int, values: list[int], stats: DriveStats) -> None:
+        """FC16 to id 0: every driver on the bus executes it, none answers. The bus then stays
+        quiet `broadcast_gap_s` (the drivers' processing, unknown for the AZ: 5 ms, as
+        Oriental's own master waits around each transaction)."""
+        client = self._need_client()
+        async with self._lock:
+            if (quiet := self._quiet_until - time.monotonic()) > 0:
+                await asyncio.sleep(quiet)
+            await self._gap()
+            stats.requests += 1
+            try:
+                await client.write_registers(
+                    address, values, device_id=0, no_response_expected=True
+                )
+            except ModbusException as exc:
+                raise DriveFault(
+                    FaultReason.DRIVE_TIMEOUT,
+                    f"broadcast write 0x{address:04X} on {self.port}: {exc}",
+                    hint="check the serial port",
+                ) from exc
+            request_s = self.wire_s(R.write_frame_bytes(len(values))[0])
+            self._free_at = time.monotonic() + request_s
+            self._quiet_until = self._free_at + self.broadcast_gap_s
+            self._broadcast_at = time.monotonic()
+
+    def broadcast_recent(self, within_s: float) -> bool:
+        """A broadcast went out less than `within_s` ago (one STOP frame serves every axis)."""
+        return time.monotonic() - self._broadcast_at < within_s
+
     def _need_client(self) -> AsyncModbusSerialClient:
         if self._client is None:
             raise DriveFault(
@@ -344,12 +410,15 @@ class ModbusBus:
                     return rr
                 reason, detail = error
                 if attempt >= retries:
-                    hint = (
-                        "check the RS485 wiring, termination, baud rate and parity"
-                        if reason is FaultReason.DRIVE_CRC
-                        else "check the driver's power, its device id and the RS485 cable"
+                    if reason is FaultReason.DRIVE_CRC:
+                        hint = "check the RS485 wiring, termination, baud rate and parity"
+                        raise DriveFault(reason, f"{what} on id {device_id}: {detail}", hint=hint)
+                    raise DriveFault(
+                        reason,
+                        f"no drive answers as id {device_id} on {self.port} ({what}: {detail})",
+                        hint=f"check that a driver is set to id {device_id} (its ID switch), "
+                        "powered, and on this RS485 cable, at this baud rate and parity",
                     )
-                    raise DriveFault(reason, f"{what} on id {device_id}: {detail}", hint=hint)
                 attempt += 1
                 stats.retries += 1
                 log.warning(
