@@ -1,0 +1,43 @@
+"""The hidden-effect set's generator (written from docs/analysis.md alone) against the plant,
+and the set's cases the analysis once got wrong (the whole set: `rcs bench hidden`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from firmware_shims.world.plant import RunLayout, deterministic_response, make_effect
+from tools.analysis.hidden.generator import Motion, motion, response
+
+PLANTS = [
+    {
+        "scale": {"ratio": 0.03},
+        "backlash": {"gap_mm": 0.3},
+        "periodic": {"amplitude_mm": 0.1, "period_mm": 7.0, "phase_rad": 1.0},
+    },
+    {
+        "quantisation": {"step_mm": 0.08, "phase_mm": 0.03},
+        "stiction": {"loss_mm": 0.1},
+        "carry_over": {"fraction": 0.2},
+    },
+    {
+        "drift": {"ratio_per_m": 0.01},
+        "depth_friction": {"entry_mm": 20.0, "loss_mm_per_mm": 0.002},
+        "step_saturation": {"knee_mm": 3.0, "slope": 0.2},
+        "velocity_lag": {"knee_mm_s": 20.0, "slope_s": 0.02},
+    },
+]
+
+
+@pytest.mark.parametrize("consecutive", [False, True])
+@pytest.mark.parametrize("effects", PLANTS, ids=["+".join(p) for p in PLANTS])
+def test_generator_matches_the_plant(effects: dict, consecutive: bool) -> None:
+    """Two readings of the documented physics agree (independent and carried runs)."""
+    log = motion(6, 40, np.random.default_rng(3), Motion(), consecutive)
+    mine = response(log, effects)
+    plant = [make_effect(k, **p) for k, p in effects.items()]
+    theirs = deterministic_response(
+        log.u, log.v, np.nan_to_num(log.start), plant, RunLayout.from_runs(log.run), log.carried
+    )
+    assert np.abs(theirs).max() > 1.0
+    np.testing.assert_allclose(mine, theirs, atol=1e-9)
