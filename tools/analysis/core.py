@@ -8,11 +8,18 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-from firmware_shims.world.plant import PlantSpec, baseline_plant, make_effect, simulate_runs
+from firmware_shims.world.plant import (
+    NOISE_EFFECTS,
+    PlantSpec,
+    baseline_plant,
+    make_effect,
+    simulate_runs,
+)
 from tools.analysis.data import StepData, Units
 from tools.analysis.diagnostics import Diagnostics, diagnose
 from tools.analysis.fit import (
     NOISE_RATIO,
+    CVScore,
     Fit,
     Progress,
     Rejection,
@@ -180,9 +187,12 @@ def _canonical(
 
 
 def _degenerate(fit: Fit, ci: dict[str, dict[str, tuple[float, float]]]) -> list[str]:
-    """Effects with a zero-width bootstrap interval: the fit never moved them."""
+    """Effects with a zero-width bootstrap interval: the fit never moved them (not a step
+    grid: its likelihood is piecewise constant, a sharp grid is identified exactly)."""
     out = []
     for n, ps in ci.items():
+        if n == "quantisation":
+            continue
         for p, (lo, hi) in ps.items():
             d = next(d for d in fit.model.defs if d.effect == n and d.name == p)
             if hi - lo <= 1e-6 * max(d.scale, 1e-12):
@@ -196,6 +206,7 @@ def diagnostic_variable(key: str) -> str:
         "ljung_box": "previous residuals (lags within runs)",
         "bias": "every step",
         "periodicity": "position_mm (periodogram)",
+        "tails": "every step (one-sided tail events)",
     }
     if key in fixed:
         return fixed[key]
@@ -264,6 +275,42 @@ def _explain(
     return out
 
 
+def _ext_diagnostics(fit: Fit, data: StepData) -> Diagnostics:
+    """The diagnostics of a fitted model's innovations (standardised by its spread, if any)."""
+    scale = fit.model.terms(fit.x, data).sigma if "spread" in fit.model.names else None
+    resid = fit.model.innovations(fit.x, data)
+    return diagnose(resid, data, int("ar1" in fit.model.names), scale)
+
+
+def _mean_before_noise(
+    final: Fit,
+    final_cv: CVScore,
+    data: StepData,
+    units: Units,
+    folds: list[np.ndarray],
+    rejections: list[Rejection],
+) -> tuple[Fit, CVScore]:
+    """Effects that only reshape the noise (ar1, spread) are found only once the mean is
+    right: while a location diagnostic remains significant they are named as the closest
+    effects of what is unexplained, not found, and the model is refitted without them."""
+    noise = [n for n in final.model.names if n in NOISE_EFFECTS]
+    if not noise:
+        return final, final_cv
+    loc = _ext_diagnostics(final, data).location()
+    if not loc:
+        return final, final_cv
+    params = final.model.split(final.x)
+    for n in noise:
+        why = (
+            f"only reshapes the noise while the mean model is wrong ({loc[0]} remains "
+            "significant): closest, not found"
+        )
+        rejections.append(Rejection(n, params[n], why, 0.0, 0.0))
+    model = Model.of([n for n in final.model.names if n not in noise], final.model.ranges)
+    final = optimise(model, data, [model.join(params)])
+    return final, cross_validate(final, data, units, folds)
+
+
 def analyze(
     data: StepData,
     baseline: PlantSpec | None = None,
@@ -285,6 +332,7 @@ def analyze(
     units, folds = sel.units, sel.folds
     rejections = list(sel.rejections)
     final, final_cv = sel.final, sel.final_cv
+    final, final_cv = _mean_before_noise(final, final_cv, data, units, folds, rejections)
     widen = float(stats.t.ppf(0.975, max(units.n_units - 1, 1)) / stats.norm.ppf(0.975))
     reps = bootstrap(final, data, units, n_boot, seed, progress) if n_boot > 0 else final.x[None, :]
     ci = _ci(final, reps, widen)
@@ -339,8 +387,7 @@ def analyze(
     _, base_resid = plant_innovations(base_plant, data)
     ext_resid = final.model.innovations(final.x, data)
     diag_b = diagnose(base_resid, data, int(base_plant.phi != 0))
-    ext_scale = final.model.terms(final.x, data).sigma if "spread" in final.model.names else None
-    diag_e = diagnose(ext_resid, data, int("ar1" in final.model.names), ext_scale)
+    diag_e = _ext_diagnostics(final, data)
     noise_bins = noise_inconsistent(final.model, final.x, data, data.d_mm - data.u_mm)
     details = _explain(diag_e, rejections, sel, noise_bins)
     scheme = Scheme(

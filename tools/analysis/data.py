@@ -102,9 +102,14 @@ class StepData:
 
     @cached_property
     def x_before_mm(self) -> np.ndarray:
-        """Commanded cumulative position X before each step (from each run's measured start)."""
-        after = self.start_mm[self.layout.run_of] + self.layout.cumsum(self.u_mm)
-        return self.layout.before(after, self.start_mm)
+        """Commanded cumulative position X before each step: from the measured start of each
+        chain of runs, carried runs continuing the chain's commanded position (the plant's
+        `deterministic_responses` definition; the grid scan, the starts and the diagnostics
+        all use this one)."""
+        ch = self.chains
+        cstart = self.start_mm[ch.start_run]
+        after = cstart[ch.layout.run_of] + ch.layout.cumsum(self.u_mm)
+        return ch.layout.before(after, cstart)
 
     @cached_property
     def x_after_mm(self) -> np.ndarray:

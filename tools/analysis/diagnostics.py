@@ -12,7 +12,7 @@ structure. All of them, with the bias and periodicity tests, share one family-wi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import stats
@@ -22,6 +22,18 @@ from tools.analysis.model import DataRanges, periodogram_start
 
 ALPHA = 0.01  # family-wise level for "structure remains"
 N_BINS = 8
+TAIL_SIGMAS = 4.0  # an aligned residual beyond this many robust sds is a tail event
+#: continuous variables a fine deterministic pattern is looked for along (sorted neighbours)
+PATTERN_VARIABLES = (
+    "step_mm",
+    "speed_mm_s",
+    "position_mm",
+    "prev_step_mm",
+    "prev_speed_mm_s",
+    "time_in_run_s",
+)
+#: diagnostic kinds that test the mean (location) rather than the noise
+LOCATION_KINDS = ("kruskal", "pattern", "bias", "periodicity", "tails")
 
 
 @dataclass
@@ -118,14 +130,26 @@ class Diagnostics:
     periodic_p: float
     period_mm: float
     shape: dict[str, float]
+    pattern_p: dict[str, float] = field(default_factory=dict)  # per variable
+    tails_p: float = 1.0
 
     def p_values(self) -> dict[str, float]:
         out = {f"kruskal_{b.variable}": b.p_value for b in self.binned}
         out.update({f"spread_{b.variable}": b.spread_p for b in self.binned})
+        out.update({f"pattern_{k}": p for k, p in self.pattern_p.items()})
         out.update(
-            {"ljung_box": self.ljung_box_p, "bias": self.bias_p, "periodicity": self.periodic_p}
+            {
+                "ljung_box": self.ljung_box_p,
+                "bias": self.bias_p,
+                "periodicity": self.periodic_p,
+                "tails": self.tails_p,
+            }
         )
         return out
+
+    def location(self) -> list[str]:
+        """The significant diagnostics that say the mean is wrong (not the noise's shape)."""
+        return [k for k in self.structure() if k.split("_")[0] in LOCATION_KINDS]
 
     @property
     def threshold(self) -> float:
@@ -168,6 +192,30 @@ def variables(data: StepData) -> dict[str, tuple[np.ndarray, bool, np.ndarray]]:
     return out
 
 
+def neighbour_pattern(values: np.ndarray, aligned: np.ndarray) -> float:
+    """p of a deterministic pattern along a variable, however fine (a sawtooth): the lag-1
+    correlation of the aligned residual's normal scores in the variable's order (iid: about
+    N(0, 1/n); one-sided, a pattern makes neighbours alike)."""
+    if aligned.size < 30:
+        return 1.0
+    z = normal_scores(aligned)[np.argsort(values, kind="stable")]
+    rho = float(np.mean(z[1:] * z[:-1]) / np.mean(z * z))
+    return float(stats.norm.sf(rho * np.sqrt(z.size)))
+
+
+def tail_balance(aligned: np.ndarray) -> float:
+    """p of one-sided tail events (rare large losses, a mixture: missed steps): under noise
+    symmetric about the model, the residuals beyond TAIL_SIGMAS robust sds fall on either
+    side alike (two-sided binomial)."""
+    s = 1.4826 * float(np.median(np.abs(aligned - np.median(aligned))))
+    if s <= 0:
+        return 1.0
+    lo, hi = int((aligned < -TAIL_SIGMAS * s).sum()), int((aligned > TAIL_SIGMAS * s).sum())
+    if lo + hi == 0:
+        return 1.0
+    return float(stats.binomtest(lo, lo + hi, 0.5).pvalue)
+
+
 def diagnose(
     resid: np.ndarray, data: StepData, n_ar: int = 0, scale: np.ndarray | None = None
 ) -> Diagnostics:
@@ -179,10 +227,13 @@ def diagnose(
         resid = resid / np.where(scale > 0, scale, 1.0) * float(np.median(scale[m]))
     aligned = resid * np.sign(data.u_mm)
     binned = []
+    pattern = {}
     for k, (v, cat, ok) in variables(data).items():
         if ok.sum() < 20 or np.unique(v[ok]).size < 2:
             continue
         binned.append(_bins(v[ok], aligned[ok], resid[ok], k, categorical=cat))
+        if k in PATTERN_VARIABLES or (k.startswith("log_") and not cat):
+            pattern[k] = neighbour_pattern(v[ok], aligned[ok])
     r = resid[m]
     zs = np.zeros(data.n_steps)
     zs[m] = normal_scores(r)
@@ -200,4 +251,15 @@ def diagnose(
         "excess_kurtosis": float(stats.kurtosis(r)) if r.size > 3 else 0.0,
         "mae_over_rmse": float(np.mean(np.abs(r)) / np.sqrt(np.mean(r**2))) if r.size else 0.0,
     }
-    return Diagnostics(binned, q, p, rho.tolist(), bias_p, periodic_p, per, shape)
+    return Diagnostics(
+        binned,
+        q,
+        p,
+        rho.tolist(),
+        bias_p,
+        periodic_p,
+        per,
+        shape,
+        pattern,
+        tail_balance(aligned[m]),
+    )

@@ -57,6 +57,8 @@ WORSE_Z = 2.0  # a held-out metric is worse when its paired increase has z above
 WORSE_FRAC = 0.05  # ... and it grows by more than this fraction
 NOISE_RATIO = 3.0  # model noise scale / baseline robust residual spread in a bin: not explained
 SIM_REPEATS = 4  # simulations per held-out fold for the distribution distance
+PARTNERS = 3  # strongest other candidates a rejected one is refitted with
+STAND_IN_SHARE = 0.5  # after a rejection, a candidate must gain this share of what it gained
 
 Progress = Callable[[str], None]
 
@@ -442,7 +444,7 @@ def select(
 
     def confident(c: Candidate) -> str:
         """Why a significant candidate is not a confident cause ("" if it is)."""
-        hits = [b for b in c.fit.model.at_bound(c.fit.x) if b[0] == c.name]
+        hits = c.fit.model.at_bound(c.fit.x, data, (c.name,))
         if hits:
             e, p, v, b = hits[0]
             return f"estimate at a bound of its search range ({e}.{p} = {v:.4g}, bound {b:.4g})"
@@ -454,6 +456,31 @@ def select(
                 f"{', '.join(sorted(bad))}"
             )
         return ""
+
+    def in_company(c: Candidate, cands: list[Candidate]) -> Candidate | None:
+        """`c` refitted with each of the strongest other candidates: the best pair in which
+        both are confident causes and that gains significantly, else None."""
+        partners = sorted(
+            (o for o in cands if o.name != c.name and o.insample_gain_nats >= SCREEN_NATS),
+            key=lambda o: -o.insample_gain_nats,
+        )[:PARTNERS]
+        best: Fit | None = None
+        pair = ""
+        for o in partners:
+            model = Model.of((*c.fit.model.names, o.name), ranges)
+            fit = fit_new(model, data, c.fit, o.name, maxiter=QUICK_ITER)
+            fit = optimise(model, data, [fit.x], tol_nats=1e-3)
+            if best is None or fit.nll < best.nll:
+                best, pair = fit, o.name
+        if best is None or best.model.at_bound(best.x, data, (c.name, pair)):
+            return None
+        bad = set(noise_inconsistent(best.model, best.x, data, base_resid))
+        if bad - set(noise_inconsistent(current.model, current.x, data, base_resid)):
+            return None
+        ins = current.nll - best.nll
+        joint = Candidate(f"{c.name}+{pair}", best, None, ins, 0.0, ins)
+        score(joint, cur_cv)
+        return joint if significant(joint.gain_nats, joint.z) else None
 
     def paths(fit: Fit, cv: CVScore) -> HeldOutPaths:
         if fit.model.names == tuple(start_effects) and base_paths is not None:
@@ -480,40 +507,55 @@ def select(
                 behind > slack * SCREEN_BEHIND_NATS and behind > slack * SCREEN_BEHIND_FRAC * top
             )
 
-        top = max((c.insample_gain_nats for c in cands), default=0.0)
-        for i, c in enumerate(cands):
-            if contender(c, top, slack=2.0):
+        trace.append({"step": "forward", "from": list(current.model.names)})
+        # a rejected candidate never ends the round: the others are screened again without it
+        # (a candidate far behind a rejected one is not far behind the true cause), and a
+        # rejected one is judged again in the model it would join (with a strong partner)
+        accepted: Candidate | None = None
+        out_now: set[str] = set()
+        full_done: set[str] = set()
+        rej_gain = 0.0
+        while accepted is None:
+            pool = [c for c in cands if c.name not in out_now]
+            if not pool:
+                break
+            top = max(c.insample_gain_nats for c in pool)
+            for i, c in enumerate(cands):
+                if c.name in out_now or c.name in full_done or not contender(c, top, slack=2.0):
+                    continue
+                full_done.add(c.name)
                 full = optimise(c.fit.model, data, [c.fit.x], tol_nats=1e-3)
                 if full.nll < c.fit.nll:
                     gain = current.nll - full.nll
                     cands[i] = Candidate(c.name, full, None, gain, 0.0, gain)
-        top = max((c.insample_gain_nats for c in cands), default=0.0)
-        for c in cands:
-            if contender(c, top):
-                score(c, cur_cv)
-        sig = [c for c in cands if c.cv is not None and significant(c.gain_nats, c.z)]
-        trace.append({"step": "forward", "from": list(current.model.names)})
-        # an equally good simpler effect (not significantly worse than the best) goes first
-        order = sorted(sig, key=lambda c: -c.gain_nats)
-        if order:
-            best = order[0]
-            for c in sorted(sig, key=lambda c: c.fit.model.n_effect_params):
-                assert c.cv is not None and best.cv is not None
-                _g, z = paired_gain(c.cv, best.cv)
-                if c.fit.model.n_effect_params < best.fit.model.n_effect_params and z < 1.0:
-                    order.remove(c)
-                    order.insert(0, c)
-                    break
-        accepted: Candidate | None = None
-        for c in order:
-            why = confident(c)
-            if not why:
-                accepted = c
+            pool = [c for c in cands if c.name not in out_now]
+            top = max(c.insample_gain_nats for c in pool)
+            for c in pool:
+                if c.cv is None and contender(c, top):
+                    score(c, cur_cv)
+            sig = [c for c in pool if c.cv is not None and significant(c.gain_nats, c.z)]
+            if not sig:
                 break
-            c.rejected = why
-            rejections.append(
-                Rejection(c.name, c.fit.model.split(c.fit.x)[c.name], why, c.gain_nats, c.z)
-            )
+            # a weak candidate does not stand in for a much stronger rejected one (it would be
+            # a confident wrong cause for what the rejected one was pointing at)
+            sig = [c for c in sig if c.gain_nats >= STAND_IN_SHARE * rej_gain]
+            if not sig:
+                break
+            for c in _simplest_first(sig):
+                why = confident(c)
+                if not why:
+                    accepted = c
+                    break
+                joint = in_company(c, cands)
+                if joint is not None:
+                    accepted = joint
+                    break
+                c.rejected = why
+                out_now.add(c.name)
+                rej_gain = max(rej_gain, c.gain_nats)
+                rejections.append(
+                    Rejection(c.name, c.fit.model.split(c.fit.x)[c.name], why, c.gain_nats, c.z)
+                )
         trace[-1]["candidates"] = [c.summary() for c in cands]
         if accepted is None:
             scored = [c for c in cands if c.cv is not None] or cands
@@ -572,7 +614,24 @@ def select(
                 rejections.append(Rejection(n, current.model.split(current.x)[n], why, keep, z))
                 current, cur_cv, changed = c.fit, c.cv, True
                 break
+    # a rejection the search later overturned (the effect joined with a partner) is not one
+    rejections = [r for r in rejections if r.effect not in current.model.names]
     return Selection(current, cur_cv, base_cv, units, folds, trace, rejections, closest)
+
+
+def _simplest_first(sig: list[Candidate]) -> list[Candidate]:
+    """By held-out gain, except that an equally good simpler effect (not significantly worse
+    than the best) goes first."""
+    order = sorted(sig, key=lambda c: -c.gain_nats)
+    best = order[0]
+    for c in sorted(sig, key=lambda c: c.fit.model.n_effect_params):
+        assert c.cv is not None and best.cv is not None
+        _g, z = paired_gain(c.cv, best.cv)
+        if c.fit.model.n_effect_params < best.fit.model.n_effect_params and z < 1.0:
+            order.remove(c)
+            order.insert(0, c)
+            break
+    return order
 
 
 def bootstrap(

@@ -35,7 +35,24 @@ DF_BOUNDS = (2.05, 300.0)
 #: fraction of the gap a chain's first move loses, integrated over (uniform prior)
 PLAY_NODES = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)
 #: parameters whose lower bound 0 means "this part of the effect is absent" (not a bound hit)
-NATURAL_ZERO = {("spread", "step_ratio"), ("spread", "speed_s"), ("stiction", "loss_mm")}
+#: (an effect whose strength sits there is absent, never "at a bound")
+NATURAL_ZERO = {
+    ("spread", "step_ratio"),
+    ("spread", "speed_s"),
+    ("stiction", "loss_mm"),
+    ("backlash", "gap_mm"),
+    ("depth_friction", "loss_mm_per_mm"),
+    ("step_saturation", "slope"),
+    ("velocity_lag", "slope_s"),
+    ("carry_over", "fraction"),
+    ("quantisation", "step_mm"),  # the drive's own step: a grid no coarser than the drive
+}
+#: the finest step grid searched: one step of the drive (AZD-KD, 0.006 mm per step)
+DRIVE_STEP_MM = 0.006
+#: an entry point of depth friction is searched this many spans before the first position
+ENTRY_BEFORE_SPANS = 2.0
+#: the finest grid looked for by its rounding sawtooth, in noise levels (finer is noise)
+GRID_SIGMAS = 1.5
 #: a cyclic lead error's period is searched up to this many times the observed span of
 #: positions: a partial cycle over the stroke is identifiable from its curvature (a lead error
 #: growing along the stroke); beyond, it is a polynomial the span cannot tell from a longer one
@@ -103,7 +120,13 @@ def param_defs(name: str, rng: DataRanges) -> list[ParamDef]:
         "drift": [("ratio_per_m", -0.5 / rng.travel_m, 0.5 / rng.travel_m, 0.01 / rng.travel_m)],
         "stiction": [("loss_mm", 0.0, u_hi, max(0.02, 0.05 * u_hi))],
         "depth_friction": [
-            ("entry_mm", rng.x_lo, rng.x_hi, max(0.5, 0.02 * rng.x_span)),
+            # the catheter may already be inside when the log begins: entry before the data
+            (
+                "entry_mm",
+                rng.x_lo - ENTRY_BEFORE_SPANS * rng.x_span,
+                rng.x_hi,
+                max(0.5, 0.02 * rng.x_span),
+            ),
             ("loss_mm_per_mm", 0.0, u_hi / rng.x_span, 0.05 * u_hi / rng.x_span),
         ],
         "step_saturation": [
@@ -115,7 +138,7 @@ def param_defs(name: str, rng: DataRanges) -> list[ParamDef]:
             ("slope_s", 0.0, 2.0 * u_hi / v_hi, 0.2 * u_hi / v_hi / 10),
         ],
         "quantisation": [
-            ("step_mm", max(0.5 * s0, 1e-3), u_hi, 0.01),
+            ("step_mm", DRIVE_STEP_MM, u_hi, 0.01),
             ("phase_mm", -1e3, 1e3, 0.01),
         ],
         "backlash": [("gap_mm", 0.0, 2.0 * u_hi, max(0.02, 0.05 * u_hi))],
@@ -332,18 +355,50 @@ class Model:
     def nll(self, x: np.ndarray, data: StepData, w: np.ndarray | None = None) -> float:
         return self.terms(x, data).total(data, w)
 
-    def at_bound(self, x: np.ndarray, frac: float = 0.005) -> list[tuple[str, str, float, float]]:
-        """Effect parameters sitting at a bound of their search range: (effect, name, value,
-        bound). Phases are unbounded in effect (circular) and not reported."""
+    def at_bound(
+        self, x: np.ndarray, data: StepData | None = None, names: tuple[str, ...] | None = None
+    ) -> list[tuple[str, str, float, float]]:
+        """Effect parameters at a bound of their search range: (effect, name, value, bound).
+
+        Judged in the estimate's own units: a parameter is at a bound when the bound lies
+        within two standard errors of it (from the likelihood's curvature along it), never by
+        a fraction of a wide range. A strength at its physical zero (`NATURAL_ZERO`) means the
+        effect is absent, not a bound hit; phases are circular and never at a bound. Without
+        `data` only an estimate exactly at a bound is reported."""
         out = []
-        for p, v in zip(self.defs, x, strict=True):
+        f0: float | None = None
+        for i, p in enumerate(self.defs):
             if p.effect == "noise" or p.name in ("phase_rad", "phase_mm"):
                 continue
-            tol = frac * (p.hi - p.lo)
-            if v - p.lo <= tol and (p.effect, p.name) not in NATURAL_ZERO:
-                out.append((p.effect, p.name, float(v), p.lo))
-            elif p.hi - v <= tol:
-                out.append((p.effect, p.name, float(v), p.hi))
+            if names is not None and p.effect not in names:
+                continue
+            v = float(x[i])
+            cands = [(p.hi, v - p.hi)]
+            if (p.effect, p.name) not in NATURAL_ZERO:
+                cands.append((p.lo, v - p.lo))
+            b, dist = min(cands, key=lambda c: abs(c[1]))
+            d = abs(dist)
+            if d <= 1e-9 * max(p.scale, 1e-12):
+                out.append((p.effect, p.name, v, b))
+                continue
+            if p.effect == "quantisation":  # piecewise constant: no curvature to read
+                if d <= 0.005 * (p.hi - p.lo):
+                    out.append((p.effect, p.name, v, b))
+                continue
+            if data is None:
+                continue
+            if f0 is None:
+                f0 = self.nll(x, data)
+            h = min(0.5 * d, 0.05 * p.scale)
+            y = x.copy()
+            y[i] = v + h
+            fp = self.nll(y, data)
+            y[i] = v - h
+            fm = self.nll(y, data)
+            curv = (fp - 2.0 * f0 + fm) / (h * h)
+            se = 1.0 / np.sqrt(curv) if curv > 0 else np.inf
+            if d < 2.0 * se and d < 0.25 * (p.hi - p.lo):
+                out.append((p.effect, p.name, v, b))
         return out
 
 
@@ -372,9 +427,25 @@ def periodogram_start(
         # partial cycles: their amplitude and period trade off, so they are spaced finer
         part = np.arange(1.0 / longest_mm, 1.0 / span - 0.03 / span, 0.0625 / span)
         freqs = np.concatenate([part, freqs])
+    best = (0.0, 1.0 / float(freqs[0]), 0.0, 0.0)
+    for chunk, f, c0, c1 in harmonic_f(xa, xb, r, freqs):
+        k = int(np.argmax(f))
+        if f[k] > best[3]:
+            # A sin(wx + φ) = A cos φ sin wx + A sin φ cos wx
+            best = (
+                float(np.hypot(c0[k], c1[k])),
+                1.0 / float(chunk[k]),
+                float(np.arctan2(c1[k], c0[k])),
+                float(f[k]),
+            )
+    return (*best, int(freqs.size))
+
+
+def harmonic_f(xa: np.ndarray, xb: np.ndarray, r: np.ndarray, freqs: np.ndarray):
+    """Per chunk of frequencies (cycles per mm): the F statistic of `r ≈ c0·Δsin + c1·Δcos`
+    of the positions before and after each step, and c0, c1."""
     m, h = 0.5 * (xa + xb), 0.5 * (xa - xb)
     rss0, n = float(r @ r), r.size
-    best = (0.0, 1.0 / float(freqs[0]), 0.0, 0.0)
     for chunk in np.array_split(freqs, max(1, freqs.size // 32)):
         w = 2.0 * np.pi * chunk[:, None]
         sh = 2.0 * np.sin(w * h)
@@ -386,17 +457,7 @@ def periodogram_start(
         c0 = (bb * ar - ab * br) / det
         c1 = (aa * br - ab * ar) / det
         expl = c0 * ar + c1 * br
-        f = (expl / 2.0) / np.maximum((rss0 - expl) / max(n - 2, 1), 1e-300)
-        k = int(np.argmax(f))
-        if f[k] > best[3]:
-            # A sin(wx + φ) = A cos φ sin wx + A sin φ cos wx
-            best = (
-                float(np.hypot(c0[k], c1[k])),
-                1.0 / float(chunk[k]),
-                float(np.arctan2(c1[k], c0[k])),
-                float(f[k]),
-            )
-    return (*best, int(freqs.size))
+        yield chunk, (expl / 2.0) / np.maximum((rss0 - expl) / max(n - 2, 1), 1e-300), c0, c1
 
 
 def grid_scan(
@@ -430,12 +491,23 @@ def grid_scan(
         return [{"step_mm": float(pitches[int(np.argmax(comb))]), "phase_mm": 0.0}]
     top = float(comb[peaks].max())
     good = peaks[comb[peaks] >= 0.9 * top]
-    order = [int(good.max())] + [int(k) for k in peaks[np.argsort(-comb[peaks])]]
+    order = [float(pitches[int(good.max())])]
+    order += [float(pitches[int(k)]) for k in peaks[np.argsort(-comb[peaks])]]
     yb, ya = y_mm if y_mm is not None else (data.x_before_mm, data.x_after_mm)
     xa, xb, r = ya[idx], yb[idx], resid[idx]
+    # a grid near the noise floor hides from the comb (its steps blur), not from the rounding
+    # error it leaves along the commanded position: the harmonic of that sawtooth at 1/pitch,
+    # for pitches down to GRID_SIGMAS noise levels, spaced as the periodogram
+    fine = np.arange(1.0 / hi, 1.0 / max(lo, GRID_SIGMAS * ranges.sigma0), 0.25 / ranges.x_span)
+    if fine.size:
+        fs = [
+            (float(f[k]), float(ch[k]))
+            for ch, f, _, _ in harmonic_f(xa, xb, r, fine)
+            for k in [int(np.argmax(f))]
+        ]
+        order[1:1] = [1.0 / fr for _, fr in sorted(fs, reverse=True)[:n_best]]
     out: list[dict[str, float]] = []
-    for k in order:
-        q0 = float(pitches[k])
+    for q0 in order:
         if any(abs(o["step_mm"] / q0 - 1.0) < 0.02 for o in out):
             continue
         best = (np.inf, q0, 0.0)
@@ -503,7 +575,7 @@ def _start_grid(
         return [{"loss_mm": x} for x in (0.01, 0.05, 0.2, 0.5) if x < ranges.u_hi]
     if name == "depth_friction":
         out = []
-        for q in (0.02, 0.2, 0.4, 0.6, 0.8):
+        for q in (-1.5, -0.6, -0.2, 0.02, 0.2, 0.4, 0.6, 0.8):  # entries before the data too
             e = ranges.x_lo + q * ranges.x_span
             a = (-s * np.maximum(0.0, data.x_before_mm - e))[m]
             out.append({"entry_mm": e, "loss_mm_per_mm": max(0.0, _ls(a, resid[m]))})
