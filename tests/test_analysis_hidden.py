@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from firmware_shims.world.plant import RunLayout, deterministic_response, make_effect
+from tools.analysis.hidden.cases import FAST, all_cases
 from tools.analysis.hidden.generator import Motion, motion, response
+from tools.analysis.hidden.run import analyse_case
 
 PLANTS = [
     {
@@ -41,3 +43,13 @@ def test_generator_matches_the_plant(effects: dict, consecutive: bool) -> None:
     )
     assert np.abs(theirs).max() > 1.0
     np.testing.assert_allclose(mine, theirs, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", FAST)
+def test_hidden_case_once_wrong_is_right(name: str) -> None:
+    """Each of these was wrong before: the effect set exact, its parameters within the set's
+    tolerances and nothing unexplained; or, outside the library, unexplained and no effect
+    found that is not an honest approximation."""
+    (case,) = [c for c in all_cases() if c.name == name]
+    verdict = analyse_case(case, n_boot=8)
+    assert verdict.right, verdict

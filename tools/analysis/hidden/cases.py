@@ -350,10 +350,13 @@ def all_cases() -> list[Case]:
     return library_cases() + outside_cases()
 
 
-#: the cases named as failing in the analysis's issue, for the fast test subset
+#: cases the analysis once got wrong (true effects rejected by their own bounds, a search
+#: ended by one rejection, noise effects soaking up a wrong mean, a deterministic sawtooth
+#: unflagged): the fast subset the tests run
 FAST = (
     "backlash-0.08-5x900",
     "depth-entry-25-before-data",
     "stiction+velocity_lag+ar1",
     "outside-direction_lead",
+    "outside-truncate_grid",
 )
