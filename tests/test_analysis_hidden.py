@@ -53,3 +53,32 @@ def test_hidden_case_once_wrong_is_right(name: str) -> None:
     (case,) = [c for c in all_cases() if c.name == name]
     verdict = analyse_case(case, n_boot=8)
     assert verdict.right, verdict
+
+
+def test_effects_one_step_size_cannot_separate_are_named_as_tied() -> None:
+    """One step size and one speed (a loopback-like stroke): stiction, a scale error, step
+    saturation and velocity lag all predict one constant loss. The report names the tie and
+    the excitation that would separate it instead of a confident single cause."""
+    from tools.analysis.core import analyze
+    from tools.analysis.data import StepData
+    from tools.analysis.hidden.generator import generate
+
+    flat = Motion(fixed_step_mm=3.0, fixed_speed_mm_s=20.0, reversal_prob=0.0)
+    effects = {
+        "step_saturation": {"knee_mm": 2.0, "slope": 0.3},
+        "velocity_lag": {"knee_mm_s": 10.0, "slope_s": 0.01},
+    }
+    cols = generate(effects, 0.01, 20, 30, 5, consecutive=True, mo=flat)
+    res = analyze(StepData.from_columns(cols), n_boot=4)
+    assert res.selection.ties, (res.effects, res.selection.trace)
+    tie = res.selection.ties[0]
+    assert len(tie["effects"]) >= 2 and "several step sizes" in tie["separate_by"], tie
+
+
+def test_a_log_too_short_says_how_many_runs_to_record() -> None:
+    from tools.analysis.data import StepData, Units
+    from tools.analysis.hidden.generator import generate
+
+    data = StepData.from_columns(generate({}, 0.01, 1, 24, 0))
+    with pytest.raises(ValueError, match=r"rcs loopback --runs 4"):
+        Units.of(data)

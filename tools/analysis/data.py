@@ -159,9 +159,13 @@ class Units:
             return cls(lay.run_of.copy(), data.n_runs, "runs", int(np.median(lay.length)))
         n_mov = int(data.moving.sum())
         if n_mov < 2 * MIN_BLOCK_STEPS * 4:
+            per_run = max(n_mov / max(data.n_runs, 1), 1.0)
+            runs = max(MIN_RUNS_FOR_RUN_CV, int(np.ceil(8 * MIN_BLOCK_STEPS / per_run)))
             raise ValueError(
                 f"need at least {8 * MIN_BLOCK_STEPS} moving steps to hold out "
-                f"blocks within {data.n_runs} run(s), got {n_mov}"
+                f"blocks within {data.n_runs} run(s), got {n_mov}; record more runs, e.g. "
+                f"`rcs loopback --runs {runs}` ({MIN_RUNS_FOR_RUN_CV} or more runs are held "
+                "out whole)"
             )
         block = max(MIN_BLOCK_STEPS, n_mov // TARGET_BLOCKS)
         per_run = np.maximum(1, lay.length // block)

@@ -58,6 +58,7 @@ WORSE_FRAC = 0.05  # ... and it grows by more than this fraction
 NOISE_RATIO = 3.0  # model noise scale / baseline robust residual spread in a bin: not explained
 SIM_REPEATS = 4  # simulations per held-out fold for the distribution distance
 PARTNERS = 3  # strongest other candidates a rejected one is refitted with
+TIE_Z = 1.0  # candidates whose held-out gains differ by less (paired z) are indistinguishable
 STAND_IN_SHARE = 0.5  # after a rejection, a candidate must gain this share of what it gained
 
 Progress = Callable[[str], None]
@@ -123,6 +124,24 @@ class Selection:
     trace: list[dict] = field(default_factory=list)
     rejections: list[Rejection] = field(default_factory=list)
     closest: Candidate | None = None  # best not-accepted candidate of the last forward round
+    ties: list[dict] = field(default_factory=list)  # tied sets (Indistinguishable fields)
+
+
+def excitation_hint(data: StepData, names: list[str]) -> str:
+    """What a log would need to tell these effects apart (what its excitation lacks)."""
+    m = data.moving
+    au, av = np.abs(data.u_mm[m]), np.abs(data.v_mm_s[m])
+    lacks = []
+    if np.unique(np.round(au, 2)).size < 4 or float(np.std(au)) < 0.05 * float(np.mean(au)):
+        lacks.append("several step sizes")
+    if np.unique(np.round(av, 1)).size < 4 or float(np.std(av)) < 0.05 * float(np.mean(av)):
+        lacks.append("several speeds, independent of the step size")
+    elif abs(float(np.corrcoef(au, av)[0, 1])) > 0.9:
+        lacks.append("speeds that vary independently of the step size")
+    if int(data.reversal.sum()) < 10:
+        lacks.append("reversals")
+    need = " and ".join(lacks) if lacks else "more runs (the held-out gains are within noise)"
+    return f"record {need} to separate {', '.join(names)}"
 
 
 def _grid_refine(model: Model, data: StepData, w: np.ndarray | None, x: np.ndarray) -> np.ndarray:
@@ -426,6 +445,7 @@ def select(
     trace: list[dict] = []
     rejections: list[Rejection] = []
     closest: Candidate | None = None
+    ties: list[dict] = []
 
     def fit_candidate(names: tuple[str, ...], name: str, ref: Fit, maxiter: int = 200) -> Candidate:
         tick(f"fit {'+'.join(names) or 'none'}")
@@ -570,6 +590,21 @@ def select(
             break
         assert accepted.cv is not None
         trace[-1]["added"] = accepted.name
+        for o in cands:  # what the log cannot tell from the chosen one
+            if o is accepted or o.cv is None or not significant(o.gain_nats, o.z):
+                continue
+            g, z = paired_gain(o.cv, accepted.cv)
+            if abs(z) < TIE_Z:
+                names = [accepted.name, o.name]
+                ties.append(
+                    {
+                        "effects": names,
+                        "chosen": accepted.name,
+                        "gain_difference_nats": g,
+                        "z": z,
+                        "separate_by": excitation_hint(data, names),
+                    }
+                )
         current, cur_cv = accepted.fit, accepted.cv
 
     # backward: drop an effect the others make redundant, or whose presence makes a held-out
@@ -616,7 +651,8 @@ def select(
                 break
     # a rejection the search later overturned (the effect joined with a partner) is not one
     rejections = [r for r in rejections if r.effect not in current.model.names]
-    return Selection(current, cur_cv, base_cv, units, folds, trace, rejections, closest)
+    ties = [t for t in ties if t["chosen"] in current.model.names]
+    return Selection(current, cur_cv, base_cv, units, folds, trace, rejections, closest, ties)
 
 
 def _simplest_first(sig: list[Candidate]) -> list[Candidate]:

@@ -9,7 +9,7 @@ import numpy as np
 
 from tools.analysis.core import AnalysisResult
 from tools.analysis.diagnostics import Binned
-from tools.analysis.schema import AnalysisOut, EffectReport, RejectedEffect
+from tools.analysis.schema import AnalysisOut, EffectReport, Indistinguishable, RejectedEffect
 
 
 def to_out(
@@ -37,6 +37,7 @@ def to_out(
             )
             for r in res.rejections
         ],
+        indistinguishable=[Indistinguishable(**t) for t in res.selection.ties],
         scheme=res.scheme,
         run_labels=list(res.data.run_label),
         diagnostics_baseline=res.diag_baseline.p_values(),

@@ -68,6 +68,16 @@ class RejectedEffect(_M):
     z: float
 
 
+class Indistinguishable(_M):
+    """Candidates this log cannot tell apart: held-out gains within their standard error."""
+
+    effects: list[str]
+    chosen: str
+    gain_difference_nats: float
+    z: float
+    separate_by: str
+
+
 class AnalysisOut(_M):
     steplog: str
     n_steps: int
@@ -81,6 +91,7 @@ class AnalysisOut(_M):
     unexplained_by: list[str]
     unexplained_detail: list[Unexplained] = Field(default_factory=list)
     rejected: list[RejectedEffect] = Field(default_factory=list)
+    indistinguishable: list[Indistinguishable] = Field(default_factory=list)
     scheme: Scheme | None = None
     run_labels: list[str] = Field(default_factory=list)
     diagnostics_baseline: dict[str, float]

@@ -172,6 +172,12 @@ def print_summary(out: AnalysisOut) -> None:
     )
     for r in out.rejected:
         print(f"not accepted: {r.effect}: {r.reason}")
+    for t in out.indistinguishable:
+        print(
+            f"indistinguishable on this log: {', '.join(t.effects)} (held-out gains within "
+            f"{abs(t.gain_difference_nats):.3g} nats, z {t.z:.2g}; {t.chosen} kept); "
+            f"{t.separate_by}"
+        )
     if out.unexplained:
         print("unexplained: true")
         for u in out.unexplained_detail:
