@@ -102,9 +102,14 @@ class StepData:
 
     @cached_property
     def x_before_mm(self) -> np.ndarray:
-        """Commanded cumulative position X before each step (from each run's measured start)."""
-        after = self.start_mm[self.layout.run_of] + self.layout.cumsum(self.u_mm)
-        return self.layout.before(after, self.start_mm)
+        """Commanded cumulative position X before each step: from the measured start of each
+        chain of runs, carried runs continuing the chain's commanded position (the plant's
+        `deterministic_responses` definition; the grid scan, the starts and the diagnostics
+        all use this one)."""
+        ch = self.chains
+        cstart = self.start_mm[ch.start_run]
+        after = cstart[ch.layout.run_of] + ch.layout.cumsum(self.u_mm)
+        return ch.layout.before(after, cstart)
 
     @cached_property
     def x_after_mm(self) -> np.ndarray:
@@ -154,9 +159,13 @@ class Units:
             return cls(lay.run_of.copy(), data.n_runs, "runs", int(np.median(lay.length)))
         n_mov = int(data.moving.sum())
         if n_mov < 2 * MIN_BLOCK_STEPS * 4:
+            per_run = max(n_mov / max(data.n_runs, 1), 1.0)
+            runs = max(MIN_RUNS_FOR_RUN_CV, int(np.ceil(8 * MIN_BLOCK_STEPS / per_run)))
             raise ValueError(
                 f"need at least {8 * MIN_BLOCK_STEPS} moving steps to hold out "
-                f"blocks within {data.n_runs} run(s), got {n_mov}"
+                f"blocks within {data.n_runs} run(s), got {n_mov}; record more runs, e.g. "
+                f"`rcs loopback --runs {runs}` ({MIN_RUNS_FOR_RUN_CV} or more runs are held "
+                "out whole)"
             )
         block = max(MIN_BLOCK_STEPS, n_mov // TARGET_BLOCKS)
         per_run = np.maximum(1, lay.length // block)
