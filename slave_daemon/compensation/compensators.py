@@ -15,6 +15,10 @@ from slave_daemon.compensation.features import FeatureWindow
 
 log = structlog.get_logger("slave.compensation")
 
+#: the bracketing search: candidate steps per grid, and how many times it narrows
+BRACKET_N = 33
+BRACKET_ROUNDS = 3
+
 
 class Predictor(abc.ABC):
     """Predicts the slave's displacement for candidate sent steps, given the run so far."""
@@ -83,10 +87,14 @@ class PhysicsPredictor(Predictor):
         self.model_id = self.plant.model_id
 
     def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
-        return self.plant.predict(ctx.drive_command_mu, u_mm, ctx.master_v_mu_s)
+        return self.plant.predict(
+            ctx.drive_command_mu, u_mm, ctx.master_v_mu_s, ctx.slave_position_mu
+        )
 
     def observe(self, ctx: StepContext, sent_mm: float, measured_mm: float) -> None:
-        self.plant.observe(ctx.drive_command_mu, sent_mm, ctx.master_v_mu_s, measured_mm)
+        self.plant.observe(
+            ctx.drive_command_mu, sent_mm, ctx.master_v_mu_s, measured_mm, ctx.slave_position_mu
+        )
 
     def reset(self) -> None:
         self.plant.reset()
@@ -126,6 +134,10 @@ class PredictiveCompensator(Compensator):
         return ctx.target_mu - ctx.slave_position_mu
 
     def solve(self, ctx: StepContext, desired: float) -> float:
+        """The step to send so that the prediction is `desired`: secant iterations from the
+        paper's step, then, where they have not converged (a prediction that is flat or jumps,
+        like lost motion below the stiction, or bends back, like a cyclic error on top of it),
+        a bracketing search over every step the bound allows."""
         p = self.predictor
         p0 = float(p.predict(ctx, np.array([desired]))[0])
         u1 = desired + (desired - p0)  # the paper's rule
@@ -134,15 +146,47 @@ class PredictiveCompensator(Compensator):
         u0 = desired
         if abs(p0 - desired) < self.tol_mm:
             return u0
+        best_u, best_e = u0, abs(p0 - desired)
         for _ in range(self.iterations_n):
             p1 = float(p.predict(ctx, np.array([u1]))[0])
-            if abs(p1 - desired) < self.tol_mm:
-                break
+            if abs(p1 - desired) < best_e:
+                best_u, best_e = u1, abs(p1 - desired)
+            if best_e < self.tol_mm:
+                return best_u
             slope = (p1 - p0) / (u1 - u0) if u1 != u0 else 1.0
             if not 0.1 <= slope <= 10.0:  # flat or inverted model: fall back to a unit slope
                 slope = 1.0
             u0, p0, u1 = u1, p1, u1 + (desired - p1) / slope
-        return u1
+        return self._bracket(ctx, desired, best_u, best_e)
+
+    def _bracket(self, ctx: StepContext, desired: float, best_u: float, best_e: float) -> float:
+        """Grids of candidate steps (one batched prediction each) within the bound and the
+        command's direction: the crossing of `desired` nearest to `best_u`, narrowed
+        `BRACKET_ROUNDS` times; without any crossing, the closest prediction."""
+        cmd = ctx.cmd_delta_mu
+        sign = math.copysign(1.0, cmd)
+        lo = max(abs(cmd) - self.max_correction_mm, 0.0)
+        hi = abs(cmd) + self.max_correction_mm
+        a, b = lo, hi
+        for _ in range(BRACKET_ROUNDS):
+            grid = sign * np.linspace(a, b, BRACKET_N)
+            f = self.predictor.predict(ctx, grid) - desired
+            i_best = int(np.argmin(np.abs(f)))
+            if abs(f[i_best]) < best_e:
+                best_u, best_e = float(grid[i_best]), float(abs(f[i_best]))
+            cross = np.flatnonzero(np.signbit(f[:-1]) != np.signbit(f[1:]))
+            if cross.size == 0 or best_e < self.tol_mm:
+                break
+            k = int(cross[np.argmin(np.abs(grid[cross] - best_u))])
+            a, b = sorted((abs(float(grid[k])), abs(float(grid[k + 1]))))
+            fa, fb = float(f[k]), float(f[k + 1])
+            # the interval's linear interpolation, if it beats the grid's best point
+            t = fa / (fa - fb) if fa != fb else 0.5
+            u_t = float(grid[k] + t * (grid[k + 1] - grid[k]))
+            e_t = abs(float(self.predictor.predict(ctx, np.array([u_t]))[0]) - desired)
+            if e_t < best_e:
+                best_u, best_e = u_t, e_t
+        return best_u
 
     def compensate(self, ctx: StepContext) -> float:
         cmd = ctx.cmd_delta_mu

@@ -1,14 +1,18 @@
-"""The physics predictor: the plant file's deterministic response, stepped along the run.
+"""The physics predictor: the plant file's deterministic response, stepped along the drive's
+life.
 
 A noise-free copy of the plant simulator follows every executed step, so backlash and
-periodic state stay in step with the drive; a candidate step is predicted on a shallow copy
-(all the state is plain floats). With an `ar1` effect the expected error of the next step is
-`phi` times the last measured one — what an oracle that knows the plant would predict.
+periodic state stay in step with the drive; candidate steps are predicted all at once from its
+state (`PlantSimulator.preview`). The state is the drive's, not the session's: it carries
+across master sessions (the carriage does), and is anchored afresh — the play's output and the
+cyclic error's argument at the measured carriage position — whenever the drive's command is
+not where this copy left it (the first step, moves it did not see, a stop part-way). With an
+`ar1` effect the expected error of the next step is `phi` times the last measured one — what
+an oracle that knows the plant would predict.
 """
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import math
 
@@ -29,35 +33,43 @@ class PlantPredictor:
         self.model_id = plant_id(spec)
         self._noise_free = spec.model_copy(update={"sigma_mm": 0.0})
         self._phi = spec.phi
-        self.reset()
-
-    def reset(self) -> None:
         self._sim = self._noise_free.simulator(0)
         self._started = False
         self._e_mm = 0.0
 
-    def _sync(self, drive_command_mm: float) -> None:
-        if not self._started:
-            self._sim.reset(drive_command_mm)
-            self._started = True
-        elif not math.isclose(self._sim.command_mm, drive_command_mm, abs_tol=1e-9):
-            # the drive was moved or re-synced outside our steps: the simulator shifts its
-            # backlash/periodic state along with a rewritten command
-            self._sim.command_mm = drive_command_mm
+    def reset(self) -> None:
+        """A new master session: the drive's physical state carries on (nothing to forget)."""
 
-    def predict(self, drive_command_mm: float, u_mm: np.ndarray, v_mm_s: float) -> np.ndarray:
-        self._sync(drive_command_mm)
-        out = np.empty(len(u_mm))
-        for i, u in enumerate(np.asarray(u_mm, dtype=float)):
-            trial = copy.copy(self._sim)
-            det = trial.step(float(u), math.copysign(abs(v_mm_s), u) if u else 0.0)
-            out[i] = det + self._phi * self._e_mm if u else 0.0
-        return out
+    def _sync(self, drive_command_mm: float, position_mm: float) -> None:
+        if self._started and math.isclose(self._sim.command_mm, drive_command_mm, abs_tol=1e-9):
+            return
+        where = drive_command_mm if math.isnan(position_mm) else position_mm
+        self._sim.anchor(drive_command_mm, where)
+        self._started = True
+        self._e_mm = 0.0
+
+    def predict(
+        self,
+        drive_command_mm: float,
+        u_mm: np.ndarray,
+        v_mm_s: float,
+        position_mm: float = math.nan,
+    ) -> np.ndarray:
+        """Expected displacement of each candidate step (`position_mm`: the measured carriage
+        position, for anchoring; the command when unknown)."""
+        self._sync(drive_command_mm, position_mm)
+        u = np.asarray(u_mm, dtype=float)
+        return np.where(u != 0, self._sim.preview(u, v_mm_s) + self._phi * self._e_mm, 0.0)
 
     def observe(
-        self, drive_command_mm: float, sent_mm: float, v_mm_s: float, measured_mm: float
+        self,
+        drive_command_mm: float,
+        sent_mm: float,
+        v_mm_s: float,
+        measured_mm: float,
+        position_mm: float = math.nan,
     ) -> None:
-        self._sync(drive_command_mm)
+        self._sync(drive_command_mm, position_mm)
         v = math.copysign(abs(v_mm_s), sent_mm) if sent_mm else 0.0
         det = self._sim.step(sent_mm, v)
         self._e_mm = measured_mm - det if sent_mm else self._phi * self._e_mm

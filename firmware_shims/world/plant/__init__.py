@@ -20,7 +20,6 @@ makes the scale grow with step size and speed.
 from __future__ import annotations
 
 import json
-import math
 import os
 from importlib import resources
 from pathlib import Path
@@ -169,60 +168,92 @@ class PlantSimulator:
 
     def reset(self, start_mm: float) -> None:
         """A new run from rest at `start_mm`: the play re-engages on the first move."""
-        self.position_mm = float(start_mm)
-        self.command_mm = float(start_mm)
+        self.anchor(start_mm, start_mm)
+
+    def anchor(self, command_mm: float, position_mm: float) -> None:
+        """At rest, with the drive commanded to `command_mm` and the carriage at `position_mm`
+        (a predictor joining a drive whose past it has not seen): the position-dependent state
+        (the play's output, the cyclic error's argument) is taken from the carriage, which
+        lags the command by every step's lost motion; the play engages on the first move, as
+        after a reset."""
+        self.position_mm = float(position_mm)
+        self.command_mm = float(command_mm)
         self._seen_command = self.command_mm
-        self._y = self.command_mm  # cumulative position after the per-step effects
+        self._y = self.position_mm  # cumulative position after the per-step effects
         self._z: float | None = None  # backlash output, engaged on the first move
         self._e = 0.0  # last per-step error (ar1 state)
         self._pending = 0.0  # motion of the last step still to land (carry-over)
 
-    def _q(self, y: float) -> float:
+    def _q(self, y: np.ndarray) -> np.ndarray:
         g = self._grid
-        return y if g is None else float(quantise(y, g.step_mm, g.phase_mm))
+        return y if g is None else quantise(y, g.step_mm, g.phase_mm)
 
-    def _s(self, x: float) -> float:
+    def _s(self, x: np.ndarray) -> np.ndarray:
         p = self._periodic
         if p is None:
             return x
-        return x + p.amplitude_mm * math.sin(2.0 * math.pi * x / p.period_mm + p.phase_rad)
+        return x + p.amplitude_mm * np.sin(2.0 * np.pi * x / p.period_mm + p.phase_rad)
 
-    def step(self, u_mm: float, v_mm_s: float) -> float:
-        """Return the slave's actual displacement for a sent step `u_mm` at velocity `v_mm_s`."""
-        if self.command_mm != self._seen_command:  # rewritten by the drive (interrupted move)
+    def _absorb_rewrite(self) -> None:
+        """A change of `command_mm` made from outside (an interrupted move) shifts the state."""
+        if self.command_mm != self._seen_command:
             shift = self.command_mm - self._seen_command
             self._y += shift
             if self._z is not None:
                 self._z += shift
-        if not u_mm:
             self._seen_command = self.command_mm
+
+    def _trial(
+        self, u_mm: np.ndarray, v_mm_s: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Motion of each candidate step from the present state before carry-over (nothing
+        changes), with the per-step effects' output and the play's output after it."""
+        u = np.asarray(u_mm, dtype=float)
+        x = np.full_like(u, self.command_mm)
+        u_in = self._q(x + u) - self._q(x)
+        du = per_step(
+            u_in, np.asarray(v_mm_s, dtype=float), self._steps, x, np.full_like(u, self.travel_mm)
+        )
+        y0 = np.full_like(u, self._y)
+        bl = self._backlash
+        z1: np.ndarray | None = None
+        if bl is not None and bl.gap_mm > 0:
+            h = 0.5 * bl.gap_mm
+            if self._z is None:  # engaged in this move's direction
+                z0 = y0 - np.copysign(h, u)
+            else:
+                z0 = np.full_like(u, self._z)
+            y1 = y0 + du
+            z1 = np.clip(z0, y1 - h, y1 + h)
+            det = self._s(z1) - self._s(z0)
+        else:
+            y1 = y0 + du
+            det = self._s(y1) - self._s(y0)
+        return det, y1, z1
+
+    def preview(self, u_mm: np.ndarray, v_mm_s: float) -> np.ndarray:
+        """Noise-free displacement for each candidate step `u_mm` at speed |`v_mm_s`| (signed
+        like each step), without taking it: what an inversion searches over."""
+        self._absorb_rewrite()
+        u = np.asarray(u_mm, dtype=float)
+        det = self._trial(u, np.copysign(abs(v_mm_s), u))[0]
+        if self._carry:
+            det = (1.0 - self._carry) * det + self._pending
+        return np.where(u != 0, det, 0.0)
+
+    def step(self, u_mm: float, v_mm_s: float) -> float:
+        """Return the slave's actual displacement for a sent step `u_mm` at velocity `v_mm_s`."""
+        self._absorb_rewrite()
+        if not u_mm:
             self._e *= self._phi  # a zero step carries no innovation: the ar1 error decays
             return 0.0
-        u_in = self._q(self.command_mm + u_mm) - self._q(self.command_mm)
-        du = float(
-            per_step(
-                np.array([u_in]),
-                np.array([v_mm_s]),
-                self._steps,
-                np.array([self.command_mm]),
-                np.array([self.travel_mm]),
-            )[0]
-        )
-        y0 = self._y
-        self._y += du
-        y1 = self._y
-        if self._backlash is not None and self._backlash.gap_mm > 0:
-            h = 0.5 * self._backlash.gap_mm
-            if self._z is None:
-                self._z = y0 - math.copysign(h, u_mm)
-            z0 = self._z
-            self._z = min(max(z0, y1 - h), y1 + h)
-            z1 = self._z
-        else:
-            z0, z1 = y0, y1
-        det = self._s(z1) - self._s(z0)
+        det_a, y1, z1 = self._trial(np.array([u_mm]), np.array([v_mm_s]))
+        det = float(det_a[0])
         if self._carry:
             det, self._pending = (1.0 - self._carry) * det + self._pending, self._carry * det
+        self._y = float(y1[0])
+        if z1 is not None:
+            self._z = float(z1[0])
         scale = float(noise_scale(self.spec, u_mm, v_mm_s))
         eta = float(sample_innovations(self.rng, self.spec, None, scale)) if scale else 0.0
         self._e = self._phi * self._e + eta
