@@ -26,10 +26,16 @@ from typing import Any
 
 from firmware_shims.drive.azd_kd.units import AxisUnits
 from tools.bench import BenchResult
+from tools.evaluation.floor import ratio_to_floor
 
 NAME = "calibrate"
 DESCRIPTION = "rcs calibrate --loopback on robots unlike the reference (before/after/oracle)"
 RATIO_TARGET = 1.2
+#: an oracle is a yardstick once it is within this of the noise floor (per step; at the end
+#: of the stroke, or within one actuator step of it)
+FLOOR_ORACLE_TARGET = 1.3
+#: after calibration, on every robot: within this of the floor (the same rule)
+FLOOR_AFTER_TARGET = 1.5
 #: the loopback slave's translation step (the paper's 6 mm lead at the AZ default 1000 steps a
 #: turn): every read-back position is a whole number of these
 STEP_MM = AxisUnits().mu_per_step
@@ -138,12 +144,30 @@ def _ratios(m: dict[str, float], oracle: dict[str, float]) -> tuple[float, float
     )
 
 
+def _floor_text(m: dict[str, float], floor: dict[str, float]) -> str:
+    r = ratio_to_floor(m, floor)
+    return f"{r['step_max']:.2f}× / {r['end_max']:.2f}×"
+
+
+def excess_over(value_mm: float, reference_mm: float, ratio: float) -> float:
+    """By how many actuator steps `value_mm` exceeds `ratio` × `reference_mm`."""
+    return (value_mm - ratio * reference_mm) / STEP_MM
+
+
+def at_floor(m: dict[str, float], floor: dict[str, float], ratio: float) -> bool:
+    """Per-step max within `ratio` × the floor's, and end-of-stroke max too or within one
+    actuator step of it."""
+    r = ratio_to_floor(m, floor)
+    end_ok = r["end_max"] <= ratio or excess_over(m["end_max_mm"], floor["end_max_mm"], ratio) < 1
+    return r["step_max"] <= ratio and end_ok
+
+
 def excess_steps(after_mm: float, oracle_mm: float) -> float:
     """By how many actuator steps `after_mm` exceeds 1.2 × `oracle_mm` (≤ 0: the ratio is met).
     An end-of-stroke max of 0.014 mm is 2–3 steps of 0.006 mm and its 1.2 × a further 0.0028
     mm: one step more or less on one run, a rounding of the drive's target, moves the ratio by
     ±40 %, and the ratio cannot be resolved below that."""
-    return (after_mm - RATIO_TARGET * oracle_mm) / STEP_MM
+    return excess_over(after_mm, oracle_mm, RATIO_TARGET)
 
 
 def run(args: argparse.Namespace) -> BenchResult:
@@ -220,6 +244,8 @@ def run(args: argparse.Namespace) -> BenchResult:
                 "oracle again (new noise)": f"{oracle_step_ratio:.2f}× / {oracle_end_ratio:.2f}×",
                 "twin: oracle a hair off": f"{hair_step_ratio:.2f}× / {hair_end_ratio:.2f}×",
             }
+            floor = res["floor"]
+            to_floor = {k: ratio_to_floor(m, floor) for k, m in (("oracle", o), ("after", sa))}
             for label, m in (
                 ("before (shipped)", b),
                 ("after", a),
@@ -237,6 +263,7 @@ def run(args: argparse.Namespace) -> BenchResult:
                         "step median mm": m["step_median_mm"],
                         "end max mm": m["end_max_mm"],
                         "÷ oracle (step / end)": ratios.get(label, ""),
+                        "÷ floor (step / end)": _floor_text(m, floor),
                         "target ≤1.2×": (
                             "met" if met else "met to 1 step" if met_to_step else "not met"
                         )
@@ -249,7 +276,21 @@ def run(args: argparse.Namespace) -> BenchResult:
                         ),
                     }
                 )
+            rows.append(
+                {
+                    "robot": name,
+                    "model": "noise floor (its noise and the drive step alone)",
+                    "step max mm": floor["step_max_mm"],
+                    "step median mm": floor["step_median_mm"],
+                    "end max mm": floor["end_max_mm"],
+                }
+            )
             figures["robots"][name] = {
+                "floor": floor,
+                "oracle_vs_floor": to_floor["oracle"],
+                "after_vs_floor": to_floor["after"],
+                "oracle_at_floor": at_floor(o, floor, FLOOR_ORACLE_TARGET),
+                "after_at_floor": at_floor(sa, floor, FLOOR_AFTER_TARGET),
                 "before": b,
                 "after": a,
                 "same_noise": same,
@@ -289,6 +330,15 @@ def run(args: argparse.Namespace) -> BenchResult:
             f"accepted {f['accepted']}; whole calibration "
             f"{f['wall_s']:.0f} s ({'met' if f['wall_met'] else 'not met'} ≤ "
             f"{WALL_TARGET_S:.0f} s): {stages}"
+        )
+    for name, f in figures["robots"].items():
+        fo, fa = f["oracle_vs_floor"], f["after_vs_floor"]
+        notes.append(
+            f"{name}: noise floor {f['floor']['step_max_mm']:.4f} / {f['floor']['end_max_mm']:.4f}"
+            f" mm; the oracle at {fo['step_max']:.2f}× / {fo['end_max']:.2f}× of it "
+            f"({'a yardstick' if f['oracle_at_floor'] else 'NOT at the floor'}: target "
+            f"≤{FLOOR_ORACLE_TARGET}×), after {fa['step_max']:.2f}× / {fa['end_max']:.2f}× "
+            f"({'met' if f['after_at_floor'] else 'not met'} ≤{FLOOR_AFTER_TARGET}×)"
         )
     figures["all_met"] = all(f["met"] for f in figures["robots"].values())
     figures["all_met_to_one_step"] = all(f["met_to_one_step"] for f in figures["robots"].values())

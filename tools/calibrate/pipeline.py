@@ -43,6 +43,7 @@ import numpy as np
 import structlog
 from tqdm import tqdm
 
+from firmware_shims.drive.azd_kd.units import AxisUnits
 from firmware_shims.world.plant import PlantSpec, load_plant
 from protocol.messages import ModelAction
 from tools.calibrate.design import Limits, excitation
@@ -54,6 +55,9 @@ from tools.evaluation.metrics import summarize
 log = structlog.get_logger("calibrate")
 
 Z_NOISE = 2.0  # "better by more than run-to-run noise": the paired gain exceeds 2 standard errors
+#: the drive's step (the paper's 6 mm lead at the AZ default 1000 steps a turn): the target
+#: and every read-back position are whole numbers of these
+DRIVE_STEP_MM = AxisUnits().mu_per_step
 
 
 class CalibrationError(RuntimeError):
@@ -106,6 +110,17 @@ def paired_better(current: list[float], candidate: list[float]) -> dict[str, Any
     gain = float(d.mean())
     se = float(d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else math.inf
     return {"gain_mm": gain, "se_mm": se, "better": bool(gain > 0 and gain > Z_NOISE * se)}
+
+
+def robot_floor(plant: PlantSpec | None, strokes: list[Stroke], seed: int) -> dict[str, Any] | None:
+    """The noise floor of the validation strokes on this robot (its noise and the drive's
+    step alone; tools/evaluation/floor.py), from the true plant where it is known (loopback)
+    or the extended plant the analysis fitted; None without either."""
+    from tools.evaluation.floor import noise_floor
+
+    if plant is None:
+        return None
+    return noise_floor(plant, strokes, step_mm=DRIVE_STEP_MM, seed=seed)
 
 
 @contextlib.contextmanager
@@ -366,6 +381,9 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
             "end": paired_better(orc["end_mm"], twin_after["end_mm"]),
         }
     result["accepted"] = accepted
+    result["floor"] = robot_floor(opts.oracle_plant or extended, strokes, opts.seed)
+    if result["floor"] is not None:
+        result["floor"]["source"] = "true plant" if opts.oracle_plant else "extended plant"
     # 6 deployment
     with _stage(opts, "deploy"):
         deploy = opts.deploy == "force" or (accepted and opts.deploy == "auto")

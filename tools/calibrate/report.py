@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from tools.evaluation.floor import ratio_to_floor
 from tools.evaluation.inprocess import RunTrace
 
 
@@ -143,9 +144,11 @@ def markdown(result: dict[str, Any], plots: list[str]) -> str:
         "",
         "## Validation (the paper's in-RCS experiment through the slave)",
         "",
-        "| model | per-step max | per-step median | end-of-stroke max | runs |",
-        "|---|---|---|---|---|",
+        "| model | per-step max | per-step median | end-of-stroke max | ÷ floor (step / end) "
+        "| runs |",
+        "|---|---|---|---|---|---|",
     ]
+    floor = result.get("floor")
     blocks = [("before", result.get("before")), ("after", result.get("after"))]
     same = result.get("same_noise") or {}
     blocks += [(f"{k}, twin (same noise)", same.get(k)) for k in ("before", "after", "oracle")]
@@ -153,10 +156,20 @@ def markdown(result: dict[str, Any], plots: list[str]) -> str:
     blocks.append(("oracle a hair off (1e-5), twin (same noise)", result.get("oracle_hair")))
     for name, b in blocks:
         if b:
+            r = ratio_to_floor(b, floor) if floor else None
             lines.append(
                 f"| {name} | {_f(b['step_max_mm'])} | {_f(b['step_median_mm'])} | "
-                f"{_f(b['end_max_mm'])} | {b['runs_n']} |"
+                f"{_f(b['end_max_mm'])} | "
+                + (f"{r['step_max']:.2f}× / {r['end_max']:.2f}×" if r else "–")
+                + f" | {b['runs_n']} |"
             )
+    if floor:
+        lines += [
+            f"| noise floor ({floor['source']}: its noise and the {floor['step_mm']:.3f} mm "
+            f"drive step alone, median of {floor['draws_n']} draws) | "
+            f"{_f(floor['step_max_mm'])} | {_f(floor['step_median_mm'])} | "
+            f"{_f(floor['end_max_mm'])} | 1× | – |"
+        ]
     if same:
         lines += [
             "",

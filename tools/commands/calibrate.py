@@ -156,11 +156,18 @@ def run(args: argparse.Namespace) -> int:
         f"recorded {result['steps_recorded']} steps; effects: "
         + (", ".join(e["name"] for e in result["effects"]) or "none")
     )
-    _metrics(result)
+    floor = result.get("floor")
+    _metrics(result, floor=floor)
     same = result.get("same_noise")
     if same:
         print("  on twin robots meeting the same noise:")
-        _metrics(same, ("before", "after", "oracle"))
+        _metrics(same, ("before", "after", "oracle"), floor)
+    if floor:
+        print(
+            f"  noise floor ({floor['source']}: its noise and the {floor['step_mm']:.3f} mm "
+            f"drive step alone) per-step max {floor['step_max_mm']:.4f} mm  end-of-stroke max "
+            f"{floor['end_max_mm']:.4f} mm"
+        )
     print(
         f"candidate {result['model_id']}: {'accepted' if result['accepted'] else 'refused'}"
         f"; active model {result['active_model_id_after']}"
@@ -175,11 +182,17 @@ def run(args: argparse.Namespace) -> int:
 NAMES = {"before": "current", "after": "candidate", "oracle": "oracle"}
 
 
-def _metrics(blocks: dict, keys: tuple[str, ...] = ("before", "after")) -> None:
+def _metrics(
+    blocks: dict, keys: tuple[str, ...] = ("before", "after"), floor: dict | None = None
+) -> None:
+    from tools.evaluation.floor import ratio_to_floor
+
     for key in keys:
         m = blocks.get(key)
         if m:
+            r = ratio_to_floor(m, floor) if floor else None
+            beside = f"  ({r['step_max']:.2f}× / {r['end_max']:.2f}× the floor)" if r else ""
             print(
                 f"  {NAMES[key]:<9} per-step max {m['step_max_mm']:.4f} mm  median "
-                f"{m['step_median_mm']:.4f} mm  end-of-stroke max {m['end_max_mm']:.4f} mm"
+                f"{m['step_median_mm']:.4f} mm  end-of-stroke max {m['end_max_mm']:.4f} mm" + beside
             )

@@ -17,9 +17,11 @@ COLUMNS = (
     ("step_error_median_mm", "step median"),
     ("step_error_max_mm", "step max"),
     ("vs_oracle_step_max", "max / oracle"),
+    ("vs_floor_step_max", "max / floor"),
     ("position_error_max_mm", "position max"),
     ("end_error_median_mm", "end median"),
     ("end_error_max_mm", "end max"),
+    ("vs_floor_end_max", "end max / floor"),
 )
 
 
@@ -47,7 +49,10 @@ def markdown(result: dict[str, Any], plots: dict[str, str]) -> str:
         "displacement minus the command (the paper's final error per step); *position* "
         "= slave minus master along the stroke; *end* = at the end of the stroke; "
         "*max / oracle* = step max over the oracle's (the same inversion on the true "
-        "plant, with the same feedback setting). `+fb` = with the feedback trim.",
+        "plant, with the same feedback setting); *floor* = the noise floor, what the "
+        "robot's noise alone leaves under the same strokes and feedback setting (the true "
+        "plant's inversion on the noise-only robot, the median of 16 draws; "
+        "tools/evaluation/floor.py). `+fb` = with the feedback trim.",
         "",
     ]
     for name, exp in result["experiments"].items():
@@ -56,6 +61,13 @@ def markdown(result: dict[str, Any], plots: dict[str, str]) -> str:
             "",
             f"Plant: {exp['plant']} (`{exp['plant_id']}`). {_paper_line(exp['paper'])} "
             f"({exp['figure']}). Path: {exp['path']}.",
+            "",
+            "Noise floor (per-step max / end-of-stroke max): "
+            + "; ".join(
+                f"{k.replace('_', ' ')} {_fmt(f['step_max_mm'])} / {_fmt(f['end_max_mm'])} mm"
+                for k, f in exp.get("noise_floor", {}).items()
+            )
+            + ".",
             "",
         ]
         lines.append("| compensator | " + " | ".join(c[1] for c in COLUMNS) + " |")

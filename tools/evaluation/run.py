@@ -28,6 +28,7 @@ from slave_daemon.compensation.compensators import build
 from slave_daemon.compensation.onnx import DEFAULT_MODEL, OnnxModel
 from slave_daemon.compensation.plant_model import plant_id
 from tools.evaluation.experiments import CompSpec, Experiment, compensators, experiments
+from tools.evaluation.floor import noise_floor
 from tools.evaluation.inprocess import RunTrace, run_strokes
 from tools.evaluation.metrics import summarize
 
@@ -157,9 +158,23 @@ def run_experiment(
             "model": spec.model,
             **summarize(tr),
         }
+    # the noise floor (with and without the trim: it bounds the end-of-stroke error)
+    floors = {
+        fb: noise_floor(
+            exp.plant,
+            strokes,
+            feedback=fb,
+            seed=opts.seed,
+            max_correction_mm=opts.max_correction_mm,
+        )
+        for fb in {spec.feedback for spec in specs}
+    }
     for spec in specs:  # how far from what is achievable under this plant's noise
         r, o = rows[spec.name], rows[spec.oracle_name]
         r["vs_oracle_step_max"] = r["step_error_max_mm"] / max(o["step_error_max_mm"], 1e-12)
+        fl = floors[spec.feedback]
+        r["vs_floor_step_max"] = r["step_error_max_mm"] / max(fl["step_max_mm"], 1e-12)
+        r["vs_floor_end_max"] = r["end_error_max_mm"] / max(fl["end_max_mm"], 1e-12)
     return {
         "title": exp.title,
         "plant": exp.plant_label,
@@ -168,6 +183,7 @@ def run_experiment(
         "figure": exp.figure,
         "models": models,
         "compensators": rows,
+        "noise_floor": {"feedback" if fb else "no_feedback": f for fb, f in floors.items()},
         "path": "in-process StepExecutor + SimDrive",
     }, traces
 
@@ -281,6 +297,8 @@ def targets(result: dict[str, Any]) -> dict[str, Any]:
             "at_or_below_paper_0.04": r["step_error_max_mm"] <= 0.04,
             "vs_oracle_step_max": r["vs_oracle_step_max"],
             "within_1.2x_oracle": r["vs_oracle_step_max"] <= 1.2,
+            "vs_floor_step_max": r["vs_floor_step_max"],
+            "vs_floor_end_max": r["vs_floor_end_max"],
             "end_error_max_mm": r["end_error_max_mm"],
             **({"end_below_0.05": r["end_error_max_mm"] < 0.05} if name.endswith("+fb") else {}),
         }
