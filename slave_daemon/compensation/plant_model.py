@@ -1,9 +1,10 @@
 """The physics predictor: the plant file's deterministic response, stepped along the drive's
 life.
 
-A noise-free copy of the plant simulator follows every executed step, so backlash and
-periodic state stay in step with the drive; candidate steps are predicted all at once from its
-state (`PlantSimulator.preview`). The state is the drive's, not the session's: it carries
+A noise-free copy of the plant simulator (with a simulated robot's world-only physics, if its
+plant file has any: then it is that world's oracle) follows every executed step, so backlash
+and periodic state stay in step with the drive; candidate steps are predicted all at once from
+its state (`PlantSimulator.preview`). The state is the drive's, not the session's: it carries
 across master sessions (the carriage does), and is anchored afresh — the play's output and the
 cyclic error's argument at the measured carriage position — whenever the drive's command is
 not where this copy left it (the first step, moves it did not see, a stop part-way). With an
@@ -31,9 +32,8 @@ class PlantPredictor:
     def __init__(self, spec: PlantSpec) -> None:
         self.spec = spec
         self.model_id = plant_id(spec)
-        self._noise_free = spec.model_copy(update={"sigma_mm": 0.0})
         self._phi = spec.phi
-        self._sim = self._noise_free.simulator(0)
+        self._sim = spec.simulator(0, noise=False)
         self._started = False
         self._e_mm = 0.0
 

@@ -94,6 +94,57 @@ ROBOTS: dict[str, dict[str, Any]] = {
 }
 
 
+#: robots partly or wholly outside the library: world-only physics (firmware_shims/world/
+#: reality; the analysis cannot name it), each kind at least once, two beside library effects
+WORLD_ROBOTS: dict[str, dict[str, Any]] = {
+    "stiction-cyclic": {
+        "description": "the issue's robot, all in the library: a friction loss of 0.1 mm a "
+        "step, a velocity lag, a cyclic lead error of 0.03 mm over the 6 mm lead, small noise",
+        "sigma_mm": 0.005,
+        "effects": [
+            {"name": "stiction", "loss_mm": 0.1},
+            {"name": "velocity_lag", "knee_mm_s": 8.0, "slope_s": 0.01},
+            {"name": "periodic", "amplitude_mm": 0.03, "period_mm": 6.0},
+        ],
+    },
+    "hysteresis": {
+        "description": "the reference robot with smooth (Dahl) hysteresis in the drive train: "
+        "a lag of up to 0.08 mm taken up over 0.5 mm of travel",
+        "effects": REF_EFFECTS,
+        "world": [{"kind": "dahl_hysteresis", "width_mm": 0.08, "length_mm": 0.5}],
+    },
+    "two-leads": {
+        "description": "a lead 2 % short forward and 1.5 % long back, with stiction 0.05 mm",
+        "effects": [*REF_EFFECTS, {"name": "stiction", "loss_mm": 0.05}],
+        "world": [{"kind": "direction_lead", "forward_ratio": -0.02, "backward_ratio": 0.015}],
+    },
+    "slip": {
+        "description": "slip growing with acceleration: 0.001 mm per mm/s² above 10 mm/s²",
+        "effects": REF_EFFECTS,
+        "world": [{"kind": "accel_slip", "knee_mm_s2": 10.0, "loss_mm_per_mm_s2": 0.001}],
+    },
+    "speed-cap": {
+        "description": "a drive capped at 12 mm/s with 50 ms of dwell to finish a step",
+        "effects": REF_EFFECTS,
+        "world": [{"kind": "speed_limit", "max_mm_s": 12.0, "dwell_s": 0.05}],
+    },
+    "warm-up": {
+        "description": "a screw warming up: 3 % short once warm, settling over 0.2 m of travel",
+        "effects": REF_EFFECTS,
+        "world": [{"kind": "warmup_drift", "ratio": -0.03, "length_m": 0.2}],
+    },
+    "missed-steps": {
+        "description": "one step in a hundred loses 4 motor steps (0.024 mm), with hysteresis",
+        "effects": REF_EFFECTS,
+        "world": [
+            {"kind": "missed_steps", "probability": 0.01, "loss_mm": 0.024},
+            {"kind": "dahl_hysteresis", "width_mm": 0.05, "length_mm": 0.3},
+        ],
+    },
+}
+ROBOTS.update(WORLD_ROBOTS)
+
+
 def robot_plant(name: str) -> Any:
     from firmware_shims.world.plant import PlantSpec
 
@@ -102,6 +153,7 @@ def robot_plant(name: str) -> Any:
         {
             "sigma_mm": spec.get("sigma_mm", REF_SIGMA_MM),
             "effects": spec["effects"],
+            "world": spec.get("world", []),
             "description": f"made-up robot '{name}': {spec['description']}",
         }
     )
@@ -130,6 +182,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--time-scale", type=float, default=50.0, help="simulated time per real second"
     )
     parser.add_argument("--work", help="keep every robot's work directory here")
+    parser.add_argument(
+        "--candidate",
+        choices=("auto", "gru", "plant"),
+        default="auto",
+        help="the candidate's kind (auto: chosen on held-out recorded runs; plant: the "
+        "'plant only' column)",
+    )
 
 
 def _ratio(a: float, b: float) -> float:
@@ -206,6 +265,7 @@ def run(args: argparse.Namespace) -> BenchResult:
                 report_dir=work / "report",
                 oracle_repeat=True,
                 oracle_hair=True,
+                kind=args.candidate,
             )
             t0 = time.monotonic()
             res = calibrate_loopback(plant_file, opts)

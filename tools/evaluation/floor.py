@@ -103,9 +103,16 @@ def oracle(plant: PlantSpec, *, feedback: bool = True, max_correction_mm: float 
 
 def noise_only(plant: PlantSpec) -> PlantSpec:
     """The robot's noise and its drive's step grid without its physics: the same σ, tails,
-    correlation and spread, and the `quantisation` of the commanded position if it has one."""
+    correlation and spread, the `quantisation` of the commanded position if it has one, and a
+    simulated world's random kinds (missed steps)."""
     keep = (*NOISE_EFFECTS, "quantisation")
-    return plant.model_copy(update={"effects": [e for e in plant.effects if e.name in keep]})
+    world: list[dict[str, Any]] = []
+    if plant.world:  # a simulated robot's random world-only kinds are noise too
+        from firmware_shims.world.reality import noise_only as world_noise
+
+        world = world_noise(plant.world)
+    effects = [e for e in plant.effects if e.name in keep]
+    return plant.model_copy(update={"effects": effects, "world": world})
 
 
 def maxima(traces: Sequence[RunTrace]) -> dict[str, float]:

@@ -102,6 +102,9 @@ class PlantSpec(BaseModel):
     sigma_mm: float = Field(default=0.0, ge=0.0, le=10.0)
     noise_df: float | None = Field(default=None, gt=1.0, le=1000.0)
     effects: list[Effect] = Field(default_factory=list)
+    #: physics beyond the library, for simulated robots only: read by
+    #: firmware_shims.world.reality alone (the analysis never sees it)
+    world: list[dict[str, Any]] = Field(default_factory=list)
     description: str = ""
     provenance: dict[str, Any] = Field(default_factory=dict)
 
@@ -109,6 +112,15 @@ class PlantSpec(BaseModel):
     @classmethod
     def _ordered(cls, v: list) -> list:
         return sort_effects(list(v))
+
+    @field_validator("world")
+    @classmethod
+    def _world(cls, v: list) -> list:
+        if v:
+            from firmware_shims.world.reality import parse
+
+            parse(v)
+        return v
 
     def effect(self, name: str) -> Any | None:
         return next((e for e in self.effects if e.name == name), None)
@@ -118,8 +130,14 @@ class PlantSpec(BaseModel):
         ar = self.effect("ar1")
         return float(ar.phi) if ar is not None else 0.0
 
-    def simulator(self, seed: int | None = None) -> PlantSimulator:
-        return PlantSimulator(self, seed)
+    def simulator(self, seed: int | None = None, *, noise: bool = True) -> PlantSimulator:
+        """The stateful simulator the drives run (with the world-only physics, if any);
+        `noise=False`: its deterministic physics alone (a predictor's copy)."""
+        if self.world:
+            from firmware_shims.world.reality import WorldSimulator
+
+            return WorldSimulator(self, seed, noise=noise)  # type: ignore[return-value]
+        return PlantSimulator(self, seed, noise=noise)
 
     def dump(self, path: str | os.PathLike[str]) -> None:
         Path(path).write_text(self.model_dump_json(indent=2) + "\n", encoding="utf-8")
@@ -153,8 +171,9 @@ class PlantSimulator:
     between runs every state (play, pending carry-over) carries into the next run, as on the
     robot; the session's travel (drift) is never reset."""
 
-    def __init__(self, spec: PlantSpec, seed: int | None = None) -> None:
+    def __init__(self, spec: PlantSpec, seed: int | None = None, *, noise: bool = True) -> None:
         self.spec = spec
+        self.noise = noise
         self.rng = np.random.default_rng(seed)
         self._steps = [e for e in spec.effects if e.name in PER_STEP]
         self._backlash = spec.effect("backlash")
@@ -219,10 +238,8 @@ class PlantSimulator:
         z1: np.ndarray | None = None
         if bl is not None and bl.gap_mm > 0:
             h = 0.5 * bl.gap_mm
-            if self._z is None:  # engaged in this move's direction
-                z0 = y0 - np.copysign(h, u)
-            else:
-                z0 = np.full_like(u, self._z)
+            # engaged in this move's direction when not engaged yet
+            z0 = y0 - np.copysign(h, u) if self._z is None else np.full_like(u, self._z)
             y1 = y0 + du
             z1 = np.clip(z0, y1 - h, y1 + h)
             det = self._s(z1) - self._s(z0)
@@ -254,7 +271,7 @@ class PlantSimulator:
         self._y = float(y1[0])
         if z1 is not None:
             self._z = float(z1[0])
-        scale = float(noise_scale(self.spec, u_mm, v_mm_s))
+        scale = float(noise_scale(self.spec, u_mm, v_mm_s)) if self.noise else 0.0
         eta = float(sample_innovations(self.rng, self.spec, None, scale)) if scale else 0.0
         self._e = self._phi * self._e + eta
         d = det + self._e
