@@ -80,24 +80,60 @@ class OnnxPredictor(Predictor):
 
 
 class PhysicsPredictor(Predictor):
-    def __init__(self, spec) -> None:  # spec: firmware_shims.world.plant.PlantSpec
+    """The inversion's predictor on a plant file; with `residual`, plus a learned model of what
+    that plant gets wrong (an artefact trained on `measured − plant prediction`, predicting it
+    as `u + residual`): the identified physics kept, the rest learned. Outside the learned
+    model's training domain the plant alone predicts."""
+
+    def __init__(self, spec, residual: OnnxPredictor | None = None) -> None:  # spec: PlantSpec
         from slave_daemon.compensation.plant_model import PlantPredictor
 
         self.plant = PlantPredictor(spec)
-        self.model_id = self.plant.model_id
+        self.residual = residual
+        self.model_id = residual.model_id if residual is not None else self.plant.model_id
+        self.model = residual.model if residual is not None else None  # the artefact, if any
+        self._learned_on = residual is not None
 
     def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
-        return self.plant.predict(
-            ctx.drive_command_mu, u_mm, ctx.master_v_mu_s, ctx.slave_position_mu
-        )
+        p = self.plant.predict(ctx.drive_command_mu, u_mm, ctx.master_v_mu_s, ctx.slave_position_mu)
+        if self.residual is not None and self._learned_on:
+            u = np.asarray(u_mm, dtype=float)
+            p = p + np.where(u != 0, self.residual.predict(ctx, u) - u, 0.0)
+        return p
+
+    def applies(self, ctx: StepContext, u_mm: float) -> bool:
+        if self.residual is not None:
+            self._learned_on = self.residual.applies(ctx, u_mm)
+        return True
 
     def observe(self, ctx: StepContext, sent_mm: float, measured_mm: float) -> None:
         self.plant.observe(
             ctx.drive_command_mu, sent_mm, ctx.master_v_mu_s, measured_mm, ctx.slave_position_mu
         )
+        if self.residual is not None:
+            self.residual.observe(ctx, sent_mm, measured_mm)
 
     def reset(self) -> None:
         self.plant.reset()
+        if self.residual is not None:
+            self.residual.reset()
+
+
+def learned_predictor(path: str | Path) -> Predictor:
+    """An ONNX artefact's predictor: the learned model alone, or, when its training metadata
+    names the plant it is the residual of (`RESIDUAL_OF_PLANT`), that plant plus it."""
+    from firmware_shims.world.plant import PlantSpec
+    from slave_daemon.compensation.plant_model import RESIDUAL_OF_PLANT
+
+    learned = OnnxPredictor(path)
+    plant = learned.model.training.get(RESIDUAL_OF_PLANT)
+    if plant is None:
+        return learned
+    try:
+        spec = PlantSpec.model_validate(plant)
+    except Exception as exc:
+        raise ValueError(f"compensation model {path}: its plant is not valid: {exc}") from exc
+    return PhysicsPredictor(spec, residual=learned)
 
 
 class PredictiveCompensator(Compensator):
@@ -229,7 +265,7 @@ def build(config: CompensationConfig, plant=None) -> PredictiveCompensator:
     else:
         from slave_daemon.compensation.onnx import DEFAULT_MODEL
 
-        predictor = OnnxPredictor(config.model_file or DEFAULT_MODEL)
+        predictor = learned_predictor(config.model_file or DEFAULT_MODEL)
         rule = config.kind
     comp = PredictiveCompensator(
         predictor,

@@ -184,7 +184,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--work", help="keep every robot's work directory here")
     parser.add_argument(
         "--candidate",
-        choices=("auto", "gru", "plant"),
+        choices=("auto", "gru", "plant", "plant+gru"),
         default="auto",
         help="the candidate's kind (auto: chosen on held-out recorded runs; plant: the "
         "'plant only' column)",

@@ -49,11 +49,14 @@ from protocol.messages import ModelAction
 from tools.calibrate.design import Limits, excitation
 from tools.calibrate.link import AdminLink, Target
 from tools.calibrate.runs import per_run, record_excitation, run_validation, validation_strokes
+from tools.calibrate.train import PLANT_GRU
 from tools.evaluation.inprocess import RunTrace, Stroke
 from tools.evaluation.metrics import summarize
 
 log = structlog.get_logger("calibrate")
 
+#: the held-out metric each candidate kind is judged by
+METRIC_OF_KIND = {"gru": "test", "plant": "extended_plant", PLANT_GRU: "plant_plus_learned"}
 Z_NOISE = 2.0  # "better by more than run-to-run noise": the paired gain exceeds 2 standard errors
 #: the drive's step (the paper's 6 mm lead at the AZ default 1000 steps a turn): the target
 #: and every read-back position are whole numbers of these
@@ -318,6 +321,11 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
     if training["kind"] == "plant":
         assert extended is not None
         candidate, training["model_id"] = _plant_artefact(extended, work / "candidate.plant")
+    elif training["kind"] == PLANT_GRU:
+        candidate, training["model_id"] = (
+            Path(training["residual"]["path"]),
+            training["residual"]["model_id"],
+        )
     model_id = training["model_id"]
     result["model_id"] = model_id
     result["training"] = {k: v for k, v in training.items() if k != "data"}
@@ -336,9 +344,7 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
             "steplog_sha256": training["data"][0]["sha256"] if training["data"] else "",
             "kind": training["kind"],
             "variant": training["variant"] if training["kind"] == "gru" else "",
-            "test_mae_mm": training["metrics"][
-                "test" if training["kind"] == "gru" else "extended_plant"
-            ]["mae_mm"],
+            "test_mae_mm": training["metrics"][METRIC_OF_KIND[training["kind"]]]["mae_mm"],
             "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
         asyncio.run(_upload(target, candidate, model_id, meta))

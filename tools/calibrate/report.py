@@ -135,6 +135,7 @@ def markdown(result: dict[str, Any], plots: list[str]) -> str:
         )
     for key, label in (
         ("extended_plant", "extended plant (rcs analyze on the training runs) as predictor"),
+        ("plant_plus_learned", "that plant + a GRU learned on what it gets wrong"),
         ("noise_floor", "noise floor (oracle, true plant)"),
         ("uncompensated", "uncompensated (prediction = command)"),
     ):

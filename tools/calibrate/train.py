@@ -39,6 +39,8 @@ HELD_OUT_FRACTION = 0.3
 #: epochs 0.0085 (34 s); batch 256, 300 epochs 0.0091; 2 × 32, batch 128, 150 epochs 0.0072 (50 s)
 CANDIDATE = {"residual": True, "lr": 3e-3, "hidden_n": 32, "batch_n": 128}
 EPOCHS_N = 150
+#: the candidate kind "the extended plant plus a learned model of what it gets wrong"
+PLANT_GRU = "plant+gru"
 
 
 def _concat(a: Any, b: Any) -> Any:
@@ -70,16 +72,66 @@ def plant_on_runs(recorded: Path, run_keys: np.ndarray, seed: int) -> PlantSpec:
 
 
 def choose_kind(
-    gru_err: np.ndarray, plant_err: np.ndarray | None, kind: str, why_none: str = ""
+    gru_err: np.ndarray,
+    plant_err: np.ndarray | None,
+    kind: str,
+    why_none: str = "",
+    combined_err: np.ndarray | None = None,
 ) -> tuple[str, str]:
-    """GRU or plant, by held-out mean |error| on the same steps (`kind` "auto"), or forced."""
+    """GRU, plant or plant + learned residual, by held-out mean |error| on the same steps
+    (`kind` "auto"), or forced (a forced plant + learned without one is the plant)."""
     if plant_err is None:
         return "gru", why_none or "no extended plant"
-    a, b = float(np.mean(np.abs(gru_err))), float(np.mean(np.abs(plant_err)))
-    figures = f"held-out mean |error| GRU {a:.4f} mm, extended plant {b:.4f} mm"
+    errs = {"gru": float(np.mean(np.abs(gru_err))), "plant": float(np.mean(np.abs(plant_err)))}
+    figures = (
+        f"held-out mean |error| GRU {errs['gru']:.4f} mm, extended plant {errs['plant']:.4f} mm"
+    )
+    if combined_err is not None:
+        errs[PLANT_GRU] = float(np.mean(np.abs(combined_err)))
+        figures += f", plant + learned residual {errs[PLANT_GRU]:.4f} mm"
     if kind != "auto":
-        return kind, f"{kind} asked for ({figures})"
-    return ("plant" if b < a else "gru"), figures
+        return (kind if kind in errs else "plant"), f"{kind} asked for ({figures})"
+    return min(errs, key=lambda k: errs[k]), figures
+
+
+def train_residual(
+    train: Any, held: Any, plant: PlantSpec, config: Any, seed: int, out: Path, progress: bool
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """A GRU on what `plant`'s prediction gets wrong on the training runs (its target
+    `measured − plant + u`, so the shipped residual recipe learns `measured − plant`), exported
+    with the plant in its metadata: the slave runs it as the plant's inversion plus it. Returns
+    the held-out errors of plant + learned and the artefact's report."""
+    from dataclasses import replace
+
+    from slave_daemon.compensation.plant_model import RESIDUAL_OF_PLANT
+    from tools.training.dataset import errors, oracle_predictions
+    from tools.training.export import export, parity
+    from tools.training.fit import fit, predict
+
+    target = replace(train, y=train.y - oracle_predictions(train, plant) + train.u_mm)
+    res = fit(target, config, seed, progress)
+    plant_held = oracle_predictions(held, plant)
+    err = plant_held + (predict(res.model, held) - held.u_mm) - held.y
+    training = {
+        "config": config.model_dump(),
+        "seed": seed,
+        "features": list(FEATURES),
+        RESIDUAL_OF_PLANT: plant.model_dump(mode="json"),
+        "metrics": {
+            "test": errors(err + held.y, held.y),
+            "plant_alone": errors(plant_held, held.y),
+        },
+        "origin": "rcs calibrate (plant + learned residual)",
+    }
+    model_id = export(res.model, out, domain=target.domain(), training=training)
+    return err, {
+        "model_id": model_id,
+        "path": str(out),
+        "parity_max_abs": parity(res.model, out, held.x),
+        "fit_s": round(res.seconds, 2),
+        "history": res.history,
+        "held_out": training["metrics"]["test"],
+    }
 
 
 def train_candidate(
@@ -161,6 +213,7 @@ def train_candidate(
         "uncompensated": errors(held.u_mm, held.y),
     }
     plant_err, why_none = None, ""
+    combined_err, combined = None, None
     if extended is not None and kind != "gru":
         try:
             fitted = plant_on_runs(recorded, train.run_key, seed)
@@ -169,7 +222,12 @@ def train_candidate(
         else:
             plant_err = oracle_predictions(held, fitted) - held.y
             metrics["extended_plant"] = errors(plant_err + held.y, held.y)
-    chosen_kind, kind_why = choose_kind(err, plant_err, kind, why_none)
+            if kind in ("auto", PLANT_GRU):
+                combined_err, combined = train_residual(
+                    train, held, fitted, config, seed + 1, out.with_name("residual.onnx"), progress
+                )
+                metrics["plant_plus_learned"] = combined["held_out"]
+    chosen_kind, kind_why = choose_kind(err, plant_err, kind, why_none, combined_err)
     if oracle is not None:
         metrics["noise_floor"] = errors(oracle_predictions(held, oracle), held.y)
     training = {
@@ -211,4 +269,5 @@ def train_candidate(
         # not in the GRU artefact's metadata: which kind the calibration deploys
         "kind": chosen_kind,
         "kind_reason": kind_why,
+        "residual": combined,
     }

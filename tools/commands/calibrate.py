@@ -59,10 +59,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--candidate",
-        choices=("auto", "gru", "plant"),
+        choices=("auto", "gru", "plant", "plant+gru"),
         default="auto",
-        help="the candidate: the GRU or the extended plant's inversion (default auto: the one "
-        "that predicts held-out recorded runs better)",
+        help="the candidate: the GRU, the extended plant's inversion, or that plant plus a GRU "
+        "learned on what it gets wrong (default auto: the one that predicts held-out recorded "
+        "runs best)",
     )
     p.add_argument("--runs", type=int, default=8, help="validation runs (both directions)")
     p.add_argument("--seed", type=int, default=0, help="seed of the design and the training")
