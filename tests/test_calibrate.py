@@ -88,6 +88,19 @@ def test_acceptance_needs_a_gain_beyond_run_to_run_noise() -> None:
     assert not paired_better([0.1], [0.01])["better"]  # one run says nothing about noise
 
 
+def test_acceptance_is_better_on_one_figure_and_not_worse_on_the_other() -> None:
+    from tools.calibrate.pipeline import acceptable
+
+    gain = paired_better([0.3, 0.31, 0.29, 0.3], [0.03, 0.04, 0.03, 0.035])
+    even = paired_better([0.02, 0.016, 0.018, 0.02], [0.02, 0.016, 0.018, 0.02])
+    loss = paired_better([0.03, 0.04, 0.03, 0.035], [0.3, 0.31, 0.29, 0.3])
+    assert loss["worse"] and not even["worse"] and not gain["worse"]
+    assert acceptable({"step_max": gain, "end": even})
+    assert acceptable({"step_max": even, "end": gain})
+    assert not acceptable({"step_max": gain, "end": loss})
+    assert not acceptable({"step_max": even, "end": even})
+
+
 def _watch_on(plant: PlantSpec) -> WatchedCompensator:
     from tools.evaluation.experiments import experiments
 

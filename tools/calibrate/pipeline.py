@@ -11,9 +11,10 @@
                    with the candidate (uploaded to the slave's store and activated for it), and,
                    where the true plant is known (loopback), again on twins meeting the same
                    noise: the current model, the candidate and the oracle (`Twins`)
-    6 deploy       the candidate stays active when it is better on both per-step and
-                   end-of-stroke error by more than run-to-run noise (or with --deploy);
-                   otherwise the slave rolls back to the model it had
+    6 deploy       the candidate stays active when it is better on the per-step or the
+                   end-of-stroke error by more than run-to-run noise and not worse beyond it
+                   on the other (or with --deploy); otherwise the slave rolls back to the
+                   model it had
     7 report       markdown with plots, and --json
 
 Every stage's wall time is in the result. `loopback_slave` starts a slave process whose
@@ -112,7 +113,20 @@ def paired_better(current: list[float], candidate: list[float]) -> dict[str, Any
     d = np.asarray(current) - np.asarray(candidate)
     gain = float(d.mean())
     se = float(d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else math.inf
-    return {"gain_mm": gain, "se_mm": se, "better": bool(gain > 0 and gain > Z_NOISE * se)}
+    return {
+        "gain_mm": gain,
+        "se_mm": se,
+        "better": bool(gain > 0 and gain > Z_NOISE * se),
+        "worse": bool(gain < 0 and -gain > Z_NOISE * se),
+    }
+
+
+def acceptable(tests: dict[str, dict[str, Any]]) -> bool:
+    """Better by more than run-to-run noise on the per-step or the end-of-stroke error, and
+    not worse beyond it on the other: where the trim already holds the end of the stroke at
+    the floor, no candidate can be better there, only not worse."""
+    step, end = tests["step_max"], tests["end"]
+    return (step["better"] or end["better"]) and not (step["worse"] or end["worse"])
 
 
 def robot_floor(plant: PlantSpec | None, strokes: list[Stroke], seed: int) -> dict[str, Any] | None:
@@ -373,7 +387,7 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
         "step_max": paired_better(cur["step_max_mm"], cand["step_max_mm"]),
         "end": paired_better(cur["end_mm"], cand["end_mm"]),
     }
-    accepted = tests["step_max"]["better"] and tests["end"]["better"]
+    accepted = acceptable(tests)
     result["acceptance"] = tests
     if twins is not None:
         # the twins met the same noise step for step: their differences are the compensators'

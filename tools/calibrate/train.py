@@ -43,7 +43,7 @@ EPOCHS_N = 150
 PLANT_GRU = "plant+gru"
 
 
-def _concat(a: Any, b: Any) -> Any:
+def concat_datasets(a: Any, b: Any) -> Any:
     from tools.training.dataset import Dataset
 
     return Dataset(
@@ -94,22 +94,38 @@ def choose_kind(
     return min(errs, key=lambda k: errs[k]), figures
 
 
+def residual_dataset(ds: Any, plant: PlantSpec) -> Any:
+    """`ds` with the target `measured − plant prediction + u`: what the shipped residual recipe
+    (`u + net`) then learns is what `plant` gets wrong."""
+    from dataclasses import replace
+
+    from tools.training.dataset import oracle_predictions
+
+    return replace(ds, y=ds.y - oracle_predictions(ds, plant) + ds.u_mm)
+
+
 def train_residual(
-    train: Any, held: Any, plant: PlantSpec, config: Any, seed: int, out: Path, progress: bool
+    train: Any,
+    held: Any,
+    plant: PlantSpec,
+    config: Any,
+    seed: int,
+    out: Path,
+    progress: bool,
+    init: Any = None,
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """A GRU on what `plant`'s prediction gets wrong on the training runs (its target
     `measured − plant + u`, so the shipped residual recipe learns `measured − plant`), exported
-    with the plant in its metadata: the slave runs it as the plant's inversion plus it. Returns
-    the held-out errors of plant + learned and the artefact's report."""
-    from dataclasses import replace
-
+    with the plant in its metadata: the slave runs it as the plant's inversion plus it (`init`:
+    fine-tune that pre-trained model instead of starting from scratch). Returns the held-out
+    errors of plant + learned and the artefact's report."""
     from slave_daemon.compensation.plant_model import RESIDUAL_OF_PLANT
     from tools.training.dataset import errors, oracle_predictions
     from tools.training.export import export, parity
     from tools.training.fit import fit, predict
 
-    target = replace(train, y=train.y - oracle_predictions(train, plant) + train.u_mm)
-    res = fit(target, config, seed, progress)
+    target = residual_dataset(train, plant)
+    res = fit(target, config, seed, progress, init)
     plant_held = oracle_predictions(held, plant)
     err = plant_held + (predict(res.model, held) - held.u_mm) - held.y
     training = {
@@ -190,7 +206,7 @@ def train_candidate(
             design="wide",
             progress=False,
         )
-        run_variant("recorded+simulated", _concat(train, load_steplogs([sim_path])))
+        run_variant("recorded+simulated", concat_datasets(train, load_steplogs([sim_path])))
         a = np.abs(fits["recorded"][2])
         b = np.abs(fits["recorded+simulated"][2])
         gain, se = float(np.mean(a - b)), float(np.std(a - b, ddof=1) / np.sqrt(a.size))

@@ -4,6 +4,7 @@ machine is shared)."""
 
 from __future__ import annotations
 
+import copy
 import os
 import time
 from dataclasses import dataclass, field
@@ -48,7 +49,15 @@ def _tensors(ds: Dataset) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.from_numpy(ds.x), torch.from_numpy(ds.y.astype(np.float32))
 
 
-def fit(train: Dataset, config: ModelConfig, seed: int, progress: bool = True) -> FitResult:
+def fit(
+    train: Dataset,
+    config: ModelConfig,
+    seed: int,
+    progress: bool = True,
+    init: StepResponseNet | None = None,
+) -> FitResult:
+    """Train on `train`; `init`: start from that model (a copy: its weights and its scaling,
+    so a fine-tuned model keeps the representation it was pre-trained in)."""
     torch.manual_seed(seed)
     torch.set_num_threads(1)
     if config.val_fraction > 0 and train.n_runs >= 2:
@@ -57,8 +66,11 @@ def fit(train: Dataset, config: ModelConfig, seed: int, progress: bool = True) -
     else:
         fit_ds, val_ds = train, None
     x, y = _tensors(fit_ds)
-    model = StepResponseNet(config, len(FEATURES))
-    model.fit_scaling(x, y)
+    if init is not None:
+        model = copy.deepcopy(init)
+    else:
+        model = StepResponseNet(config, len(FEATURES))
+        model.fit_scaling(x, y)
     target = model.scaled_target(x, y)
     xv, tv = (None, None)
     if val_ds is not None:
