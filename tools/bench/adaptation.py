@@ -173,6 +173,7 @@ def _plot(figures: dict[str, Any], out: Path) -> None:
         ax.axhline(r["oracle_mae_mm"], color="k", ls="--", label="world oracle")
         ax.axhline(r["target_mae_mm"], color="tab:gray", lw=0.8, label="target")
         ax.set_xscale("log")
+        ax.minorticks_off()
         ax.set_xticks(figures["budgets"], [str(b) for b in figures["budgets"]])
         ax.set_xlabel("excitation steps")
         ax.set_ylabel("held-out MAE, plant + learned (mm)")
