@@ -141,3 +141,40 @@ def test_loopback_refuses_a_bad_plant_file_in_one_line(tmp_path: Path) -> None:
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and why in lines[0], proc.stderr
         assert not any(tmp_path.glob("calibrate-*"))  # no work directory: nothing started
+
+
+@pytest.mark.heavy  # ~40 s here: a slave, calibrate, status, model
+def test_plant_plus_learned_on_a_world_robot_deploys_and_rolls_back(tmp_path: Path) -> None:
+    """A robot with smooth hysteresis (world-only physics) beside the reference robot's library
+    effects: the plant + learned residual candidate is one ONNX artefact, run by the running
+    slave as one compensator after deployment (no restart), and a rollback restores the shipped
+    model."""
+    plant = tmp_path / "robot.json"
+    robot_plant("hysteresis").dump(plant)
+    store = tmp_path / "store"
+    with loopback_slave(
+        plant,
+        tmp_path / "logs",
+        time_scale=50.0,
+        seed=1,
+        extra=[f'compensation.store_dir="{store}"', *LOOPBACK_SETS],
+    ) as target:
+        port, sock = str(target.port), str(target.unix_path)
+        shipped = status(target.port, tmp_path)["model_id"]
+        out = tmp_path / "result.json"
+        args = f"calibrate --port {port} --socket {sock} --time-scale 50 --steps 400"
+        args += " --epochs 40 --sim-steps 0 --candidate plant+gru --deploy"
+        args += f" --runs 4 --work {tmp_path / 'work'} --json {out} --no-progress"
+        proc = rcs(*args.split(), cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        res = json.loads(out.read_text())
+        assert res["training"]["kind"] == "plant+gru", res["training"]["kind_reason"]
+        assert "plant_plus_learned" in res["training"]["metrics"]
+        assert res["model_id"].startswith("gru-") and res["deployed"]
+        assert res["after"]["step_max_mm"] < res["before"]["step_max_mm"], res
+        assert status(target.port, tmp_path)["model_id"] == f"{res['model_id']}+fb"
+        proc = rcs("model", "rollback", "--socket", sock, cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+        assert status(target.port, tmp_path)["model_id"] == shipped
+        slave_log = (tmp_path / "logs" / "slave.jsonl").read_text().splitlines()
+        assert sum('"listening"' in line for line in slave_log) == 1  # one start, no restart
