@@ -183,6 +183,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--work", help="keep every robot's work directory here")
     parser.add_argument(
+        "--replay",
+        metavar="WORK",
+        help="no slaves: replay a finished run's candidates (WORK as given to --work) "
+        "in-process on the same noise draw: shipped, plant only, plant + learned, oracle",
+    )
+    parser.add_argument(
         "--candidate",
         choices=("auto", "gru", "plant", "plant+gru"),
         default="auto",
@@ -229,10 +235,56 @@ def excess_steps(after_mm: float, oracle_mm: float) -> float:
     return excess_over(after_mm, oracle_mm, RATIO_TARGET)
 
 
+def replay(root: Path, runs_n: int, seed: int) -> BenchResult:
+    """Each robot of a finished run (`--work`) in-process: the shipped model, the extended
+    plant's inversion ("plant only"), the plant + learned residual, and the world's oracle, on
+    the validation strokes and one noise draw (tools/evaluation/floor.py's session: one drive,
+    the 0.006 mm grid), beside the floor of that draw."""
+    from firmware_shims.world.plant import load_plant
+    from slave_daemon.compensation import CompensationConfig
+    from slave_daemon.compensation.compensators import build
+    from tools.calibrate.runs import validation_strokes
+    from tools.evaluation.floor import maxima, noise_floor, oracle, simulate_session
+
+    strokes = validation_strokes(runs_n, seed + 11, 15.0, 135.0)
+    rows: list[dict[str, Any]] = []
+    figures: dict[str, Any] = {"robots": {}, "validation_runs": runs_n}
+    for work in sorted(p for p in root.iterdir() if (p / "plant.json").is_file()):
+        true = load_plant(work / "plant.json")
+        comps: dict[str, Any] = {"shipped": build(CompensationConfig())}
+        if (work / "analysis" / "extended_plant.json").is_file():
+            comps["plant only"] = oracle(load_plant(work / "analysis" / "extended_plant.json"))
+        if (work / "residual.onnx").is_file():
+            comps["plant + learned"] = build(
+                CompensationConfig(kind="inverse", model_file=str(work / "residual.onnx"))
+            )
+        comps["oracle"] = oracle(true)
+        floor = noise_floor(true, strokes, step_mm=STEP_MM, seed=seed, draws_n=1)
+        got = {
+            k: maxima(simulate_session(true, c, strokes, seed, step_mm=STEP_MM))
+            for k, c in comps.items()
+        }
+        for label, m in [*got.items(), ("noise floor (this draw)", floor)]:
+            rows.append(
+                {
+                    "robot": work.name,
+                    "model": label,
+                    "step max mm": m["step_max_mm"],
+                    "step median mm": m["step_median_mm"],
+                    "end max mm": m["end_max_mm"],
+                    "÷ floor (step / end)": _floor_text(m, floor),
+                }
+            )
+        figures["robots"][work.name] = {"floor": floor, **got}
+    return BenchResult(NAME, rows, figures, ["in-process replay on one noise draw"])
+
+
 def run(args: argparse.Namespace) -> BenchResult:
     from tools.calibrate.pipeline import Z_NOISE, Options, calibrate_loopback, quiet_logs
 
     quiet_logs()
+    if args.replay:
+        return replay(Path(args.replay), args.runs, args.seed)
 
     names = [n.strip() for n in args.robots.split(",") if n.strip()]
     unknown = sorted(set(names) - set(ROBOTS))
