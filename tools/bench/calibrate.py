@@ -26,10 +26,16 @@ from typing import Any
 
 from firmware_shims.drive.azd_kd.units import AxisUnits
 from tools.bench import BenchResult
+from tools.evaluation.floor import ratio_to_floor
 
 NAME = "calibrate"
 DESCRIPTION = "rcs calibrate --loopback on robots unlike the reference (before/after/oracle)"
 RATIO_TARGET = 1.2
+#: an oracle is a yardstick once it is within this of the noise floor (per step; at the end
+#: of the stroke, or within one actuator step of it)
+FLOOR_ORACLE_TARGET = 1.3
+#: after calibration, on every robot: within this of the floor (the same rule)
+FLOOR_AFTER_TARGET = 1.5
 #: the loopback slave's translation step (the paper's 6 mm lead at the AZ default 1000 steps a
 #: turn): every read-back position is a whole number of these
 STEP_MM = AxisUnits().mu_per_step
@@ -88,6 +94,57 @@ ROBOTS: dict[str, dict[str, Any]] = {
 }
 
 
+#: robots partly or wholly outside the library: world-only physics (firmware_shims/world/
+#: reality; the analysis cannot name it), each kind at least once, two beside library effects
+WORLD_ROBOTS: dict[str, dict[str, Any]] = {
+    "stiction-cyclic": {
+        "description": "the issue's robot, all in the library: a friction loss of 0.1 mm a "
+        "step, a velocity lag, a cyclic lead error of 0.03 mm over the 6 mm lead, small noise",
+        "sigma_mm": 0.005,
+        "effects": [
+            {"name": "stiction", "loss_mm": 0.1},
+            {"name": "velocity_lag", "knee_mm_s": 8.0, "slope_s": 0.01},
+            {"name": "periodic", "amplitude_mm": 0.03, "period_mm": 6.0},
+        ],
+    },
+    "hysteresis": {
+        "description": "the reference robot with smooth (Dahl) hysteresis in the drive train: "
+        "a lag of up to 0.08 mm taken up over 0.5 mm of travel",
+        "effects": REF_EFFECTS,
+        "world": [{"kind": "dahl_hysteresis", "width_mm": 0.08, "length_mm": 0.5}],
+    },
+    "two-leads": {
+        "description": "a lead 2 % short forward and 1.5 % long back, with stiction 0.05 mm",
+        "effects": [*REF_EFFECTS, {"name": "stiction", "loss_mm": 0.05}],
+        "world": [{"kind": "direction_lead", "forward_ratio": -0.02, "backward_ratio": 0.015}],
+    },
+    "slip": {
+        "description": "slip growing with acceleration: 0.001 mm per mm/s² above 10 mm/s²",
+        "effects": REF_EFFECTS,
+        "world": [{"kind": "accel_slip", "knee_mm_s2": 10.0, "loss_mm_per_mm_s2": 0.001}],
+    },
+    "speed-cap": {
+        "description": "a drive capped at 12 mm/s with 50 ms of dwell to finish a step",
+        "effects": REF_EFFECTS,
+        "world": [{"kind": "speed_limit", "max_mm_s": 12.0, "dwell_s": 0.05}],
+    },
+    "warm-up": {
+        "description": "a screw warming up: 3 % short once warm, settling over 0.2 m of travel",
+        "effects": REF_EFFECTS,
+        "world": [{"kind": "warmup_drift", "ratio": -0.03, "length_m": 0.2}],
+    },
+    "missed-steps": {
+        "description": "one step in a hundred loses 4 motor steps (0.024 mm), with hysteresis",
+        "effects": REF_EFFECTS,
+        "world": [
+            {"kind": "missed_steps", "probability": 0.01, "loss_mm": 0.024},
+            {"kind": "dahl_hysteresis", "width_mm": 0.05, "length_mm": 0.3},
+        ],
+    },
+}
+ROBOTS.update(WORLD_ROBOTS)
+
+
 def robot_plant(name: str) -> Any:
     from firmware_shims.world.plant import PlantSpec
 
@@ -96,6 +153,7 @@ def robot_plant(name: str) -> Any:
         {
             "sigma_mm": spec.get("sigma_mm", REF_SIGMA_MM),
             "effects": spec["effects"],
+            "world": spec.get("world", []),
             "description": f"made-up robot '{name}': {spec['description']}",
         }
     )
@@ -124,6 +182,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--time-scale", type=float, default=50.0, help="simulated time per real second"
     )
     parser.add_argument("--work", help="keep every robot's work directory here")
+    parser.add_argument(
+        "--replay",
+        metavar="WORK",
+        help="no slaves: replay a finished run's candidates (WORK as given to --work) "
+        "in-process on the same noise draw: shipped, plant only, plant + learned, oracle",
+    )
+    parser.add_argument(
+        "--candidate",
+        choices=("auto", "gru", "plant", "plant+gru"),
+        default="auto",
+        help="the candidate's kind (auto: chosen on held-out recorded runs; plant: the "
+        "'plant only' column)",
+    )
 
 
 def _ratio(a: float, b: float) -> float:
@@ -138,18 +209,82 @@ def _ratios(m: dict[str, float], oracle: dict[str, float]) -> tuple[float, float
     )
 
 
+def _floor_text(m: dict[str, float], floor: dict[str, float]) -> str:
+    r = ratio_to_floor(m, floor)
+    return f"{r['step_max']:.2f}× / {r['end_max']:.2f}×"
+
+
+def excess_over(value_mm: float, reference_mm: float, ratio: float) -> float:
+    """By how many actuator steps `value_mm` exceeds `ratio` × `reference_mm`."""
+    return (value_mm - ratio * reference_mm) / STEP_MM
+
+
+def at_floor(m: dict[str, float], floor: dict[str, float], ratio: float) -> bool:
+    """Per-step max within `ratio` × the floor's, and end-of-stroke max too or within one
+    actuator step of it."""
+    r = ratio_to_floor(m, floor)
+    end_ok = r["end_max"] <= ratio or excess_over(m["end_max_mm"], floor["end_max_mm"], ratio) < 1
+    return r["step_max"] <= ratio and end_ok
+
+
 def excess_steps(after_mm: float, oracle_mm: float) -> float:
     """By how many actuator steps `after_mm` exceeds 1.2 × `oracle_mm` (≤ 0: the ratio is met).
     An end-of-stroke max of 0.014 mm is 2–3 steps of 0.006 mm and its 1.2 × a further 0.0028
     mm: one step more or less on one run, a rounding of the drive's target, moves the ratio by
     ±40 %, and the ratio cannot be resolved below that."""
-    return (after_mm - RATIO_TARGET * oracle_mm) / STEP_MM
+    return excess_over(after_mm, oracle_mm, RATIO_TARGET)
+
+
+def replay(root: Path, runs_n: int, seed: int) -> BenchResult:
+    """Each robot of a finished run (`--work`) in-process: the shipped model, the extended
+    plant's inversion ("plant only"), the plant + learned residual, and the world's oracle, on
+    the validation strokes and one noise draw (tools/evaluation/floor.py's session: one drive,
+    the 0.006 mm grid), beside the floor of that draw."""
+    from firmware_shims.world.plant import load_plant
+    from slave_daemon.compensation import CompensationConfig
+    from slave_daemon.compensation.compensators import build
+    from tools.calibrate.runs import validation_strokes
+    from tools.evaluation.floor import maxima, noise_floor, oracle, simulate_session
+
+    strokes = validation_strokes(runs_n, seed + 11, 15.0, 135.0)
+    rows: list[dict[str, Any]] = []
+    figures: dict[str, Any] = {"robots": {}, "validation_runs": runs_n}
+    for work in sorted(p for p in root.iterdir() if (p / "plant.json").is_file()):
+        true = load_plant(work / "plant.json")
+        comps: dict[str, Any] = {"shipped": build(CompensationConfig())}
+        if (work / "analysis" / "extended_plant.json").is_file():
+            comps["plant only"] = oracle(load_plant(work / "analysis" / "extended_plant.json"))
+        if (work / "residual.onnx").is_file():
+            comps["plant + learned"] = build(
+                CompensationConfig(kind="inverse", model_file=str(work / "residual.onnx"))
+            )
+        comps["oracle"] = oracle(true)
+        floor = noise_floor(true, strokes, step_mm=STEP_MM, seed=seed, draws_n=1)
+        got = {
+            k: maxima(simulate_session(true, c, strokes, seed, step_mm=STEP_MM))
+            for k, c in comps.items()
+        }
+        for label, m in [*got.items(), ("noise floor (this draw)", floor)]:
+            rows.append(
+                {
+                    "robot": work.name,
+                    "model": label,
+                    "step max mm": m["step_max_mm"],
+                    "step median mm": m["step_median_mm"],
+                    "end max mm": m["end_max_mm"],
+                    "÷ floor (step / end)": _floor_text(m, floor),
+                }
+            )
+        figures["robots"][work.name] = {"floor": floor, **got}
+    return BenchResult(NAME, rows, figures, ["in-process replay on one noise draw"])
 
 
 def run(args: argparse.Namespace) -> BenchResult:
     from tools.calibrate.pipeline import Z_NOISE, Options, calibrate_loopback, quiet_logs
 
     quiet_logs()
+    if args.replay:
+        return replay(Path(args.replay), args.runs, args.seed)
 
     names = [n.strip() for n in args.robots.split(",") if n.strip()]
     unknown = sorted(set(names) - set(ROBOTS))
@@ -182,6 +317,7 @@ def run(args: argparse.Namespace) -> BenchResult:
                 report_dir=work / "report",
                 oracle_repeat=True,
                 oracle_hair=True,
+                kind=args.candidate,
             )
             t0 = time.monotonic()
             res = calibrate_loopback(plant_file, opts)
@@ -220,6 +356,8 @@ def run(args: argparse.Namespace) -> BenchResult:
                 "oracle again (new noise)": f"{oracle_step_ratio:.2f}× / {oracle_end_ratio:.2f}×",
                 "twin: oracle a hair off": f"{hair_step_ratio:.2f}× / {hair_end_ratio:.2f}×",
             }
+            floor = res["floor"]
+            to_floor = {k: ratio_to_floor(m, floor) for k, m in (("oracle", o), ("after", sa))}
             for label, m in (
                 ("before (shipped)", b),
                 ("after", a),
@@ -237,6 +375,7 @@ def run(args: argparse.Namespace) -> BenchResult:
                         "step median mm": m["step_median_mm"],
                         "end max mm": m["end_max_mm"],
                         "÷ oracle (step / end)": ratios.get(label, ""),
+                        "÷ floor (step / end)": _floor_text(m, floor),
                         "target ≤1.2×": (
                             "met" if met else "met to 1 step" if met_to_step else "not met"
                         )
@@ -249,7 +388,21 @@ def run(args: argparse.Namespace) -> BenchResult:
                         ),
                     }
                 )
+            rows.append(
+                {
+                    "robot": name,
+                    "model": "noise floor (its noise and the drive step alone)",
+                    "step max mm": floor["step_max_mm"],
+                    "step median mm": floor["step_median_mm"],
+                    "end max mm": floor["end_max_mm"],
+                }
+            )
             figures["robots"][name] = {
+                "floor": floor,
+                "oracle_vs_floor": to_floor["oracle"],
+                "after_vs_floor": to_floor["after"],
+                "oracle_at_floor": at_floor(o, floor, FLOOR_ORACLE_TARGET),
+                "after_at_floor": at_floor(sa, floor, FLOOR_AFTER_TARGET),
                 "before": b,
                 "after": a,
                 "same_noise": same,
@@ -289,6 +442,15 @@ def run(args: argparse.Namespace) -> BenchResult:
             f"accepted {f['accepted']}; whole calibration "
             f"{f['wall_s']:.0f} s ({'met' if f['wall_met'] else 'not met'} ≤ "
             f"{WALL_TARGET_S:.0f} s): {stages}"
+        )
+    for name, f in figures["robots"].items():
+        fo, fa = f["oracle_vs_floor"], f["after_vs_floor"]
+        notes.append(
+            f"{name}: noise floor {f['floor']['step_max_mm']:.4f} / {f['floor']['end_max_mm']:.4f}"
+            f" mm; the oracle at {fo['step_max']:.2f}× / {fo['end_max']:.2f}× of it "
+            f"({'a yardstick' if f['oracle_at_floor'] else 'NOT at the floor'}: target "
+            f"≤{FLOOR_ORACLE_TARGET}×), after {fa['step_max']:.2f}× / {fa['end_max']:.2f}× "
+            f"({'met' if f['after_at_floor'] else 'not met'} ≤{FLOOR_AFTER_TARGET}×)"
         )
     figures["all_met"] = all(f["met"] for f in figures["robots"].values())
     figures["all_met_to_one_step"] = all(f["met_to_one_step"] for f in figures["robots"].values())

@@ -11,9 +11,10 @@
                    with the candidate (uploaded to the slave's store and activated for it), and,
                    where the true plant is known (loopback), again on twins meeting the same
                    noise: the current model, the candidate and the oracle (`Twins`)
-    6 deploy       the candidate stays active when it is better on both per-step and
-                   end-of-stroke error by more than run-to-run noise (or with --deploy);
-                   otherwise the slave rolls back to the model it had
+    6 deploy       the candidate stays active when it is better on the per-step or the
+                   end-of-stroke error by more than run-to-run noise and not worse beyond it
+                   on the other (or with --deploy); otherwise the slave rolls back to the
+                   model it had
     7 report       markdown with plots, and --json
 
 Every stage's wall time is in the result. `loopback_slave` starts a slave process whose
@@ -43,17 +44,24 @@ import numpy as np
 import structlog
 from tqdm import tqdm
 
+from firmware_shims.drive.azd_kd.units import AxisUnits
 from firmware_shims.world.plant import PlantSpec, load_plant
 from protocol.messages import ModelAction
 from tools.calibrate.design import Limits, excitation
 from tools.calibrate.link import AdminLink, Target
 from tools.calibrate.runs import per_run, record_excitation, run_validation, validation_strokes
+from tools.calibrate.train import PLANT_GRU
 from tools.evaluation.inprocess import RunTrace, Stroke
 from tools.evaluation.metrics import summarize
 
 log = structlog.get_logger("calibrate")
 
+#: the held-out metric each candidate kind is judged by
+METRIC_OF_KIND = {"gru": "test", "plant": "extended_plant", PLANT_GRU: "plant_plus_learned"}
 Z_NOISE = 2.0  # "better by more than run-to-run noise": the paired gain exceeds 2 standard errors
+#: the drive's step (the paper's 6 mm lead at the AZ default 1000 steps a turn): the target
+#: and every read-back position are whole numbers of these
+DRIVE_STEP_MM = AxisUnits().mu_per_step
 
 
 class CalibrationError(RuntimeError):
@@ -105,7 +113,31 @@ def paired_better(current: list[float], candidate: list[float]) -> dict[str, Any
     d = np.asarray(current) - np.asarray(candidate)
     gain = float(d.mean())
     se = float(d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else math.inf
-    return {"gain_mm": gain, "se_mm": se, "better": bool(gain > 0 and gain > Z_NOISE * se)}
+    return {
+        "gain_mm": gain,
+        "se_mm": se,
+        "better": bool(gain > 0 and gain > Z_NOISE * se),
+        "worse": bool(gain < 0 and -gain > Z_NOISE * se),
+    }
+
+
+def acceptable(tests: dict[str, dict[str, Any]]) -> bool:
+    """Better by more than run-to-run noise on the per-step or the end-of-stroke error, and
+    not worse beyond it on the other: where the trim already holds the end of the stroke at
+    the floor, no candidate can be better there, only not worse."""
+    step, end = tests["step_max"], tests["end"]
+    return (step["better"] or end["better"]) and not (step["worse"] or end["worse"])
+
+
+def robot_floor(plant: PlantSpec | None, strokes: list[Stroke], seed: int) -> dict[str, Any] | None:
+    """The noise floor of the validation strokes on this robot (its noise and the drive's
+    step alone; tools/evaluation/floor.py), from the true plant where it is known (loopback)
+    or the extended plant the analysis fitted; None without either."""
+    from tools.evaluation.floor import noise_floor
+
+    if plant is None:
+        return None
+    return noise_floor(plant, strokes, step_mm=DRIVE_STEP_MM, seed=seed)
 
 
 @contextlib.contextmanager
@@ -303,6 +335,11 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
     if training["kind"] == "plant":
         assert extended is not None
         candidate, training["model_id"] = _plant_artefact(extended, work / "candidate.plant")
+    elif training["kind"] == PLANT_GRU:
+        candidate, training["model_id"] = (
+            Path(training["residual"]["path"]),
+            training["residual"]["model_id"],
+        )
     model_id = training["model_id"]
     result["model_id"] = model_id
     result["training"] = {k: v for k, v in training.items() if k != "data"}
@@ -321,9 +358,7 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
             "steplog_sha256": training["data"][0]["sha256"] if training["data"] else "",
             "kind": training["kind"],
             "variant": training["variant"] if training["kind"] == "gru" else "",
-            "test_mae_mm": training["metrics"][
-                "test" if training["kind"] == "gru" else "extended_plant"
-            ]["mae_mm"],
+            "test_mae_mm": training["metrics"][METRIC_OF_KIND[training["kind"]]]["mae_mm"],
             "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
         asyncio.run(_upload(target, candidate, model_id, meta))
@@ -352,7 +387,7 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
         "step_max": paired_better(cur["step_max_mm"], cand["step_max_mm"]),
         "end": paired_better(cur["end_mm"], cand["end_mm"]),
     }
-    accepted = tests["step_max"]["better"] and tests["end"]["better"]
+    accepted = acceptable(tests)
     result["acceptance"] = tests
     if twins is not None:
         # the twins met the same noise step for step: their differences are the compensators'
@@ -366,6 +401,9 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
             "end": paired_better(orc["end_mm"], twin_after["end_mm"]),
         }
     result["accepted"] = accepted
+    result["floor"] = robot_floor(opts.oracle_plant or extended, strokes, opts.seed)
+    if result["floor"] is not None:
+        result["floor"]["source"] = "true plant" if opts.oracle_plant else "extended plant"
     # 6 deployment
     with _stage(opts, "deploy"):
         deploy = opts.deploy == "force" or (accepted and opts.deploy == "auto")

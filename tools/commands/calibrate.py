@@ -59,10 +59,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--candidate",
-        choices=("auto", "gru", "plant"),
+        choices=("auto", "gru", "plant", "plant+gru"),
         default="auto",
-        help="the candidate: the GRU or the extended plant's inversion (default auto: the one "
-        "that predicts held-out recorded runs better)",
+        help="the candidate: the GRU, the extended plant's inversion, or that plant plus a GRU "
+        "learned on what it gets wrong (default auto: the one that predicts held-out recorded "
+        "runs best)",
     )
     p.add_argument("--runs", type=int, default=8, help="validation runs (both directions)")
     p.add_argument("--seed", type=int, default=0, help="seed of the design and the training")
@@ -156,11 +157,18 @@ def run(args: argparse.Namespace) -> int:
         f"recorded {result['steps_recorded']} steps; effects: "
         + (", ".join(e["name"] for e in result["effects"]) or "none")
     )
-    _metrics(result)
+    floor = result.get("floor")
+    _metrics(result, floor=floor)
     same = result.get("same_noise")
     if same:
         print("  on twin robots meeting the same noise:")
-        _metrics(same, ("before", "after", "oracle"))
+        _metrics(same, ("before", "after", "oracle"), floor)
+    if floor:
+        print(
+            f"  noise floor ({floor['source']}: its noise and the {floor['step_mm']:.3f} mm "
+            f"drive step alone) per-step max {floor['step_max_mm']:.4f} mm  end-of-stroke max "
+            f"{floor['end_max_mm']:.4f} mm"
+        )
     print(
         f"candidate {result['model_id']}: {'accepted' if result['accepted'] else 'refused'}"
         f"; active model {result['active_model_id_after']}"
@@ -175,11 +183,17 @@ def run(args: argparse.Namespace) -> int:
 NAMES = {"before": "current", "after": "candidate", "oracle": "oracle"}
 
 
-def _metrics(blocks: dict, keys: tuple[str, ...] = ("before", "after")) -> None:
+def _metrics(
+    blocks: dict, keys: tuple[str, ...] = ("before", "after"), floor: dict | None = None
+) -> None:
+    from tools.evaluation.floor import ratio_to_floor
+
     for key in keys:
         m = blocks.get(key)
         if m:
+            r = ratio_to_floor(m, floor) if floor else None
+            beside = f"  ({r['step_max']:.2f}× / {r['end_max']:.2f}× the floor)" if r else ""
             print(
                 f"  {NAMES[key]:<9} per-step max {m['step_max_mm']:.4f} mm  median "
-                f"{m['step_median_mm']:.4f} mm  end-of-stroke max {m['end_max_mm']:.4f} mm"
+                f"{m['step_median_mm']:.4f} mm  end-of-stroke max {m['end_max_mm']:.4f} mm" + beside
             )
