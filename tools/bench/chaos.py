@@ -16,7 +16,8 @@ from tools.chaos.fuzz import fuzz
 NAME = "chaos"
 DESCRIPTION = (
     "link cuts (windows 1, 2), kill -9, lock-out, replay, flood, fuzz, soak, plaintext on a "
-    "wildcard, wedge, e-stop under floods, zero in an outage, upload attacks, with targets"
+    "wildcard, wedge, e-stop under floods, zero in an outage, upload attacks, motion attacks, "
+    "with targets"
 )
 
 
@@ -54,6 +55,7 @@ SCENARIOS = (
     "estop-flood",
     "zero-outage",
     "upload",
+    "motion",
 )
 
 
@@ -292,11 +294,13 @@ def run(args: argparse.Namespace) -> BenchResult:
                 ),
             ]
         rows += _safety_rows(work, args, want, figures)
+        if want("motion"):
+            rows += _motion_rows(figures)
     return BenchResult(
         NAME,
         rows,
         figures=figures,
-        notes=["targets: issue 9 (link safety); timing rows depend on the machine"],
+        notes=["timing rows depend on the machine"],
     )
 
 
@@ -384,3 +388,54 @@ def _safety_rows(
             ),
         ]
     return rows
+
+
+def _motion_rows(figures: dict[str, Any]) -> list[dict[str, Any]]:
+    """The motion attacks (tools/chaos/motion.py): how far the carriage went beyond what was
+    commanded or allowed, and how long until the fault latched."""
+    from slave_daemon.config import translation_limits
+    from tools.chaos import motion
+
+    limits = translation_limits().limits()
+    figs = {f.name: f for f in motion.run_all()}
+    figures["motion"] = {name: vars(f) for name, f in figs.items()}
+    beyond, poisoned = figs["carriage beyond a limit"], figs["poisoned session state"]
+    hostile, home = figs["hostile model"], figs["home with the clamp open"]
+    fault_s = hostile.time_to_fault_s
+    return [
+        _row(
+            "carriage beyond a limit (model at its full correction)",
+            "mm past the soft maximum (limit's tolerance)",
+            round(beyond.beyond_mm, 4),
+            f"<= {limits.tolerance_mu:g}",
+            beyond.beyond_mm <= limits.tolerance_mu + 1e-9,
+        ),
+        _row(
+            "poisoned session state (a master off the slave's frame, then an honest one)",
+            "mm moved beyond the honest master's command",
+            round(poisoned.beyond_mm, 4),
+            "0 (< 1e-6)",
+            abs(poisoned.beyond_mm) < 1e-6 and poisoned.fault == "NONE",
+        ),
+        _row(
+            "hostile model (correction always at its bound)",
+            "mm beyond the following-error limit / latched fault",
+            f"{hostile.beyond_mm:.4f} / {hostile.fault}",
+            "0 / FOLLOWING_ERROR",
+            hostile.beyond_mm == 0.0 and hostile.fault == "FOLLOWING_ERROR",
+        ),
+        _row(
+            "hostile model (correction always at its bound)",
+            "time from the first step to the latched fault (s, scaled clock)",
+            round(fault_s, 3) if fault_s is not None else "never",
+            "latched",
+            fault_s is not None,
+        ),
+        _row(
+            "rcs home with the tool clamp open",
+            "mm moved",
+            round(home.moved_mm, 4),
+            "0",
+            home.moved_mm == 0.0,
+        ),
+    ]
