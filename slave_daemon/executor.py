@@ -290,8 +290,11 @@ class StepExecutor:
         # plus the executed steps): a target the master sent that disagrees moves nothing
         commanded = runner.target_mu + step.delta_mu
         self._check_master_target(runner, step, commanded)
-        if not lim.within(commanded) or not lim.within(runner.position_mu + step.delta_mu):
-            end = commanded if not lim.within(commanded) else runner.position_mu + step.delta_mu
+        # the soft limits guard the carriage: where it is expected to end up, from where it
+        # really is (below, the sent step is trimmed to them too); the command may differ from
+        # it by no more than the following-error limit
+        end = runner.position_mu + step.delta_mu
+        if not lim.within(end):
             return self._reject(
                 step,
                 AckReason.OUT_OF_LIMITS,

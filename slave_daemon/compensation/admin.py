@@ -95,24 +95,33 @@ def validate_compensator(comp: Compensator, model_id: str) -> None:
     """Run the model on the fixed validation set before it is stored or activated: every
     correction it asks for (before the bound is applied) must be finite; it must not ask for
     the full `max_correction_mm` (or more) on more than `AT_BOUND_MAX_SHARE` of the set, nor
-    for twice the command on that share of the steps of 1 mm or more — a model that does is
-    broken or hostile, and the bound would only hide it. Raises ValueError in one line; the
-    compensator's state is reset afterwards."""
+    for twice the command on that share of the steps of 1 mm or more, and its predictions must
+    be finite and move the carriage at least half the command on the steps of 1 mm or more — a
+    model that does not is broken or hostile, and the bound would only hide it. Raises
+    ValueError in one line; the compensator's state is reset afterwards."""
     solve = getattr(comp, "solve", None)
     bound = getattr(comp, "max_correction_mm", None)
     if solve is None or bound is None:
         return  # no model (identity, feedback only): nothing to run
+    import numpy as np
+
     from protocol.messages import Axis
     from slave_daemon.compensation import StepContext
 
+    predictor = getattr(comp, "predictor", None)
     at = VALIDATION_AT_POSITION_MM
     corrections: list[float] = []
     commands: list[float] = []
+    # the model's own predictions too: the solver's fallbacks can turn a broken prediction into
+    # a harmless-looking step, which must not hide the model
+    predicted: list[float] = []
     try:
         for cmd in VALIDATION_STEPS_MM:
             for speed in VALIDATION_SPEEDS_MM_S:
                 v = math.copysign(speed, cmd)
                 ctx = StepContext(Axis.TRANSLATION, cmd, at + cmd, v, at, at)
+                if predictor is not None:
+                    predicted.append(float(predictor.predict(ctx, np.array([cmd]))[0]))
                 corrections.append(float(solve(ctx, cmd)) - cmd)
                 commands.append(cmd)
     except Exception as exc:  # a model that cannot even run is refused, not crashed on
@@ -120,7 +129,7 @@ def validate_compensator(comp: Compensator, model_id: str) -> None:
     finally:
         comp.reset()
     n = len(corrections)
-    bad = sum(not math.isfinite(c) for c in corrections)
+    bad = sum(not math.isfinite(c) for c in [*corrections, *predicted])
     if bad:
         raise ValueError(
             f"model {model_id} gives a non-finite correction on {bad} of {n} validation inputs"
@@ -131,6 +140,17 @@ def validate_compensator(comp: Compensator, model_id: str) -> None:
         raise ValueError(
             f"model {model_id} asks for the full max_correction_mm ({bound:g} mm) or more on "
             f"{at_bound} of {n} validation inputs (up to {worst:+.3g} mm): refused"
+        )
+    stalled = sum(
+        p * cmd <= 0.0 or abs(p) < 0.5 * abs(cmd)
+        for p, cmd in zip(predicted, commands, strict=True)
+        if abs(cmd) >= 1.0
+    )
+    large_n = sum(abs(c) >= 1.0 for c in commands)
+    if predicted and stalled > AT_BOUND_MAX_SHARE * large_n:
+        raise ValueError(
+            f"model {model_id} predicts the carriage moves less than half the command, or the "
+            f"other way, on {stalled} of {large_n} validation inputs of 1 mm or more: refused"
         )
     large = [(c, cmd) for c, cmd in zip(corrections, commands, strict=True) if abs(cmd) >= 1.0]
     doubled = sum(abs(c) >= abs(cmd) for c, cmd in large)

@@ -122,13 +122,16 @@ class PhysicsPredictor(Predictor):
 def learned_predictor(path: str | Path) -> Predictor:
     """An ONNX artefact's predictor: the learned model alone, or, when its training metadata
     names the plant it is the residual of (`RESIDUAL_OF_PLANT`), that plant plus it."""
-    from firmware_shims.world.plant import PlantSpec
-    from slave_daemon.compensation.plant_model import RESIDUAL_OF_PLANT
+    from slave_daemon.compensation.onnx import RESIDUAL_OF_PLANT
 
     learned = OnnxPredictor(path)
     plant = learned.model.training.get(RESIDUAL_OF_PLANT)
     if plant is None:
         return learned
+    # the plant's simulator only where a plant is part of the model (a learned model alone
+    # keeps the real path free of the world's modules)
+    from firmware_shims.world.plant import PlantSpec
+
     try:
         spec = PlantSpec.model_validate(plant)
     except Exception as exc:

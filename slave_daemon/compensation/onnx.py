@@ -41,6 +41,9 @@ from slave_daemon.compensation.features import (
 )
 
 ARTEFACT_FORMAT = "rcs-compensator/1"
+#: the training metadata key of a learned residual's plant (its canonical JSON object): the
+#: artefact then runs as that plant's inversion plus the learned model of what it gets wrong
+RESIDUAL_OF_PLANT = "residual_of_plant"
 INPUT_NAME = "x"
 OUTPUT_NAME = "y"
 DEFAULT_MODEL = Path(__file__).with_name("models") / "default.onnx"

@@ -21,10 +21,6 @@ import numpy as np
 
 from firmware_shims.world.plant import PlantSpec
 
-#: the training metadata key of a learned residual's plant (its canonical JSON object): the
-#: artefact then runs as that plant's inversion plus the learned model of what it gets wrong
-RESIDUAL_OF_PLANT = "residual_of_plant"
-
 
 def plant_id(spec: PlantSpec) -> str:
     """Content id of a plant (the physics predictor's model id)."""

@@ -76,9 +76,11 @@ async def record_excitation(
                         take_up = director.fit(TAKE_UP_MM, master.position_mm)
                         if take_up:
                             target_mm += take_up
-                            await master.step(
+                            took = await master.step(
                                 take_up, math.copysign(TAKE_UP_V_MM_S, take_up), target_mm
                             )
+                            if took.status is not AckStatus.DONE:
+                                target_mm -= take_up
                         delta = director.fit(asked.size_mm, master.position_mm)
                         run, run_t0, step_i = director.run, time.monotonic(), 0
                     if delta == 0.0:
@@ -89,7 +91,7 @@ async def record_excitation(
                     ack = await master.step(delta, v, target_mm, StepMode.VARYING)
                     if ack.status is not AckStatus.DONE:
                         rejected += 1
-                        target_mm = ack.slave_after_mu  # start again from where it is
+                        target_mm -= delta  # not executed: the slave's command stays
                         if ack.status is AckStatus.FAULT or rejected > 20:
                             raise LinkError(f"step {ack.reason.name}: {ack.detail}")
                         continue

@@ -119,7 +119,7 @@ def train_residual(
     with the plant in its metadata: the slave runs it as the plant's inversion plus it (`init`:
     fine-tune that pre-trained model instead of starting from scratch). Returns the held-out
     errors of plant + learned and the artefact's report."""
-    from slave_daemon.compensation.plant_model import RESIDUAL_OF_PLANT
+    from slave_daemon.compensation.onnx import RESIDUAL_OF_PLANT
     from tools.training.dataset import errors, oracle_predictions
     from tools.training.export import export, parity
     from tools.training.fit import fit, predict

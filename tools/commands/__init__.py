@@ -13,6 +13,7 @@ COMMANDS: dict[str, str] = {
     "analyze": "analyze",
     "bench": "bench",
     "calibrate": "calibrate",
+    "certs": "certs",
     "config": "config",
     "drive": "drive",
     "evaluate": "evaluate",
