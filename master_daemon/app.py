@@ -22,7 +22,8 @@ from firmware_shims.motion import MotionSource
 from firmware_shims.motion.config import build_motion_source
 from master_daemon.config import MasterConfig
 from master_daemon.link import SlaveLink
-from master_daemon.status_server import MasterStatus, StatusRecorder, StatusServer
+from master_daemon.status_report import MasterStatus, StatusRecorder
+from master_daemon.status_server import StatusServer
 from master_daemon.teleop import Teleoperation
 from protocol.steplog import StepLogWriter
 

@@ -35,6 +35,11 @@ class AxisFrame:
         """The slave-frame target of a step of `delta_mu` sent now (behind those in flight)."""
         return self.offset_mu + self.sent_mu + self.in_flight_mu + delta_mu
 
+    @property
+    def commanded_mu(self) -> float:
+        """Where the slave is told to go once the steps in flight are done (its frame)."""
+        return self.target_mu(0.0)
+
     def master_mu(self, travel_mu: float) -> float:
         """Where the knob is, in the slave's frame (what a step log compares the slave with)."""
         return self.offset_mu + travel_mu - self.given_up_mu
@@ -54,6 +59,20 @@ class AxisFrame:
     def commit(self, delta_mu: float) -> None:
         self.sent_mu += delta_mu
 
+    def executed(self, delta_mu: float) -> None:
+        """A step in flight was acknowledged as executed (done, or faulted after moving)."""
+        self.land(delta_mu)
+        self.commit(delta_mu)
+
+    def refused(self, delta_mu: float, why: str) -> None:
+        """A step in flight was refused by the slave: its travel never moves it."""
+        self.land(delta_mu)
+        self.give_up(delta_mu, why)
+
+    def recall(self, delta_mu: float) -> None:
+        """A step in flight will never be acknowledged (the slave lost it): pending again."""
+        self.land(delta_mu)
+
     def give_up(self, delta_mu: float, why: str) -> None:
         """This travel must never move the slave (it would be a late jump)."""
         self.given_up_mu += delta_mu
@@ -70,3 +89,13 @@ class AxisFrame:
 
     def lost_total_mu(self, exclude: tuple[str, ...] = ()) -> float:
         return sum(v for k, v in self.lost_mu.items() if k not in exclude)
+
+    def lost_rounded(self, digits: int = 6) -> dict[str, float]:
+        """The travel given up by why, rounded for a log line or a status report."""
+        return {k: round(v, digits) for k, v in self.lost_mu.items()}
+
+    def lost_why(self, exclude: tuple[str, ...] = ()) -> str:
+        """The travel given up by why, as one line ("FAULT 1.500, GAVE_UP 2.000")."""
+        return ", ".join(
+            f"{k} {v:.3f}" for k, v in sorted(self.lost_mu.items()) if k not in exclude
+        )

@@ -126,6 +126,10 @@ class Segmenter:
     def travel_mu(self) -> float:
         return 0.0 if self.origin_mu is None else self.position_mu - self.origin_mu
 
+    def hand_mu(self) -> float:
+        """Where the knob is, in the slave's frame."""
+        return self.frame.master_mu(self.travel_mu())
+
     def update(self, t_s: float, position_mu: float) -> None:
         if self.origin_mu is None:
             self.origin_mu = position_mu

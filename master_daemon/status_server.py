@@ -1,5 +1,5 @@
-"""The master's status endpoint: what the handle, the teleoperation and the link are doing, for
-`rcs status --master` and `rcs watch`.
+"""The master's status endpoint: what the handle, the teleoperation and the link are doing
+(`status_report.py` builds it), for `rcs status --master` and `rcs watch`.
 
 It speaks the slave's monitor protocol (the same frames, `SlaveSession` on this end, so the one
 state table refuses anything but Hello, Heartbeat and StatusRequest from a monitor with
@@ -11,40 +11,32 @@ is admitted: nobody steers the master through it.
 The endpoint must never slow the sampling: it answers from a `Status` rebuilt at most every
 `cache_s` from in-memory counters (no I/O), and each connection has a token bucket of status
 requests; a flood is cut off. It is an observer, so a port it cannot bind is logged and the
-master runs on without it.
+master runs on without it. It knows its source only as a `StatusSource`, so that the
+configuration (which holds `StatusEndpointConfig`) never depends on the link or the
+teleoperation.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import json
-import math
-import os
 import ssl
 import time
-from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Protocol
 
 import structlog
 from pydantic import BaseModel, ConfigDict, Field
 
-from firmware_shims.daemon.tls import require_loopback_bound
-from protocol.errors import ProtocolError, Reason, RemoteProtocolError
-from protocol.messages import (
-    MAX_ABS_POSITION_MU,
-    AckReason,
-    Axis,
-    Heartbeat,
-    HeartbeatAck,
-    HelloAck,
-    Role,
-    Status,
-    StatusRequest,
+from firmware_shims.daemon.endpoints import (
+    PlaintextRefused,
+    TokenBucket,
+    listen_tcp,
+    listen_unix,
+    peer_label,
+    remove_unix_socket,
 )
+from protocol.errors import ProtocolError, Reason, RemoteProtocolError
+from protocol.messages import Heartbeat, HeartbeatAck, HelloAck, Role, Status, StatusRequest
 from protocol.session import (
     Control,
     HelloReceived,
@@ -53,18 +45,8 @@ from protocol.session import (
     StepLedger,
     error_frame,
 )
-from protocol.steplog import StepLogWriter
-
-if TYPE_CHECKING:
-    from master_daemon.link import SlaveLink
-    from master_daemon.teleop import Teleoperation
 
 log = structlog.get_logger("master.status")
-
-#: `Status.extra_json`'s bound (the frame's); the master's sections are packed to fit it
-EXTRA_JSON_MAX = 1500
-#: step rows kept for monitors (the last few are shown; all of them fit one frame)
-RECENT_STEPS = 8
 
 
 class StatusEndpointConfig(BaseModel):
@@ -87,225 +69,12 @@ class StatusEndpointConfig(BaseModel):
     cache_s: float = Field(default=0.02, ge=0.0, le=1.0)  # one Status serves every monitor
 
 
-# -- what is reported --------------------------------------------------------------------------
-def _num(value: Any, digits: int = 4) -> Any:
-    """JSON-safe and short: floats rounded, NaN/inf as null."""
-    if isinstance(value, float):
-        return round(value, digits) if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _num(v, digits) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_num(v, digits) for v in value]
-    return value
+class StatusSource(Protocol):
+    """What the endpoint serves (`status_report.MasterStatus`)."""
 
+    def status(self) -> Status: ...
 
-def fit_json(extra: dict[str, Any], limit: int = EXTRA_JSON_MAX) -> str:
-    """Compact JSON within `limit` characters: the step rows shrink first, then the largest
-    sections are replaced by a note rather than cut mid-text."""
-    extra = dict(extra)
-    while True:
-        text = json.dumps(extra, separators=(",", ":"))
-        if len(text) <= limit or not extra:
-            return text if len(text) <= limit else "{}"
-        steps = extra.get("steps")
-        if isinstance(steps, list) and len(steps) > 1:
-            extra["steps"] = steps[1:]
-            continue
-        biggest = max(extra, key=lambda k: len(json.dumps(extra[k])))
-        extra[biggest] = "omitted (too long for one Status frame)"
-
-
-class StatusRecorder(StepLogWriter):
-    """The teleoperation's step log as seen by monitors: the last rows in memory (the step
-    errors, round trips and tracking lag `rcs watch` shows), passed on to the configured CSV
-    writer when there is one."""
-
-    def __init__(self, inner: StepLogWriter | None, keep: int = RECENT_STEPS) -> None:
-        # no file of its own: StepLogWriter.__init__ is not called
-        self.inner = inner
-        self.path = inner.path if inner is not None else Path(os.devnull)
-        self.recent: deque[dict[str, Any]] = deque(maxlen=keep)
-        self.rows = 0
-        self.last_force_n: float | None = None
-        self.last_rtt_ms: float | None = None
-        self.last_lag_ms: float | None = None
-
-    def write(self, row: dict[str, Any]) -> None:
-        if self.inner is not None:
-            self.inner.write(row)
-        self.rows += 1
-        before, after, cmd = row.get("slave_before_mm"), row.get("slave_after_mm"), row["cmd_mm"]
-        error = None
-        if row["status"] == "DONE" and before is not None and after is not None:
-            error = after - before - cmd
-        if row.get("force_n") is not None:
-            self.last_force_n = row["force_n"]
-        if row.get("rtt_ms") is not None:
-            self.last_rtt_ms = row["rtt_ms"]
-        if row.get("lag_ms") is not None:
-            self.last_lag_ms = row["lag_ms"]
-        self.recent.append(
-            {
-                "seq": row.get("seq"),
-                "status": row["status"],
-                "reason": row.get("reason", ""),
-                "cmd_mm": cmd,
-                "slave_mm": after,
-                "err_mm": error,  # slave displacement − command (the loopback's convention)
-                "rtt_ms": row.get("rtt_ms"),
-                "lag_ms": row.get("lag_ms"),
-            }
-        )
-
-    def close(self) -> None:
-        if self.inner is not None:
-            self.inner.close()
-
-
-class MasterStatus:
-    """Builds the master's `Status` (and the HelloAck a monitor gets) from in-memory state."""
-
-    def __init__(
-        self,
-        link: SlaveLink,
-        teleop: Teleoperation,
-        recorder: StatusRecorder,
-        *,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
-        self.link = link
-        self.teleop = teleop
-        self.recorder = recorder
-        self._clock = clock
-        self._started = clock()
-
-    def _handle(self) -> dict[str, Any]:
-        """The handle's own counters (encoder counts, clutch, ADC channels): hardware and
-        sim_hardware backends; a scripted source has none."""
-        motion = self.teleop.motion
-        report = getattr(motion, "status", None)
-        out: dict[str, Any] = dict(report()) if callable(report) else {"backend": "scripted"}
-        analog = getattr(motion, "analog", None)
-        if analog is not None:
-            cfg, st = analog.config, analog.state
-            volts_per_code = cfg.vref_v / 256
-            out["lever_v"] = st.codes[cfg.clamp_channel] * volts_per_code
-            out["lever"] = {True: "closed", False: "open", None: "unknown"}[st.clamp_closed]
-            force = self.recorder.last_force_n
-            if force is not None and math.isfinite(force):  # what the indicator shows
-                out["force_dac"] = min(255, round(abs(force) / cfg.force_full_scale_n * 255))
-        return out
-
-    def status(self) -> Status:
-        teleop, link = self.teleop, self.link
-        sample = teleop.last_sample
-        tr, rot = teleop.segmenters[Axis.TRANSLATION], teleop.segmenters[Axis.ROTATION]
-        linked = link.status()
-        handle = self._handle()
-        fault = sample.fault if sample is not None else ""
-        stats = teleop.stats
-        rtts = stats.rtt_ms[-50:]
-        extra = {
-            "handle": _num(handle, 3),
-            "knob": {
-                "translation_mm": sample.translation_mm if sample else None,
-                "rotation_deg": sample.rotation_deg if sample else None,
-                "clutch_engaged": sample.clutch_engaged if sample else None,
-                "slave_mm": teleop.slave_mm,
-            },
-            "teleop": {
-                "steps_sent": stats.steps_sent,
-                "pending_mm": tr.pending_mu,
-                "in_flight_mm": tr.frame.in_flight_mu,  # sent, not yet acknowledged
-                "rtt_ms": self.recorder.last_rtt_ms,
-                "rtt_mean_ms": sum(rtts) / len(rtts) if rtts else None,
-                "lag_ms": self.recorder.last_lag_ms,
-                "outages": stats.link_outages,
-                "last_fault": stats.last_fault,
-                **{k: v for k, v in teleop.status().items() if k.startswith("lost_")},
-            },
-            "link": {k: v for k, v in linked.items() if k != "session_id"}
-            | {
-                "session": f"{linked['session_id']:#010x}",
-                "slave": f"{link.config.host}:{link.config.port}",
-            },
-            "steps": list(self.recorder.recent),
-        }
-        state = "fault" if fault else ("connected" if linked["connected"] else "connecting")
-        return Status(
-            translation_mm=_clip(tr.frame.master_mu(tr.travel_mu())),
-            rotation_deg=_clip(rot.frame.master_mu(rot.travel_mu())),
-            fault_reason=AckReason.NONE,
-            clamp_closed=sample.clamp_closed if sample is not None else True,
-            master_connected=bool(linked["connected"]),  # here: connected to the slave
-            steps_done=stats.steps_done,
-            steps_rejected=stats.steps_rejected,
-            steps_fault=stats.steps_fault,
-            steps_replayed=int(linked["replays"]),
-            frames_rejected=sum(int(v) for v in linked["errors"].values()),
-            uptime_s=max(0.0, self._clock() - self._started),
-            force_n=_force(self.recorder.last_force_n),
-            state=state,
-            model_id=(link.hello_ack.model_id if link.hello_ack is not None else "")[:500],
-            fault_detail=fault[:500],
-            extra_json=fit_json(_num(extra)),
-        )
-
-    def hello_ack(self) -> HelloAck:
-        """What a monitor learns first: where the hand is, and the slave's limits as the master
-        last heard them (wide bounds before the first session)."""
-        st = self.status()
-        slave = self.link.hello_ack
-        return HelloAck(
-            resumed=False,
-            last_executed_seq=self.link.session.last_acked_seq,
-            translation_mm=st.translation_mm,
-            translation_target_mm=st.translation_mm,
-            rotation_deg=st.rotation_deg,
-            rotation_target_deg=st.rotation_deg,
-            translation_min_mm=slave.translation_min_mm if slave else -MAX_ABS_POSITION_MU,
-            translation_max_mm=slave.translation_max_mm if slave else MAX_ABS_POSITION_MU,
-            max_step_mm=slave.max_step_mm if slave else 1.0,
-            max_speed_mm_s=slave.max_speed_mm_s if slave else 1.0,
-            link_timeout_ms=max(1, round(self.link.config.link_timeout_s * 1e3)),
-            clamp_closed=st.clamp_closed,
-            fault=st.state == "fault",
-            model_id=st.model_id,
-        )
-
-
-def _clip(value_mu: float) -> float:
-    if not math.isfinite(value_mu):
-        return 0.0
-    return max(-MAX_ABS_POSITION_MU, min(MAX_ABS_POSITION_MU, value_mu))
-
-
-def _force(force_n: float | None) -> float | None:
-    if force_n is None or not math.isfinite(force_n):
-        return None
-    return max(-1000.0, min(1000.0, force_n))
-
-
-# -- the server --------------------------------------------------------------------------------
-@dataclass
-class TokenBucket:
-    """StatusRequests a connection may send: `rate_hz` on average, `burst` at once."""
-
-    rate_hz: float
-    burst: int
-    tokens: float = 0.0
-    at: float = 0.0
-    over: int = 0  # requests refused in a row
-
-    def take(self, now: float) -> bool:
-        self.tokens = min(float(self.burst), self.tokens + (now - self.at) * self.rate_hz)
-        self.at = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
-            self.over = 0
-            return True
-        self.over += 1
-        return False
+    def hello_ack(self) -> HelloAck: ...
 
 
 @dataclass
@@ -326,7 +95,7 @@ class StatusServer:
     def __init__(
         self,
         config: StatusEndpointConfig,
-        source: MasterStatus,
+        source: StatusSource,
         *,
         ssl_context: ssl.SSLContext | None = None,
     ) -> None:
@@ -348,24 +117,25 @@ class StatusServer:
         if cfg.port is not None:
             await self._start_tcp(cfg)
         if cfg.socket:
-            path = Path(cfg.socket)
             try:
-                if path.is_socket():
-                    path.unlink()  # a stale socket of an earlier run
-                server = await asyncio.start_unix_server(
-                    lambda r, w: self._handle(r, w, "unix"), path=str(path)
+                server = await listen_unix(
+                    lambda r, w: self._handle(r, w, "unix"),
+                    cfg.socket,
+                    cfg.socket_mode,
+                    setting="status.socket",
                 )
-                os.chmod(path, cfg.socket_mode)
-                self._servers.append(server)
-                self._socket_bound = True
-                log.info("status_listening", socket=str(path))
             except OSError as exc:
                 log.error(
                     "status_endpoint_unavailable",
-                    where=str(path),
-                    error=exc.strerror or str(exc),
+                    where=cfg.socket,
+                    error=str(exc),
                     action="teleoperation goes on without the status socket",
                 )
+                return
+            await server.start_serving()
+            self._servers.append(server)
+            self._socket_bound = True
+            log.info("status_listening", socket=cfg.socket)
 
     async def _start_tcp(self, cfg: StatusEndpointConfig) -> None:
         """The TCP endpoint; plaintext only where the bound socket really is loopback (a
@@ -373,14 +143,21 @@ class StatusServer:
         assert cfg.port is not None
         tls = self.ssl_context is not None
         try:
-            server = await asyncio.start_server(
+            server = await listen_tcp(
                 lambda r, w: self._handle(r, w, "tls" if tls else "plaintext"),
                 cfg.host,
                 cfg.port,
-                ssl=self.ssl_context,
-                ssl_handshake_timeout=cfg.handshake_timeout_s if tls else None,
-                start_serving=False,
+                ssl_context=self.ssl_context,
+                handshake_timeout_s=cfg.handshake_timeout_s,
+                setting="status",
             )
+        except PlaintextRefused as exc:
+            log.error(
+                "status_endpoint_refused",
+                error=str(exc),
+                action="teleoperation goes on without the status endpoint",
+            )
+            return
         except OSError as exc:
             log.error(
                 "status_endpoint_unavailable",
@@ -390,17 +167,6 @@ class StatusServer:
                 action="teleoperation goes on without the status endpoint",
             )
             return
-        if not tls:
-            try:
-                require_loopback_bound("status.host", server.sockets)
-            except OSError as exc:
-                server.close()
-                log.error(
-                    "status_endpoint_refused",
-                    error=str(exc),
-                    action="teleoperation goes on without the status endpoint",
-                )
-                return
         await server.start_serving()
         self._servers.append(server)
         self.port = server.sockets[0].getsockname()[1]
@@ -412,8 +178,7 @@ class StatusServer:
         self._servers.clear()
         if self._socket_bound and self.config.socket:
             self._socket_bound = False
-            with contextlib.suppress(OSError):
-                os.unlink(self.config.socket)
+            remove_unix_socket(self.config.socket)
 
     def _status(self, now: float) -> Status:
         cached = self._cache
@@ -425,8 +190,7 @@ class StatusServer:
     async def _handle(
         self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, transport: str
     ) -> None:
-        name = writer.get_extra_info("peername")
-        peer = "{}:{}".format(*name[:2]) if isinstance(name, tuple) else transport
+        peer = peer_label(writer, transport)
         conn_log = log.bind(peer=peer, transport=transport)
         session = SlaveSession(self._ledger)
         bucket = TokenBucket(self.config.status_rate_hz, self.config.status_burst)
@@ -508,8 +272,5 @@ class StatusServer:
                 writer.write(session.send(self._status(now)))
                 return
             self.stats.status_throttled += 1
-            if bucket.over > 4 * bucket.burst:
-                raise RemoteProtocolError(
-                    Reason.RATE_LIMITED,
-                    f"status requested faster than {bucket.rate_hz:g}/s; connection closed",
-                )
+            if bucket.flooding:
+                raise bucket.cut_off()

@@ -220,7 +220,7 @@ class Teleoperation:
         while self._in_flight:
             entry = self._in_flight.popleft()
             if isinstance(entry.action, Step):
-                self.segmenters[entry.action.axis].frame.land(entry.action.delta_mu)
+                self.segmenters[entry.action.axis].frame.recall(entry.action.delta_mu)
 
     async def _next_ack(self) -> None:
         """Wait for the oldest action's ack and account for it."""
@@ -318,7 +318,7 @@ class Teleoperation:
             delta_mu=planned.delta_mu,
             target_mu=seg.frame.target_mu(planned.delta_mu),
             master_v_mu_s=planned.master_v_mu_s,
-            master_mu=seg.frame.master_mu(seg.travel_mu()),
+            master_mu=seg.hand_mu(),
         )
         reached_s = None
         if axis is Axis.TRANSLATION:  # when the hand reached this step's target (segmenter frame)
@@ -346,14 +346,13 @@ class Teleoperation:
             self.motion.show_force(ack.force_n)  # the operator's force indicator (DAC)
         axis = step.axis
         seg = self.segmenters[axis]
-        seg.frame.land(step.delta_mu)
         self.stats.rtt_ms.append(rtt)
         self.stats.overhead_ms.append(max(0.0, rtt - ack.move_ms))
         if axis is Axis.TRANSLATION:
             self.slave_mm = ack.slave_after_mu
         if ack.status is AckStatus.REJECTED:
             self.stats.steps_rejected += 1
-            seg.frame.give_up(step.delta_mu, ack.reason.name)
+            seg.frame.refused(step.delta_mu, ack.reason.name)
             if ack.reason.name == "FAULT_LATCHED":
                 self.slave_fault = True
             log.warning(
@@ -365,7 +364,7 @@ class Teleoperation:
                 action="motion given up",
             )
             return
-        seg.frame.commit(planned.delta_mu)
+        seg.frame.executed(step.delta_mu)
         if ack.status is AckStatus.FAULT:
             self.stats.steps_fault += 1
             self.stats.last_fault = f"seq {frame.seq} FAULT/{ack.reason.name}"
@@ -410,7 +409,6 @@ class Teleoperation:
             return
         now = self.clock.now()
         seg = self.segmenters[Axis.TRANSLATION]
-        hand_mm = seg.frame.master_mu(seg.travel_mu())  # where the hand is now, slave's frame
         self.step_log.write(
             {
                 "run": self.config.run_id,
@@ -432,7 +430,7 @@ class Teleoperation:
                 "force_n": ack.force_n,
                 # tracking lag: the hand at the target → the slave's ack there (master's clock)
                 "lag_ms": (now - reached) * 1e3 if reached is not None else None,
-                "trail_mm": hand_mm - ack.slave_after_mu,
+                "trail_mm": seg.hand_mu() - ack.slave_after_mu,  # the hand now, slave's frame
             }
         )
         self._logged += 1
@@ -458,7 +456,7 @@ class Teleoperation:
                 "run": self.config.run_id,
                 "step": self._logged,
                 "t_s": self._t_s(outage.t_s),
-                "master_mm": seg.frame.master_mu(seg.travel_mu()),
+                "master_mm": seg.hand_mu(),
                 "cmd_mm": lost_mm,
                 "master_v_mm_s": 0.0,
                 "sent_mm": 0.0,
@@ -484,8 +482,7 @@ class Teleoperation:
 
     def _lost_fields(self) -> dict[str, Any]:
         return {
-            f"lost_{UNITS[axis]}": {k: round(v, 6) for k, v in seg.frame.lost_mu.items()}
-            for axis, seg in self.segmenters.items()
+            f"lost_{UNITS[axis]}": seg.frame.lost_rounded() for axis, seg in self.segmenters.items()
         }
 
     def end_outage(self, how: str) -> None:
@@ -497,7 +494,7 @@ class Teleoperation:
         seg = self.segmenters[Axis.TRANSLATION]
         lost = seg.rebase(how)
         self.segmenters[Axis.ROTATION].rebase(how)
-        self._log_outage(self._outage, how, lost, seg.frame.target_mu(0.0))
+        self._log_outage(self._outage, how, lost, seg.frame.commanded_mu)
         self._outage = None
 
     def outcome(self) -> tuple[int, str]:
@@ -506,11 +503,7 @@ class Teleoperation:
         for axis, seg in self.segmenters.items():
             lost = seg.frame.lost_total_mu(exclude=DELIBERATE)
             if lost >= seg.p.resolution_mu:
-                why = ", ".join(
-                    f"{k} {v:.3f}"
-                    for k, v in sorted(seg.frame.lost_mu.items())
-                    if k not in DELIBERATE
-                )
+                why = seg.frame.lost_why(exclude=DELIBERATE)
                 problems.append(
                     f"{lost:.3f} {UNITS[axis]} of {axis.name.lower()} not executed ({why})"
                 )

@@ -21,7 +21,7 @@ from daemon_pair import (
     wait_for,
 )
 
-from master_daemon.status_server import EXTRA_JSON_MAX, fit_json
+from firmware_shims.daemon.endpoints import EXTRA_JSON_MAX, fit_json
 from protocol.frame import Frame, FrameDecoder, encode_frame
 from protocol.messages import Axis, Error, HelloAck, Role, Step
 from protocol.session import ClientSession
@@ -137,7 +137,8 @@ def test_the_unix_socket_answers(tmp_path: Path) -> None:
 
 def test_extra_json_always_fits_one_frame() -> None:
     rows = [{"seq": i, "cmd_mm": 1.23456, "err_mm": 0.001, "rtt_ms": 12.5} for i in range(40)]
-    text = fit_json({"handle": {"x" * 10: "y" * 900}, "steps": rows, "link": {"a": 1}})
+    extra = {"handle": {"x" * 10: "y" * 900}, "steps": rows, "link": {"a": 1}}
+    text = fit_json(extra, trim="steps")
     assert len(text) <= EXTRA_JSON_MAX
     data = json.loads(text)
     assert data["link"] == {"a": 1} and 1 <= len(data["steps"]) < 40
