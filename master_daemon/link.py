@@ -26,7 +26,7 @@ import structlog
 
 from firmware_shims.daemon.config import LinkConfig
 from master_daemon.config import ReconnectConfig
-from protocol.errors import ProtocolError, RemoteProtocolError
+from protocol.errors import ProtocolError, Reason, RemoteProtocolError
 from protocol.frame import Frame
 from protocol.messages import (
     ClampAck,
@@ -38,7 +38,7 @@ from protocol.messages import (
     Stop,
 )
 from protocol.session import Action, MasterSession, MasterState, error_frame
-from protocol.timers import Deadman, HeartbeatSchedule
+from protocol.timers import Deadman, HeartbeatSchedule, link_timeout_refusal
 
 log = structlog.get_logger("master")
 
@@ -50,6 +50,11 @@ SOFTWARE = "rcs-master 0.1"
 
 class LinkDown(Exception):
     """The connection to the slave is gone (closed, silent, or refused us)."""
+
+
+class SessionRefused(Exception):
+    """The slave's handshake contradicts this master's configuration: no session, and no
+    retry (a reconnect would meet the same slave)."""
 
 
 @dataclass
@@ -126,6 +131,11 @@ class SlaveLink:
             try:
                 await self._connect_and_serve(peer)
                 return 0
+            except SessionRefused as exc:
+                self.session.connection_lost()
+                self.failure = str(exc)
+                log.error("session_refused", why=str(exc), action="exit")
+                return 1
             except (OSError, LinkDown, ProtocolError, TimeoutError) as exc:
                 self.session.connection_lost()
                 self._fail_waiters(exc)
@@ -167,6 +177,7 @@ class SlaveLink:
             writer.write(self.session.connect())
             async with asyncio.timeout(max(1.0, 4 * link.link_timeout_s)):
                 ack = await self._read_hello_ack(reader)
+            self._check_hello_ack(ack, writer)
             self._on_hello_ack(ack)
             self._writer = writer
             self._up = True
@@ -200,6 +211,16 @@ class SlaveLink:
                     )
                 if isinstance(frame.message, HelloAck):
                     return frame.message
+
+    def _check_hello_ack(self, ack: HelloAck, writer: asyncio.StreamWriter) -> None:
+        """Refuse a session whose slave's deadman is not ours (telling the slave why)."""
+        refusal = link_timeout_refusal(ack.link_timeout_ms, self.config.link_timeout_s)
+        if refusal:
+            writer.write(error_frame(Reason.BAD_FIELD, refusal, ack.session_nonce))
+            raise SessionRefused(
+                f"refused the session with the slave at {self.config.host}:{self.config.port}: "
+                + refusal
+            )
 
     def _on_hello_ack(self, ack: HelloAck) -> None:
         self.hello_ack = ack

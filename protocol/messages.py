@@ -169,7 +169,9 @@ class HelloAck(Message):
     translation_max_mm: PositionMu
     max_step_mm: float = Field(gt=0.0, le=MAX_ABS_DELTA_MU)
     max_speed_mm_s: float = Field(gt=0.0, le=MAX_ABS_VELOCITY_MU_S)
-    link_timeout_ms: int = Field(ge=1, le=600_000)
+    #: the slave's deadman; any u32 decodes, so that the master refuses a value it cannot use by
+    #: name (`protocol.timers.link_timeout_refusal`) rather than as a malformed frame
+    link_timeout_ms: int = Field(ge=0, le=U32_MAX)
     clamp_closed: bool = True
     fault: bool = False
     session_nonce: int = Field(default=0, ge=0, le=U32_MAX)

@@ -63,3 +63,28 @@ class HeartbeatSchedule:
         if self._last_sent is None:
             return 0.0
         return max(0.0, self._last_sent + self.interval_s - now)
+
+
+#: the longest link timeout a daemon may be configured with (`link.link_timeout_s`)
+MAX_LINK_TIMEOUT_S = 60.0
+
+
+def link_timeout_refusal(advertised_ms: int, configured_s: float) -> str:
+    """Why a master must not start a session with a slave whose `HelloAck` advertises a link
+    timeout of `advertised_ms` ("" if it may). The slave's deadman halts the robot after that
+    long without a frame and the master judges the link by its own `link.link_timeout_s`: one
+    deadman, so the two must be the same. A value no slave can be configured with (0, a
+    negative number sent as unsigned, past `MAX_LINK_TIMEOUT_S`) is refused as such."""
+    configured_ms = max(1, round(configured_s * 1e3))
+    if advertised_ms == configured_ms:
+        return ""
+    ours = f"this master's link.link_timeout_s is {configured_s:g} s"
+    if not 1 <= advertised_ms <= MAX_LINK_TIMEOUT_S * 1e3:
+        return (
+            f"the slave advertises a link timeout of {advertised_ms} ms, which no slave can be "
+            f"configured with (1 ms to {MAX_LINK_TIMEOUT_S:g} s; {ours}): is it our slave?"
+        )
+    return (
+        f"the slave's link timeout is {advertised_ms / 1e3:g} s but {ours}: set "
+        "link.link_timeout_s to the same value in the master's and the slave's configuration"
+    )

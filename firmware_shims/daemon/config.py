@@ -12,6 +12,8 @@ from typing import Any, TypeVar
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError
 
+from protocol.timers import MAX_LINK_TIMEOUT_S
+
 M = TypeVar("M", bound=BaseModel)
 
 #: where the daemons and `rcs` look for `slave.toml` / `master.toml` when no --config is given;
@@ -44,7 +46,9 @@ class LinkConfig(BaseModel):
     port: int = Field(default=5710, ge=0, le=65535)
     tls: TlsConfig | None = None
     plaintext: bool = False  # loopback mode only: no TLS, no authentication on TCP
-    link_timeout_s: float = Field(default=0.5, gt=0.0, le=60.0)
+    #: the deadman (slave) and the silence that drops the link (master): the same on both ends,
+    #: the master refuses a session whose slave advertises another
+    link_timeout_s: float = Field(default=0.5, gt=0.0, le=MAX_LINK_TIMEOUT_S)
     heartbeat_interval_s: float = Field(default=0.1, gt=0.0, le=10.0)
     #: slave: a connection that has not said Hello by then is closed (and its TLS handshake)
     handshake_timeout_s: float = Field(default=1.0, gt=0.0, le=30.0)
