@@ -11,13 +11,14 @@ from pathlib import Path
 
 import pytest
 from daemon_pair import ROOT
+from strategies import hello_ack
 
 from firmware_shims.daemon.config import LinkConfig
 from master_daemon.app import run_master
 from master_daemon.config import MasterConfig, ReconnectConfig
 from master_daemon.status_server import StatusEndpointConfig
 from protocol import FrameDecoder
-from protocol.messages import U32_MAX, Error, HelloAck
+from protocol.messages import U32_MAX, Error
 from protocol.session import SlaveSession, StepLedger
 from protocol.timers import link_timeout_refusal
 from tools.procs import daemon_env, start_master, start_slave, stopping, wait_until_up
@@ -96,7 +97,7 @@ async def test_a_rogue_slave_advertising_an_absurd_timeout_is_refused(
         session = SlaveSession(ledger)
         session.receive_data(await reader.read(65536))
         resumed = session.admit()
-        writer.write(session.send(_hello_ack(resumed, advertised_ms)))
+        writer.write(session.send(hello_ack(resumed=resumed, link_timeout_ms=advertised_ms)))
         decoder = FrameDecoder()
         while data := await reader.read(65536):
             decoder.feed(data)
@@ -125,22 +126,6 @@ async def test_a_rogue_slave_advertising_an_absurd_timeout_is_refused(
         "with (1 ms to 60 s; this master's link.link_timeout_s is 0.5 s): is it our slave?"
     ]
     assert [e.reason.name for e in told] == ["BAD_FIELD"]
-
-
-def _hello_ack(resumed: bool, link_timeout_ms: int) -> HelloAck:
-    return HelloAck(
-        resumed=resumed,
-        last_executed_seq=0,
-        translation_mm=15,
-        translation_target_mm=15,
-        rotation_deg=0,
-        rotation_target_deg=0,
-        translation_min_mm=15,
-        translation_max_mm=135,
-        max_step_mm=10,
-        max_speed_mm_s=50,
-        link_timeout_ms=link_timeout_ms,
-    )
 
 
 @pytest.mark.parametrize(
