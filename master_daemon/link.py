@@ -9,7 +9,8 @@ executed them.
 The link knows nothing about motion: it drives a `LinkPeer` (the teleoperation), telling it when
 a session is up or lost and what the heartbeats say. Backoff and the give-up clock restart from
 each session that completed its handshake, so a link that keeps coming back is never given up on
-while each outage is shorter than `reconnect.give_up_after_s`.
+while each outage is shorter than `reconnect.give_up_after_s`. A slave whose advertised link
+timeout is not ours (one deadman for both ends) is never retried: `run` ends, saying why.
 """
 
 from __future__ import annotations

@@ -113,7 +113,6 @@ class SlaveServer:
         self.max_overflow = max_overflow
         self.action_timeout_s = action_timeout_s
         self.admin_socket = admin_socket
-        self.admin_socket_mode = admin_socket_mode
         self.master: Connection | None = None
         self.monitors: set[Connection] = set()  # observers on TCP (monitor, admin certificate)
         self.local: set[Connection] = set()  # observers on the admin socket
