@@ -20,6 +20,8 @@ from protocol.errors import Reason, RemoteProtocolError
 
 #: `Status.extra_json`'s bound (the frame's): the daemons' sections are packed to fit it
 EXTRA_JSON_MAX = 1500
+#: what stands for a section too long for the frame
+OMITTED = "omitted (too long for one Status frame)"
 #: a connection this many times its burst past its budget is flooding: it is cut off
 FLOOD_BURSTS = 4
 
@@ -124,15 +126,18 @@ class TokenBucket:
 
 def fit_json(extra: dict[str, Any], limit: int = EXTRA_JSON_MAX, *, trim: str = "") -> str:
     """Compact JSON within `limit` characters: the list under `trim` loses its oldest rows
-    first, then the largest sections are replaced by a note rather than cut mid-text."""
+    first, then the largest sections are replaced by a note rather than cut mid-text (`{}` if
+    even the notes do not fit)."""
     extra = dict(extra)
     while True:
         text = json.dumps(extra, default=str, separators=(",", ":"))
-        if len(text) <= limit or not extra:
-            return text if len(text) <= limit else "{}"
+        if len(text) <= limit:
+            return text
         rows = extra.get(trim)
         if isinstance(rows, list) and len(rows) > 1:
             extra[trim] = rows[1:]
             continue
-        biggest = max(extra, key=lambda k: len(json.dumps(extra[k], default=str)))
-        extra[biggest] = "omitted (too long for one Status frame)"
+        whole = [k for k, v in extra.items() if v != OMITTED]
+        if not whole:
+            return "{}"
+        extra[max(whole, key=lambda k: len(json.dumps(extra[k], default=str)))] = OMITTED
