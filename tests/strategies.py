@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import enum
 import types
 import typing
@@ -9,6 +10,7 @@ import typing
 from hypothesis import strategies as st
 
 from protocol.messages import MESSAGE_TYPES, HelloAck, Message
+from protocol.session import SlaveSession, StepLedger
 
 
 def _bounds(metadata: list) -> dict[str, float]:
@@ -76,3 +78,18 @@ def hello_ack(**kw: object) -> HelloAck:
         link_timeout_ms=500,
     )
     return HelloAck(**{**base, **kw})  # type: ignore[arg-type]
+
+
+async def answer_hello(
+    reader: asyncio.StreamReader,
+    writer: asyncio.StreamWriter,
+    ledger: StepLedger,
+    **kw: object,
+) -> SlaveSession:
+    """A fake slave's handshake on a real connection: read the master's Hello, answer it with
+    `hello_ack(**kw)` (resumed if the ledger knows the session); the session, for what follows."""
+    session = SlaveSession(ledger)
+    session.receive_data(await reader.read(65536))
+    resumed = session.admit()
+    writer.write(session.send(hello_ack(**{"resumed": resumed, **kw})))
+    return session

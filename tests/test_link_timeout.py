@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 from daemon_pair import ROOT
-from strategies import hello_ack
+from strategies import answer_hello
 
 from firmware_shims.daemon.config import LinkConfig
 from master_daemon.app import run_master
@@ -19,7 +19,7 @@ from master_daemon.config import MasterConfig, ReconnectConfig
 from master_daemon.status_server import StatusEndpointConfig
 from protocol import FrameDecoder
 from protocol.messages import U32_MAX, Error
-from protocol.session import SlaveSession, StepLedger
+from protocol.session import StepLedger
 from protocol.timers import link_timeout_refusal
 from tools.procs import daemon_env, start_master, start_slave, stopping, wait_until_up
 
@@ -94,10 +94,7 @@ async def test_a_rogue_slave_advertising_an_absurd_timeout_is_refused(
     async def rogue(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         nonlocal connections
         connections += 1
-        session = SlaveSession(ledger)
-        session.receive_data(await reader.read(65536))
-        resumed = session.admit()
-        writer.write(session.send(hello_ack(resumed=resumed, link_timeout_ms=advertised_ms)))
+        await answer_hello(reader, writer, ledger, link_timeout_ms=advertised_ms)
         decoder = FrameDecoder()
         while data := await reader.read(65536):
             decoder.feed(data)

@@ -8,6 +8,7 @@ import asyncio
 
 import numpy as np
 import pytest
+from strategies import answer_hello
 
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.daemon.config import LinkConfig
@@ -111,8 +112,8 @@ async def test_master_gives_up_after_the_configured_time() -> None:
 async def test_master_answers_a_malformed_frame_with_error_and_reconnects() -> None:
     """A fake slave sends garbage after the handshake: the master replies Error(BAD_CRC),
     closes, and comes back with the same session (resumed) — nothing was executed twice."""
-    from protocol import SlaveSession, StepLedger, encode_frame
-    from protocol.messages import Error, HelloAck
+    from protocol import StepLedger, encode_frame
+    from protocol.messages import Error
 
     ledger = StepLedger()
     seen: list = []
@@ -121,26 +122,7 @@ async def test_master_answers_a_malformed_frame_with_error_and_reconnects() -> N
     async def fake_slave(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         nonlocal connections
         connections += 1
-        session = SlaveSession(ledger)
-        session.receive_data(await reader.read(65536))
-        resumed = session.admit()
-        writer.write(
-            session.send(
-                HelloAck(
-                    resumed=resumed,
-                    last_executed_seq=0,
-                    translation_mm=15,
-                    translation_target_mm=15,
-                    rotation_deg=0,
-                    rotation_target_deg=0,
-                    translation_min_mm=15,
-                    translation_max_mm=135,
-                    max_step_mm=10,
-                    max_speed_mm_s=50,
-                    link_timeout_ms=500,
-                )
-            )
-        )
+        session = await answer_hello(reader, writer, ledger)
         if connections == 1:
             bad = bytearray(encode_frame(Error(reason=1), session_id=session.session_id))
             bad[-1] ^= 0xFF  # CRC broken
