@@ -57,3 +57,23 @@ def test_any_other_travel_not_executed_fails_a_scripted_run(why: str) -> None:
     assert (
         line == f"commanded travel not executed: 12.500 deg of rotation not executed ({why} 12.500)"
     )
+
+
+def test_a_step_in_flight_ends_executed_refused_or_recalled() -> None:
+    """What the teleoperation says of each step it sent, and where the travel goes."""
+    frame = AxisFrame()
+    frame.anchor(40.0)
+    for delta in (5.0, 2.0, 1.0):
+        frame.dispatch(delta)
+    assert frame.in_flight_mu == pytest.approx(8.0)
+    assert frame.commanded_mu == pytest.approx(48.0)  # behind every step in flight
+    frame.executed(5.0)  # acknowledged: it moved the slave
+    frame.refused(2.0, "OUT_OF_LIMITS")  # never moves it
+    frame.recall(1.0)  # the slave lost it: pending again
+    assert frame.in_flight_mu == 0.0 and frame.sent_mu == pytest.approx(5.0)
+    assert frame.pending(8.0) == pytest.approx(1.0)
+    assert frame.commanded_mu == pytest.approx(45.0)
+    frame.give_up(1 / 3, "FAULT")
+    assert frame.lost_rounded(3) == {"OUT_OF_LIMITS": 2.0, "FAULT": 0.333}
+    assert frame.lost_why() == "FAULT 0.333, OUT_OF_LIMITS 2.000"
+    assert frame.lost_why(exclude=("FAULT",)) == "OUT_OF_LIMITS 2.000"
