@@ -19,7 +19,7 @@ from firmware_shims.daemon.tls import (
     server_ssl_context,
 )
 from firmware_shims.motion import MotionSource
-from firmware_shims.motion.config import build_motion_source
+from firmware_shims.registry import MOTION
 from master_daemon.config import MasterConfig
 from master_daemon.link import SlaveLink
 from master_daemon.status_server import MasterStatus, StatusRecorder, StatusServer
@@ -74,7 +74,7 @@ def build_master(
     require_tls_off_loopback(link.host, link.tls, link.plaintext)
     clock = clock if clock is not None else make_clock(config.time_scale)
     if motion is None:
-        motion = build_motion_source(config.motion, clock)
+        motion = MOTION.build(config.motion, clock)
     if step_log is None and config.step_log:
         step_log = StepLogWriter(config.step_log)
     recorder = StatusRecorder(step_log)  # the last steps, for monitors; writes on to the log

@@ -3,12 +3,13 @@ object it configures."""
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from firmware_shims.daemon.config import LinkConfig, with_axis_defaults
-from firmware_shims.motion.config import MotionConfig, ProfileMotionConfig
+from firmware_shims.motion.config import ProfileMotionConfig
+from firmware_shims.registry import MOTION, BackendConfig
 from master_daemon.segmenter import SegmenterConfig, rotation_segmenter, translation_segmenter
 from master_daemon.status_server import StatusEndpointConfig
 
@@ -33,7 +34,7 @@ class MasterConfig(BaseModel):
     sample_rate_hz: float = Field(default=1000.0, gt=0.0, le=20000.0)
     translation: SegmenterConfig = Field(default_factory=translation_segmenter)
     rotation: SegmenterConfig = Field(default_factory=rotation_segmenter)
-    motion: MotionConfig = ProfileConfig()
+    motion: Annotated[BackendConfig, MOTION] = Field(default_factory=MOTION.default_config)
     step_log: str | None = None  # CSV path; None: no log
     status: StatusEndpointConfig = StatusEndpointConfig()  # for rcs status --master, rcs watch
     run_id: int = Field(default=0, ge=0)

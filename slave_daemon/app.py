@@ -9,13 +9,11 @@ import signal
 
 import structlog
 
-from firmware_shims.clamp import build_clamp
 from firmware_shims.daemon.clock import make_clock
 from firmware_shims.daemon.systemd import notify, watchdog_loop
 from firmware_shims.daemon.tls import require_tls_off_loopback, server_ssl_context
 from firmware_shims.drive import DriveFault
-from firmware_shims.drive.config import build_drives
-from firmware_shims.force import build_force_sensor
+from firmware_shims.registry import CLAMP, DRIVE, FORCE, Kind, backends_of
 from protocol.messages import Axis
 from slave_daemon.compensation import IdentityCompensator, build_compensator
 from slave_daemon.compensation.admin import ModelAdmin
@@ -28,16 +26,7 @@ log = structlog.get_logger("slave")
 
 def simulated_boundaries(config: SlaveConfig) -> list[str]:
     """Every boundary this configuration simulates, as "name (backend)"."""
-    from firmware_shims.clamp import BACKENDS as CLAMP
-    from firmware_shims.drive.config import BACKENDS as DRIVE
-    from firmware_shims.force import BACKENDS as FORCE
-
-    chosen = (
-        ("drive", DRIVE, config.drive.backend),
-        ("clamp", CLAMP, config.clamp.backend),
-        ("force", FORCE, config.force.backend),
-    )
-    return [f"{name} ({backend})" for name, reg, backend in chosen if reg.is_simulated(backend)]
+    return [f"{c.section} ({c.backend})" for c in backends_of(config) if c.simulated]
 
 
 class SlaveApp:
@@ -46,7 +35,7 @@ class SlaveApp:
     def __init__(self, config: SlaveConfig) -> None:
         self.config = config
         self.clock = make_clock(config.time_scale)
-        drives = build_drives(config.drive, self.clock)
+        drives = DRIVE.build(config.drive, self.clock)
         t, r = config.translation, config.rotation
         axes = {
             Axis.TRANSLATION: AxisRunner(
@@ -60,8 +49,8 @@ class SlaveApp:
                 IdentityCompensator(),  # rotation is never compensated
             ),
         }
-        self.clamp = build_clamp(config.clamp, self.clock)
-        self.force = build_force_sensor(config.force, self.clock)
+        self.clamp = CLAMP.build(config.clamp, self.clock)
+        self.force = FORCE.build(config.force, self.clock)
         self.executor = StepExecutor(axes, self.clamp, force=self.force.reading)
         # the model store, activation without a restart, and the compensation watch
         self.models = ModelAdmin(config.compensation, axes[Axis.TRANSLATION])
@@ -100,11 +89,12 @@ class SlaveApp:
                 hint="set the real backends in /etc/rcs/slave.toml (see "
                 "systemd/slave.example.toml); rcs config show lists them",
             )
-        if self.config.drive.backend != "azd_kd":
+        if DRIVE.kind(self.config.drive.backend) is not Kind.REAL:
+            real = " or ".join(f'"{n}"' for n in DRIVE.names(Kind.REAL))
             log.warning(
                 "simulated_drive",
                 backend=self.config.drive.backend,
-                hint='set [drive] backend = "azd_kd" to drive the real motors',
+                hint=f"set [drive] backend = {real} to drive the real motors",
             )
         await self.server.bind()  # a port in use fails here, before any hardware is opened
         try:

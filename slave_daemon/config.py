@@ -3,15 +3,20 @@ object it configures; this file composes them."""
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from firmware_shims.clamp import BACKENDS as CLAMP_BACKENDS
-from firmware_shims.clamp import ClampConfig, SimClampConfig
 from firmware_shims.daemon.config import LinkConfig, machine_units, with_axis_defaults
-from firmware_shims.drive.config import DriveConfig, default_drive_config
-from firmware_shims.force import ForceConfig
+from firmware_shims.registry import (
+    CLAMP,
+    DRIVE,
+    FORCE,
+    BackendConfig,
+    Chosen,
+    Kind,
+    backends_of,
+)
 from slave_daemon.compensation import CompensationConfig
 from slave_daemon.executor import AxisLimits
 
@@ -88,10 +93,11 @@ class SlaveConfig(BaseModel):
     time_scale: float = Field(default=1.0, gt=0.0, le=1000.0)  # simulated backends only
     translation: AxisLimitsConfig = Field(default_factory=translation_limits)
     rotation: AxisLimitsConfig = Field(default_factory=rotation_limits)
-    drive: DriveConfig = Field(default_factory=default_drive_config)
+    # the hardware boundaries: each section is the union of its registry's backend configs
+    drive: Annotated[BackendConfig, DRIVE] = Field(default_factory=DRIVE.default_config)
     compensation: CompensationConfig = CompensationConfig()  # the shipped GRU, inverted, + trim
-    force: ForceConfig = ForceConfig()
-    clamp: ClampConfig = Field(default_factory=SimClampConfig)
+    force: Annotated[BackendConfig, FORCE] = Field(default_factory=FORCE.default_config)
+    clamp: Annotated[BackendConfig, CLAMP] = Field(default_factory=CLAMP.default_config)
     max_monitors: int = Field(default=4, ge=0, le=32)
     log_format: Literal["json", "console"] = "json"
     log_level: str = "info"
@@ -104,13 +110,27 @@ class SlaveConfig(BaseModel):
         )
 
     @model_validator(mode="after")
-    def _no_simulated_clamp_on_a_real_robot(self) -> SlaveConfig:
+    def _nothing_simulated_that_guards_real_drives(self) -> SlaveConfig:
         """A simulated clamp beside real drives would let the interlock trust a clamp that does
-        not exist: the robot's clamp must be the real one, or declared absent."""
-        if self.drive.backend == "azd_kd" and CLAMP_BACKENDS.is_simulated(self.clamp.backend):
-            raise ValueError(
-                f'clamp: backend "{self.clamp.backend}" is simulated but the drives are real '
-                '(drive.backend = "azd_kd"); set [clamp] backend = "gpio" for the real clamp, '
-                'or backend = "none" if this robot has no tool clamp'
-            )
+        not exist: beside real drives, each of `INTERLOCKS` must be real or declared absent."""
+        if DRIVE.kind(self.drive.backend) is Kind.REAL:
+            for chosen in backends_of(self):
+                if chosen.section in INTERLOCKS and chosen.simulated:
+                    raise ValueError(_simulated_beside_real(chosen, self.drive.backend))
         return self
+
+
+#: the boundaries the slave's safety relies on: never simulated beside real drives
+INTERLOCKS = ("clamp",)
+
+
+def _simulated_beside_real(chosen: Chosen, drive_backend: str) -> str:
+    def spelled(kind: Kind) -> str:
+        return " or ".join(f'backend = "{n}"' for n in chosen.registry.names(kind))
+
+    s = chosen.section
+    return (
+        f'{s}: backend "{chosen.backend}" is simulated but the drives are real '
+        f'(drive.backend = "{drive_backend}"); set [{s}] {spelled(Kind.REAL)} for the real {s}, '
+        f"or {spelled(Kind.ABSENT)} if this robot has no {s}"
+    )

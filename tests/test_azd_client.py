@@ -14,9 +14,10 @@ import pytest
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive import DriveFault, FaultReason
 from firmware_shims.drive.azd_kd import registers as R
+from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
 from firmware_shims.drive.azd_kd.drive import AzdKdAxisConfig, AzdKdDrive
 from firmware_shims.drive.azd_kd.sim import Fault, SimAzdKdServer
-from firmware_shims.drive.config import AzdKdSimConfig, build_drives
+from firmware_shims.registry import DRIVE
 from protocol.messages import Axis
 
 pytestmark = pytest.mark.timeout(30)
@@ -26,7 +27,7 @@ def run(
     body: Callable[[AzdKdDrive, AzdKdDrive, SimAzdKdServer], Awaitable[None]], **config: Any
 ) -> None:
     async def main() -> None:
-        drives = build_drives(AzdKdSimConfig(sigma_mm=0.0, **config), ScaledClock(50.0))
+        drives = DRIVE.build(AzdKdSimConfig(sigma_mm=0.0, **config), ScaledClock(50.0))
         t, r = drives[Axis.TRANSLATION], drives[Axis.ROTATION]
         assert isinstance(t, AzdKdDrive) and isinstance(r, AzdKdDrive)
         await t.open()

@@ -17,9 +17,10 @@ from firmware_shims.clamp.sim import SimClamp
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive import DriveFault, FaultReason
 from firmware_shims.drive.azd_kd import registers as R
+from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
 from firmware_shims.drive.azd_kd.drive import AzdKdDrive
 from firmware_shims.drive.azd_kd.sim import Fault, SimAzdKdServer
-from firmware_shims.drive.config import AzdKdSimConfig, build_drives
+from firmware_shims.registry import DRIVE
 from protocol.messages import AckReason, AckStatus, Axis, Step, StepAck
 from slave_daemon.compensation import IdentityCompensator
 from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
@@ -54,7 +55,7 @@ def run(
     async def main() -> None:
         cfg = AzdKdSimConfig(**{"sigma_mm": 0.0, **config})
         clock = ScaledClock(TIME_SCALE)
-        drives = build_drives(cfg, clock)
+        drives = DRIVE.build(cfg, clock)
         limits = {
             Axis.TRANSLATION: AxisLimits(15.0, 135.0, 10.0, 0.5, 50.0),
             Axis.ROTATION: AxisLimits(-3600.0, 3600.0, 90.0, 1.0, 360.0),
@@ -254,7 +255,7 @@ def test_stop_during_a_move() -> None:
 
 def test_missing_drive_faults_at_open() -> None:
     async def main() -> None:
-        drives = build_drives(AzdKdSimConfig(timeout_s=0.05), ScaledClock(TIME_SCALE))
+        drives = DRIVE.build(AzdKdSimConfig(timeout_s=0.05), ScaledClock(TIME_SCALE))
         drive = drives[Axis.TRANSLATION]
         drive.device_id = 9  # nobody on the bus answers to 9
         with pytest.raises(DriveFault) as info:

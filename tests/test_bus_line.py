@@ -19,8 +19,9 @@ from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive import DriveStats
 from firmware_shims.drive.azd_kd import registers as R
 from firmware_shims.drive.azd_kd.bus import SPIN_S, ModbusBus, PortLine
+from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
 from firmware_shims.drive.azd_kd.drive import AzdKdDrive, sleep_until
-from firmware_shims.drive.config import AzdKdSimConfig, build_drives
+from firmware_shims.registry import DRIVE
 from firmware_shims.serial_line import char_time_s
 from firmware_shims.serial_line.sim_pty import LineRecord, RelayPty
 from protocol.messages import Axis
@@ -35,7 +36,7 @@ def test_every_frame_holds_the_line_and_both_silences_are_kept() -> None:
     counts: dict[str, int] = {}
 
     async def main() -> None:
-        drive = build_drives(AzdKdSimConfig(sigma_mm=0.0, byte_timing=True), ScaledClock(1e6))[
+        drive = DRIVE.build(AzdKdSimConfig(sigma_mm=0.0, byte_timing=True), ScaledClock(1e6))[
             Axis.TRANSLATION
         ]
         assert isinstance(drive, AzdKdDrive)

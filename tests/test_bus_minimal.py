@@ -15,9 +15,10 @@ from pymodbus.pdu import ModbusPDU
 
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive.azd_kd import registers as R
+from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
 from firmware_shims.drive.azd_kd.drive import AzdKdDrive, step_frames
 from firmware_shims.drive.azd_kd.units import Trapezoid
-from firmware_shims.drive.config import AzdKdSimConfig, build_drives
+from firmware_shims.registry import DRIVE
 from firmware_shims.serial_line import char_time_s
 from protocol.messages import Axis
 
@@ -28,7 +29,7 @@ def run(
     body: Callable[[AzdKdDrive], Awaitable[None]], *, time_scale: float = 1e6, **config: Any
 ) -> None:
     async def main() -> None:
-        drive = build_drives(AzdKdSimConfig(sigma_mm=0.0, **config), ScaledClock(time_scale))[
+        drive = DRIVE.build(AzdKdSimConfig(sigma_mm=0.0, **config), ScaledClock(time_scale))[
             Axis.TRANSLATION
         ]
         assert isinstance(drive, AzdKdDrive)

@@ -13,18 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_shims.clamp import (
-    BACKENDS,
-    ClampFault,
-    NoClamp,
-    SimGpioClampConfig,
-    build_clamp,
-)
+from firmware_shims.clamp import ClampFault, NoClamp, NoClampConfig, SimGpioClampConfig
 from firmware_shims.clamp.gpio import GpioClamp
 from firmware_shims.clamp.sim_gpio import SimGpioClamp
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.daemon.config import ConfigError, load_config
 from firmware_shims.gpio.sim import SimActuator
+from firmware_shims.registry import CLAMP
 from protocol.steplog import read_steplog
 from slave_daemon.config import SlaveConfig
 from tools.loopback import LoopbackError, LoopbackRun, run_loopback
@@ -34,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _clamp(**kw: object) -> SimGpioClamp:
     cfg = SimGpioClampConfig(backend="sim_gpio", travel_s=0.3, timeout_s=1.0, **kw)
-    clamp = build_clamp(cfg, ScaledClock(50.0))
+    clamp = CLAMP.build(cfg, ScaledClock(50.0))
     assert isinstance(clamp, SimGpioClamp)
     return clamp
 
@@ -104,10 +99,10 @@ def test_energise_to_open_is_the_default_and_both_polarities_work() -> None:
 
 
 def test_registry_names_the_simulations() -> None:
-    assert BACKENDS.is_simulated("sim") and BACKENDS.is_simulated("sim_gpio")
-    assert not BACKENDS.is_simulated("gpio") and not BACKENDS.is_simulated("none")
-    assert issubclass(BACKENDS.load("sim_gpio"), GpioClamp)
-    assert BACKENDS.load("none") is NoClamp
+    assert CLAMP.is_simulated("sim") and CLAMP.is_simulated("sim_gpio")
+    assert not CLAMP.is_simulated("gpio") and not CLAMP.is_simulated("none")
+    assert isinstance(_clamp(), GpioClamp)
+    assert isinstance(CLAMP.build(NoClampConfig(backend="none"), ScaledClock(1.0)), NoClamp)
 
 
 def test_a_simulated_clamp_beside_real_drives_is_refused() -> None:

@@ -13,9 +13,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from firmware_shims.daemon.clock import Clock
-from firmware_shims.force import ForceConfig, NullForceSensor, build_force_sensor
+from firmware_shims.force import ForceConfig, NullForceSensor
 from firmware_shims.force.serial import LineParser, SerialForceSensor
 from firmware_shims.force.sim import SimForceSensor
+from firmware_shims.registry import FORCE
 from firmware_shims.serial_line.sim_pty import RelayPty
 
 pytestmark = pytest.mark.timeout(30)
@@ -123,7 +124,7 @@ def test_simulated_amplifier_stream_end_to_end() -> None:
         cfg = ForceConfig(
             backend="sim", sim_rate_hz=200.0, sim_garbage_every_n=7, max_age_ms=100.0, seed=3
         )
-        sensor = build_force_sensor(cfg, Clock())
+        sensor = FORCE.build(cfg, Clock())
         assert isinstance(sensor, SimForceSensor)
         await sensor.start()
         try:
@@ -154,4 +155,4 @@ def test_simulated_amplifier_stream_end_to_end() -> None:
 def test_force_config_is_strict() -> None:
     with pytest.raises(ValueError):
         ForceConfig(backend="sim", bogus=1)  # type: ignore[call-arg]
-    assert isinstance(build_force_sensor(ForceConfig(), Clock()), NullForceSensor)
+    assert isinstance(FORCE.build(ForceConfig(), Clock()), NullForceSensor)

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from firmware_shims.daemon.clock import Clock
-from firmware_shims.motion.config import OperatorMotionConfig, OperatorParams, build_motion_source
+from firmware_shims.motion.config import OperatorMotionConfig, OperatorParams
 from firmware_shims.motion.sim import OperatorMotionSource
+from firmware_shims.registry import MOTION
 from firmware_shims.world.operator_model import build_script
 
 
@@ -69,7 +70,7 @@ def test_clutch_regrip_keeps_the_knob_on_the_handle() -> None:
 
 def test_motion_source_applies_the_clutch() -> None:
     clock = ManualClock()
-    src = build_motion_source(
+    src = MOTION.build(
         OperatorMotionConfig(backend="operator", seed=5, targets_mm=[200.0], retract=False), clock
     )
     assert isinstance(src, OperatorMotionSource)

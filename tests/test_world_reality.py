@@ -172,7 +172,9 @@ def test_both_simulated_drives_run_the_one_world_simulator(tmp_path: Path) -> No
     is where that simulator, fed the steps its drive executed, puts it."""
     from firmware_shims.clamp.sim import SimClamp
     from firmware_shims.daemon.clock import ScaledClock
-    from firmware_shims.drive.config import AzdKdSimConfig, SimDriveConfig, build_drives
+    from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
+    from firmware_shims.drive.config import SimDriveConfig
+    from firmware_shims.registry import DRIVE
     from protocol.messages import Axis, Step
     from slave_daemon.compensation import IdentityCompensator
     from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
@@ -182,7 +184,7 @@ def test_both_simulated_drives_run_the_one_world_simulator(tmp_path: Path) -> No
 
     async def drive(cfg: Any) -> tuple[list[float], Any]:
         clock = ScaledClock(50.0)
-        drives = build_drives(cfg, clock)
+        drives = DRIVE.build(cfg, clock)
         limits = AxisLimits(15.0, 135.0, 10.0, 0.5, 50.0)
         runner = AxisRunner(drives[Axis.TRANSLATION], limits, IdentityCompensator())
         ex = StepExecutor({Axis.TRANSLATION: runner}, SimClamp(clock))

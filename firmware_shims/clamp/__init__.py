@@ -1,7 +1,7 @@
 """The tool clamp on the slave's sliding plate: opened and closed on the master's `Clamp`
 command. While it is open the slave refuses translation (the tool would slip).
 
-Backends (`[clamp] backend`):
+Backends (`[clamp] backend`, registered in `firmware_shims.registry.CLAMP`):
 - "gpio": the real clamp (`gpio.py`): a two-position actuator (a solenoid through a driver
   transistor, or a hobby servo behind a two-position controller) on one output line, confirmed
   by a position switch on an input line;
@@ -14,12 +14,11 @@ Backends (`[clamp] backend`):
 from __future__ import annotations
 
 import abc
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_shims.daemon.clock import Clock
-from firmware_shims.registry import BackendRegistry
 
 
 class ClampFault(Exception):
@@ -55,6 +54,10 @@ class ClampActuator(abc.ABC):
 
 class NoClamp(ClampActuator):
     """A robot without a tool clamp: always "closed", so translation is never refused."""
+
+    @classmethod
+    def from_config(cls, config: NoClampConfig, clock: Clock) -> NoClamp:
+        return cls()
 
     @property
     def closed(self) -> bool:
@@ -112,37 +115,3 @@ class SimGpioClampConfig(ClampLines):
     travel_s: float = Field(default=0.3, ge=0.0, le=10.0)  # the simulated actuator's travel
     jammed: bool = False  # fault injection: the actuator does not move
     switch_disconnected: bool = False  # fault injection: the switch always reads open
-
-
-def _backend_of(value: Any) -> str:
-    if isinstance(value, dict):
-        return str(value.get("backend", "sim"))
-    return str(getattr(value, "backend", "sim"))
-
-
-ClampConfig = Annotated[
-    Annotated[SimClampConfig, Tag("sim")]
-    | Annotated[GpioClampConfig, Tag("gpio")]
-    | Annotated[SimGpioClampConfig, Tag("sim_gpio")]
-    | Annotated[NoClampConfig, Tag("none")],
-    Discriminator(_backend_of),
-]
-AnyClampConfig = SimClampConfig | GpioClampConfig | SimGpioClampConfig | NoClampConfig
-
-BACKENDS = BackendRegistry(
-    "clamp",
-    {
-        "none": "firmware_shims.clamp:NoClamp",
-        "gpio": "firmware_shims.clamp.gpio:GpioClamp",
-        "sim_gpio": "firmware_shims.clamp.sim_gpio:SimGpioClamp",
-        "sim": "firmware_shims.clamp.sim:SimClamp",
-    },
-)
-
-
-def build_clamp(config: AnyClampConfig, clock: Clock) -> ClampActuator:
-    """The configured backend (imported only now)."""
-    factory = BACKENDS.load(config.backend)
-    if config.backend == "none":
-        return factory()
-    return factory.from_config(config, clock)

@@ -1,25 +1,26 @@
 """The proximal force sensor (KD24s, 2 N range, 0.002 N resolution) behind its measuring
 amplifier, which streams one reading per line over a serial port.
 
-`build_force_sensor(config, clock)` returns an object with `start()`, `close()`,
-`reading() -> (force_n, age_ms)` and `stats()`. A missing or stale reading is `(None, None)`,
-never zero: a zero force would read as "no contact" to the operator.
+Each backend (`[force] backend`, registered in `firmware_shims.registry.FORCE`) is an object
+with `start()`, `close()`, `reading() -> (force_n, age_ms)` and `stats()`. A missing or stale
+reading is `(None, None)`, never zero: a zero force would read as "no contact" to the operator.
 """
 
 from __future__ import annotations
 
 import abc
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_shims.daemon.clock import Clock
-from firmware_shims.registry import BackendRegistry
 
 
 class ForceConfig(BaseModel):
+    """Every force backend's settings (one class: "sim" is the serial reader on a pty)."""
+
     model_config = ConfigDict(extra="forbid")
-    backend: Literal["none", "sim", "serial"] = "none"
+    backend: str = "none"  # one of `firmware_shims.registry.FORCE`
     port: str = "/dev/ttyUSB1"
     baudrate: int = Field(default=115200, ge=1200, le=921600)
     max_age_ms: float = Field(default=250.0, gt=0.0)  # older readings are reported as missing
@@ -50,26 +51,12 @@ class ForceSensor(abc.ABC):
 
 
 class NullForceSensor(ForceSensor):
+    @classmethod
+    def from_config(cls, config: ForceConfig, clock: Clock) -> NullForceSensor:
+        return cls()
+
     def reading(self) -> tuple[float | None, float | None]:
         return None, None
 
     def stats(self) -> dict[str, Any]:
         return {"backend": "none"}
-
-
-BACKENDS = BackendRegistry(
-    "force",
-    {
-        "none": "firmware_shims.force:NullForceSensor",
-        "serial": "firmware_shims.force.serial:SerialForceSensor",
-        "sim": "firmware_shims.force.sim:SimForceSensor",
-    },
-)
-
-
-def build_force_sensor(config: ForceConfig, clock: Clock) -> ForceSensor:
-    """The configured backend (imported only now)."""
-    factory = BACKENDS.load(config.backend)
-    if config.backend == "none":
-        return factory()
-    return factory.from_config(config, clock)

@@ -1,5 +1,5 @@
-"""Motion-source backends of the master, chosen by configuration (the `[motion]` section): the
-one place that turns it into a `MotionSource`, as `drive/config.py` does for the slave.
+"""The configuration of the master's motion-source backends (the `[motion]` section, the union
+of these classes as registered in `firmware_shims.registry.MOTION`):
 
     profile       scripted knob profiles (uniform / varying), no hardware model   (sim.py)
     operator      the operator model (world/operator_model.py), no hardware model (sim.py)
@@ -11,14 +11,11 @@ one place that turns it into a `MotionSource`, as `drive/config.py` does for the
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from firmware_shims.daemon.clock import Clock
-from firmware_shims.motion import MotionSource
 from firmware_shims.motion.handle import HandleConfig
-from firmware_shims.registry import BackendRegistry
 
 
 class OperatorParams(BaseModel):
@@ -111,38 +108,3 @@ class HardwareMotionConfig(BaseModel):
     rotation_lines: tuple[int, int] = (13, 19)
     event_buffer_size: int = Field(default=4096, ge=16)
     handle: HandleConfig = HandleConfig()
-
-
-def _backend(value: Any) -> str:
-    """The section's backend; a section without one is the scripted profile (the default)."""
-    if isinstance(value, dict):
-        return str(value.get("backend", "profile"))
-    return str(getattr(value, "backend", "profile"))
-
-
-MotionConfig = Annotated[
-    Annotated[ProfileMotionConfig, Tag("profile")]
-    | Annotated[OperatorMotionConfig, Tag("operator")]
-    | Annotated[SimHardwareMotionConfig, Tag("sim_hardware")]
-    | Annotated[HardwareMotionConfig, Tag("hardware")],
-    Discriminator(_backend),
-]
-AnyMotionConfig = (
-    ProfileMotionConfig | OperatorMotionConfig | SimHardwareMotionConfig | HardwareMotionConfig
-)
-
-
-BACKENDS = BackendRegistry(
-    "motion",
-    {
-        "profile": "firmware_shims.motion.sim:build_profile_source",
-        "operator": "firmware_shims.motion.sim:build_operator_source",
-        "sim_hardware": "firmware_shims.motion.sim_hardware:build_sim_hardware_source",
-        "hardware": "firmware_shims.motion.hardware:build_hardware_handle",
-    },
-)
-
-
-def build_motion_source(config: AnyMotionConfig, clock: Clock) -> MotionSource:
-    """The configured backend (imported only now)."""
-    return BACKENDS.load(config.backend)(config, clock)

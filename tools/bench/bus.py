@@ -31,8 +31,9 @@ from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.daemon.logs import configure_logging
 from firmware_shims.drive import DriveFault
 from firmware_shims.drive.azd_kd import registers as R
+from firmware_shims.drive.azd_kd.config import AzdKdConfig, AzdKdSimConfig
 from firmware_shims.drive.azd_kd.drive import AzdKdDrive
-from firmware_shims.drive.config import AzdKdConfig, AzdKdSimConfig, build_drives
+from firmware_shims.registry import DRIVE
 from firmware_shims.serial_line import char_time_s
 from firmware_shims.serial_line.rtu import silences_s
 from protocol.messages import Axis
@@ -83,7 +84,7 @@ async def _measure(
         # the pty runs 8N1 (it refuses parity) but the emulated line is 8E1: the client keeps
         # the silence of the 8E1 line, as on the robot
         cfg = AzdKdConfig(port=link, parity="N", baudrate=baudrate, frame_gap_s=t35_s)
-    drives = build_drives(cfg, ScaledClock(1e6))
+    drives = DRIVE.build(cfg, ScaledClock(1e6))
     drive = drives[Axis.TRANSLATION]
     assert isinstance(drive, AzdKdDrive)
     await drive.open()
@@ -141,7 +142,7 @@ async def _fc17(baudrate: int, reply_delay_s: float, pairs: int) -> dict[str, An
     cfg = AzdKdSimConfig(
         sigma_mm=0.0, baudrate=baudrate, byte_timing=True, reply_delay_s=reply_delay_s
     )
-    drive = build_drives(cfg, ScaledClock(1e6))[Axis.TRANSLATION]
+    drive = DRIVE.build(cfg, ScaledClock(1e6))[Axis.TRANSLATION]
     assert isinstance(drive, AzdKdDrive)
     await drive.open()
     bus, dev, stats = drive.bus, drive.device_id, drive.stats

@@ -14,8 +14,8 @@ from pathlib import Path
 
 from firmware_shims.daemon.clock import make_clock
 from firmware_shims.daemon.logs import configure_logging
+from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
 from firmware_shims.drive.azd_kd.sim import SimLine, sim_axes
-from firmware_shims.drive.config import AzdKdSimConfig
 
 
 async def serve(args: argparse.Namespace) -> None:

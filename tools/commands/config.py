@@ -23,6 +23,7 @@ from firmware_shims.daemon.config import (
     load_config,
     parse_override,
 )
+from firmware_shims.registry import backends_of
 
 DAEMONS = ("slave", "master")
 #: sections only one daemon has: how `--daemon auto` tells the files apart
@@ -99,24 +100,9 @@ def _guess(daemon: str, path: Path | None, data: dict[str, Any]) -> str:
     return "slave"
 
 
-def boundaries(daemon: str, config: Any) -> list[tuple[str, str, bool]]:
-    """(boundary, backend, simulated) for every hardware boundary of this configuration."""
-    if daemon == "master":
-        from firmware_shims.motion.config import BACKENDS as MOTION
-
-        return [("motion", config.motion.backend, MOTION.is_simulated(config.motion.backend))]
-    from firmware_shims.clamp import BACKENDS as CLAMP
-    from firmware_shims.drive.config import BACKENDS as DRIVE
-    from firmware_shims.force import BACKENDS as FORCE
-
-    return [
-        (name, backend, reg.is_simulated(backend))
-        for name, reg, backend in (
-            ("drive", DRIVE, config.drive.backend),
-            ("clamp", CLAMP, config.clamp.backend),
-            ("force", FORCE, config.force.backend),
-        )
-    ]
+def _print_backends(config: BaseModel) -> None:
+    for c in backends_of(config):
+        print(f"  {c.section:<7} {c.backend:<13} {c.kind.value}")
 
 
 def _files_named(config: Any) -> list[tuple[str, str]]:
@@ -159,8 +145,7 @@ def _check(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         return _fail(args, exc)
     print(f"{args.file}: a valid {loaded.daemon} configuration")
-    for name, backend, simulated in boundaries(loaded.daemon, loaded.config):
-        print(f"  {name:<7} {backend:<13} {_kind(backend, simulated)}")
+    _print_backends(loaded.config)
     for key, value in _files_named(loaded.config):
         if not Path(value).is_file():
             print(f"  note: {key} = {value!r} does not exist on this machine")
@@ -233,13 +218,13 @@ def _show(args: argparse.Namespace) -> int:
     file_keys = _field_keys(loaded.config, loaded.file_data)
     set_keys = _field_keys(loaded.config, _nest(loaded.overrides))
     rows = [(k, v, _source(k, file_keys, set_keys)) for k, v in values.items()]
-    bounds = boundaries(loaded.daemon, loaded.config)
     if args.json:
         out = {
             "daemon": loaded.daemon,
             "file": str(path) if path else None,
             "backends": {
-                n: {"backend": b, "simulated": s, "kind": _kind(b, s)} for n, b, s in bounds
+                c.section: {"backend": c.backend, "simulated": c.simulated, "kind": c.kind.value}
+                for c in backends_of(loaded.config)
             },
             "settings": {k: {"value": v, "source": src} for k, v, src in rows},
         }
@@ -251,19 +236,12 @@ def _show(args: argparse.Namespace) -> int:
         + (f" with {len(set_keys)} --set override(s)" if set_keys else "")
     )
     print("backends:")
-    for name, backend, simulated in bounds:
-        print(f"  {name:<7} {backend:<13} {_kind(backend, simulated)}")
+    _print_backends(loaded.config)
     print("settings (source in brackets):")
     width = max(len(k) for k, _, _ in rows)
     for key, value, src in rows:
         print(f"  {key:<{width}} = {_toml(value)}  [{src}]")
     return 0
-
-
-def _kind(backend: str, simulated: bool) -> str:
-    if backend == "none":
-        return "absent (none)"
-    return "SIMULATED" if simulated else "real"
 
 
 def _toml(value: Any) -> str:

@@ -191,8 +191,8 @@ class _Target:
 
 def _target(args: argparse.Namespace) -> _Target:
     from firmware_shims.drive.azd_kd.bus import ModbusBus, PortLine
+    from firmware_shims.drive.azd_kd.config import AzdKdConfig, AzdKdSimConfig
     from firmware_shims.drive.azd_kd.drive import AzdKdDrive
-    from firmware_shims.drive.config import AzdKdConfig, AzdKdSimConfig
     from slave_daemon.config import SlaveConfig
 
     path = args.config or default_config_path("slave")
@@ -375,8 +375,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _sim(args: argparse.Namespace) -> int:
+    from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
     from firmware_shims.drive.azd_kd.sim import SimLine, sim_axes
-    from firmware_shims.drive.config import AzdKdSimConfig
 
     configure_logging("console", args.log_level)
     if not 0.0 <= args.reply_delay_ms <= 100.0:

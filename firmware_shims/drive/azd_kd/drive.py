@@ -19,20 +19,16 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import TYPE_CHECKING
 
 import structlog
-from pydantic import Field
 
 from firmware_shims.daemon.clock import Clock
 from firmware_shims.drive import Drive, DriveFault, DriveStats, FaultReason, MoveResult
 from firmware_shims.drive.azd_kd import registers as R
-from firmware_shims.drive.azd_kd.bus import SPIN_S, ModbusBus, PortLine, spin_until
-from firmware_shims.drive.azd_kd.units import AxisUnits, Trapezoid, current_permille
+from firmware_shims.drive.azd_kd.bus import SPIN_S, Line, ModbusBus, PortLine, spin_until
+from firmware_shims.drive.azd_kd.config import AzdKdAxisConfig, AzdKdBusConfig, AzdKdConfig
+from firmware_shims.drive.azd_kd.units import Trapezoid, current_permille
 from protocol.messages import Axis
-
-if TYPE_CHECKING:
-    from firmware_shims.drive.config import AzdKdBusConfig, AzdKdConfig
 
 log = structlog.get_logger("azd_kd.drive")
 
@@ -43,21 +39,6 @@ COARSE_S = 2e-3
 BROADCAST_STOP_SHARED_S = 0.05
 #: how long a ZHOME may take to show MOVE (or HOME-END, when already home) after its pulse
 HOME_START_S = 0.05
-
-
-class AzdKdAxisConfig(AxisUnits):
-    """One axis on the bus: its device id, mechanics (lead, steps, gear), rates and limits."""
-
-    device_id: int = Field(default=1, ge=1, le=247)
-    accel_mu_s2: float = Field(default=200.0, gt=0.0, le=1e6)
-    decel_mu_s2: float = Field(default=200.0, gt=0.0, le=1e6)
-    current_pct: float = Field(default=100.0, gt=0.0, le=100.0)
-    # per-step disagreement that faults: catches lost steps and slips, not the plant error that
-    # compensation is for (the default robot's sigma is 0.05 mm, tests run up to 0.5 mm)
-    tolerance_mu: float = Field(default=5.0, gt=0.0)
-    timeout_factor: float = Field(default=2.0, ge=1.0)  # move timeout = expected × factor
-    timeout_margin_s: float = Field(default=0.25, ge=0.0)  # ... + margin
-    poll_interval_s: float = Field(default=0.002, ge=0.0, le=1.0)
 
 
 class AzdKdDrive(Drive):
@@ -422,8 +403,20 @@ def _flags(state: dict[str, bool]) -> str:
     return " ".join(name.upper().replace("_", "-") for name, on in state.items() if on) or "none"
 
 
-def azd_kd_drives(config: AzdKdBusConfig, bus: ModbusBus, clock: Clock) -> dict[Axis, Drive]:
-    """Translation and rotation as two device ids on one bus."""
+def azd_kd_drives(
+    config: AzdKdBusConfig, line: Line, parity: str, clock: Clock
+) -> dict[Axis, Drive]:
+    """Translation and rotation as two device ids on one bus over `line`."""
+    bus = ModbusBus(
+        line,
+        baudrate=config.baudrate,
+        parity=parity,
+        stopbits=config.stopbits,
+        timeout_s=config.timeout_s,
+        read_retries=config.read_retries,
+        frame_gap_s=config.frame_gap_s,
+        broadcast_gap_s=config.broadcast_gap_s,
+    )
     return {
         Axis.TRANSLATION: AzdKdDrive(
             Axis.TRANSLATION, bus, config.translation, clock=clock, bits=config.bits
@@ -436,4 +429,4 @@ def azd_kd_drives(config: AzdKdBusConfig, bus: ModbusBus, clock: Clock) -> dict[
 
 def build_azd_kd_drives(config: AzdKdConfig, clock: Clock) -> dict[Axis, Drive]:
     """The "azd_kd" backend: the real drivers on an RS485 port."""
-    return azd_kd_drives(config, config.bus(PortLine(config.port), config.parity), clock)
+    return azd_kd_drives(config, PortLine(config.port), config.parity, clock)

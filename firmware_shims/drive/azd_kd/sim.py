@@ -25,7 +25,6 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import structlog
 from pymodbus import FramerType
@@ -38,17 +37,14 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from firmware_shims.daemon.clock import Clock
 from firmware_shims.drive import Drive
 from firmware_shims.drive.azd_kd import registers as R
+from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
 from firmware_shims.drive.azd_kd.drive import azd_kd_drives
 from firmware_shims.drive.azd_kd.units import AxisUnits, Deceleration, Trapezoid
 from firmware_shims.serial_line import char_time_s
 from firmware_shims.serial_line.rtu import RtuReceiver, silences_s
-from firmware_shims.serial_line.sim_pty import PtyPair, RelayPty, make_pty_pair
+from firmware_shims.serial_line.sim_pty import PtyPair, RelayPty, link_end, make_pty_pair
 from firmware_shims.world.plant import PlantSpec, baseline_plant
 from protocol.messages import Axis
-
-if TYPE_CHECKING:
-    from firmware_shims.drive.config import AzdKdSimConfig
-from firmware_shims.serial_line.sim_pty import link_end
 
 log = structlog.get_logger("azd_kd.sim")
 
@@ -727,4 +723,4 @@ def build_sim_azd_kd_drives(config: AzdKdSimConfig, clock: Clock) -> dict[Axis, 
         links=(config.link, None),
         reply_delay_s=config.reply_delay_s,
     )
-    return azd_kd_drives(config, config.bus(line, config.parity), clock)
+    return azd_kd_drives(config, line, config.parity, clock)
