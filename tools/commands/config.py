@@ -26,9 +26,6 @@ from firmware_shims.daemon.config import (
 from firmware_shims.registry import backends_of
 
 DAEMONS = ("slave", "master")
-#: sections only one daemon has: how `--daemon auto` tells the files apart
-_MASTER_ONLY = {"motion", "reconnect", "sample_rate_hz", "step_log", "run_id", "exit_when_done"}
-_SLAVE_ONLY = {"drive", "clamp", "force", "compensation", "max_monitors"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -95,7 +92,9 @@ def _guess(daemon: str, path: Path | None, data: dict[str, Any]) -> str:
         for name in DAEMONS:
             if name in path.name:
                 return name
-    if set(data) & _MASTER_ONLY and not set(data) & _SLAVE_ONLY:
+    # the sections only one daemon has tell the files apart
+    slave, master = (set(_model(name).model_fields) for name in DAEMONS)
+    if set(data) & (master - slave) and not set(data) & (slave - master):
         return "master"
     return "slave"
 
