@@ -9,7 +9,7 @@ section is a pydantic discriminated union of the config classes (a section annot
 only the chosen backend's module and calls its factory. Config classes live in light modules
 (pydantic only), so validating a configuration imports no hardware library and no simulation;
 a Pi configured with real hardware never imports a simulation, a laptop in loopback mode never
-imports spidev or gpiod. See docs/slave-hardware.md, "Backends", for adding one.
+imports spidev or gpiod. docs/backends.md: adding a backend, or a boundary.
 """
 
 from __future__ import annotations
@@ -70,7 +70,8 @@ class Backend:
 
 
 def _resolve(target: str) -> Any:
-    """ "pkg.module:Class.attr" → the object (the attribute path may be dotted)."""
+    """The object a "module:attribute" target names (the attribute may be dotted:
+    `Class.from_config`)."""
     module_name, _, path = target.partition(":")
     obj: Any = importlib.import_module(module_name)
     for part in path.split("."):

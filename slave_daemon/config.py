@@ -125,12 +125,15 @@ INTERLOCKS = ("clamp",)
 
 
 def _simulated_beside_real(chosen: Chosen, drive_backend: str) -> str:
-    def spelled(kind: Kind) -> str:
-        return " or ".join(f'backend = "{n}"' for n in chosen.registry.names(kind))
+    section, names = chosen.section, chosen.registry.names
 
-    s = chosen.section
+    def spelled(kind: Kind) -> str:
+        return " or ".join(f'backend = "{n}"' for n in names(kind))
+
+    fix = f"set [{section}] {spelled(Kind.REAL)} for the real {section}"
+    if names(Kind.ABSENT):
+        fix += f", or {spelled(Kind.ABSENT)} if this robot has no {section}"
     return (
-        f'{s}: backend "{chosen.backend}" is simulated but the drives are real '
-        f'(drive.backend = "{drive_backend}"); set [{s}] {spelled(Kind.REAL)} for the real {s}, '
-        f"or {spelled(Kind.ABSENT)} if this robot has no {s}"
+        f'{section}: backend "{chosen.backend}" is simulated but the drives are real '
+        f'(drive.backend = "{drive_backend}"); {fix}'
     )
