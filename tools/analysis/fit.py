@@ -22,6 +22,7 @@ from scipy import stats
 from scipy.optimize import minimize
 
 from firmware_shims.world.plant import (
+    LIBRARY_NAMES,
     NOISE_EFFECTS,
     PlantSpec,
     baseline_plant,
@@ -31,20 +32,8 @@ from firmware_shims.world.plant import (
 from tools.analysis.data import StepData, Units
 from tools.analysis.model import DataRanges, Model, start_grid
 
-CANDIDATES = (
-    "scale",
-    "drift",
-    "stiction",
-    "depth_friction",
-    "step_saturation",
-    "velocity_lag",
-    "quantisation",
-    "backlash",
-    "periodic",
-    "carry_over",
-    "ar1",
-    "spread",
-)
+#: the library's effects, in the order the plant defines them (its candidate order)
+CANDIDATES = LIBRARY_NAMES
 Z_CRIT = 3.0  # paired z of the held-out gain over units needed to add (or keep) an effect
 MIN_GAIN_NATS = 4.0  # and at least this much total held-out log-likelihood
 SCREEN_NATS = 2.0  # an effect that does not gain this much in-sample cannot gain held-out
@@ -258,8 +247,7 @@ def fit_new(
     else:
         resid = data.d_mm - data.u_mm
     params.setdefault("noise", noise_start(resid, data.moving))
-    effs = current.model.fast_effects(current.x) if current else []
-    grid = [dict(g) for g in start_grid(new, data, model.ranges, resid, effs)] if new else [{}]
+    grid = [dict(g) for g in start_grid(new, data, model.ranges, resid)] if new else [{}]
     starts = []
     for g in grid:
         p = {k: dict(v) for k, v in params.items()}

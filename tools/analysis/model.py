@@ -16,49 +16,40 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from types import SimpleNamespace
 
 import numpy as np
 from scipy.special import gammaln
 
 from firmware_shims.world.plant import (
+    AR1,
     EFFECT_ORDER,
+    EFFECT_TYPES,
     NOISE_EFFECTS,
+    Periodic,
+    PlantEffect,
     PlantSpec,
+    Quantisation,
+    Spread,
+    Stage,
     deterministic_responses,
     make_effect,
 )
-from firmware_shims.world.plant.vector import quantise
+from firmware_shims.world.plant.effects import Params, in_slot, quantise
 from tools.analysis.data import StepData
 
 DF_BOUNDS = (2.05, 300.0)
 #: fraction of the gap a chain's first move loses, integrated over (uniform prior)
 PLAY_NODES = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)
-#: parameters whose lower bound 0 means "this part of the effect is absent" (not a bound hit)
-#: (an effect whose strength sits there is absent, never "at a bound")
-NATURAL_ZERO = {
-    ("spread", "step_ratio"),
-    ("spread", "speed_s"),
-    ("stiction", "loss_mm"),
-    ("backlash", "gap_mm"),
-    ("depth_friction", "loss_mm_per_mm"),
-    ("step_saturation", "slope"),
-    ("velocity_lag", "slope_s"),
-    ("carry_over", "fraction"),
-    ("quantisation", "step_mm"),  # the drive's own step: a grid no coarser than the drive
-}
-#: the finest step grid searched: one step of the drive (AZD-KD, 0.006 mm per step)
-DRIVE_STEP_MM = 0.006
-#: an entry point of depth friction is searched this many spans before the first position
-ENTRY_BEFORE_SPANS = 2.0
 #: the finest grid looked for by its rounding sawtooth, in noise levels (finer is noise)
 GRID_SIGMAS = 1.5
 #: a cyclic lead error's period is searched up to this many times the observed span of
 #: positions: a partial cycle over the stroke is identifiable from its curvature (a lead error
 #: growing along the stroke); beyond, it is a polynomial the span cannot tell from a longer one
 PERIOD_SPAN_FACTOR = 4.0
-#: the plant file's largest period (`Periodic.period_mm`)
-PERIOD_MAX_MM = 1000.0
+#: the plant file's largest period (`Periodic.period_mm`'s bound)
+PERIOD_MAX_MM = float(
+    next(m.le for m in Periodic.model_fields["period_mm"].metadata if hasattr(m, "le"))
+)
 
 
 @dataclass(frozen=True)
@@ -113,53 +104,8 @@ class DataRanges:
 
 
 def param_defs(name: str, rng: DataRanges) -> list[ParamDef]:
-    u_hi, v_hi = max(rng.u_hi, 1e-3), max(rng.v_hi, 1e-3)
-    s0 = rng.sigma0
-    table: dict[str, list[tuple[str, float, float, float]]] = {
-        "scale": [("ratio", -0.5, 0.5, 0.01)],
-        "drift": [("ratio_per_m", -0.5 / rng.travel_m, 0.5 / rng.travel_m, 0.01 / rng.travel_m)],
-        "stiction": [("loss_mm", 0.0, u_hi, max(0.02, 0.05 * u_hi))],
-        "depth_friction": [
-            # the catheter may already be inside when the log begins: entry before the data
-            (
-                "entry_mm",
-                rng.x_lo - ENTRY_BEFORE_SPANS * rng.x_span,
-                rng.x_hi,
-                max(0.5, 0.02 * rng.x_span),
-            ),
-            ("loss_mm_per_mm", 0.0, u_hi / rng.x_span, 0.05 * u_hi / rng.x_span),
-        ],
-        "step_saturation": [
-            ("knee_mm", rng.u_lo, rng.u_hi, max(0.1, 0.1 * u_hi)),
-            ("slope", 0.0, 1.0, 0.05),
-        ],
-        "velocity_lag": [
-            ("knee_mm_s", rng.v_lo, rng.v_hi, max(0.5, 0.1 * v_hi)),
-            ("slope_s", 0.0, 2.0 * u_hi / v_hi, 0.2 * u_hi / v_hi / 10),
-        ],
-        "quantisation": [
-            ("step_mm", DRIVE_STEP_MM, u_hi, 0.01),
-            ("phase_mm", -1e3, 1e3, 0.01),
-        ],
-        "backlash": [("gap_mm", 0.0, 2.0 * u_hi, max(0.02, 0.05 * u_hi))],
-        "periodic": [
-            ("amplitude_mm", -2.0 * u_hi, 2.0 * u_hi, max(0.01, 0.02 * u_hi)),
-            ("period_mm", 0.5, max(1.0, rng.period_hi_mm), 0.5),
-            ("phase_rad", -4.0 * np.pi, 4.0 * np.pi, 0.3),
-        ],
-        "carry_over": [("fraction", 0.0, 0.9, 0.02)],
-        "ar1": [("phi", -0.95, 0.95, 0.05)],
-        "spread": [
-            (
-                "step_ratio",
-                0.0,
-                min(1.0, 20.0 * s0 / max(rng.u_lo, 1e-3)),
-                max(1e-4, 0.1 * s0 / u_hi),
-            ),
-            ("speed_s", 0.0, min(1.0, 20.0 * s0 / max(rng.v_lo, 1e-3)), max(1e-5, 0.1 * s0 / v_hi)),
-        ],
-    }
-    return [ParamDef(name, n, lo, hi, s) for n, lo, hi, s in table[name]]
+    """The search of each parameter of effect `name` (its class's hints) for data `rng`."""
+    return [ParamDef(name, n, *lhs) for n, lhs in EFFECT_TYPES[name].search(rng).items()]
 
 
 def student_t_nll(eta: np.ndarray, sigma: np.ndarray | float, df: float) -> np.ndarray:
@@ -220,13 +166,14 @@ def nll_terms(
     effects: list, sigma_mm: float, df: float | None, data: StepData, gaussian: bool = False
 ) -> Terms:
     """The likelihood of a plant (typed or fast effects) on the whole log."""
-    by = {e.name: e for e in effects}
     physics = [e for e in effects if e.name not in NOISE_EFFECTS]
-    lost = PLAY_NODES if "backlash" in by and by["backlash"].gap_mm > 0 else (0.0,)
+    play = in_slot(effects, Stage.PLAY)
+    lost = PLAY_NODES if play is not None and play.active else (0.0,)
     dets = deterministic_responses(
         data.u_mm, data.v_mm_s, data.start_mm, physics, data.layout, data.carried, lost
     )
-    phi = float(by["ar1"].phi) if "ar1" in by else 0.0
+    ar = next((e for e in effects if isinstance(e, AR1)), None)
+    phi = float(ar.phi) if ar is not None else 0.0
     prev = data.prev
 
     def innov(det: np.ndarray) -> np.ndarray:
@@ -236,11 +183,9 @@ def nll_terms(
         return r
 
     sig: np.ndarray | float = max(sigma_mm, 1e-12)  # a scalar unless the noise has a spread
-    if "spread" in by:
-        sp = by["spread"]
-        sig = np.maximum(
-            sig + sp.step_ratio * np.abs(data.u_mm) + sp.speed_s * np.abs(data.v_mm_s), 1e-12
-        )
+    sp = next((e for e in effects if isinstance(e, Spread)), None)
+    if sp is not None:
+        sig = np.maximum(sp.scale_mm(sig, data.u_mm, data.v_mm_s), 1e-12)
 
     def nll(eta: np.ndarray, s: np.ndarray | float) -> np.ndarray:
         if gaussian or df is None:
@@ -325,10 +270,10 @@ class Model:
     def join(self, params: dict[str, dict[str, float]]) -> np.ndarray:
         return np.array([params[p.effect][p.name] for p in self.defs])
 
-    def fast_effects(self, x: np.ndarray) -> list[SimpleNamespace]:
-        """Attribute bags for the plant's vector functions (no validation: inner loop)."""
+    def fast_effects(self, x: np.ndarray) -> list[PlantEffect]:
+        """The effects for the plant's vector functions (no validation: inner loop)."""
         parts = self.split(x)
-        return [SimpleNamespace(name=n, **parts[n]) for n in self.names]
+        return [EFFECT_TYPES[n].fast(parts[n]) for n in self.names]
 
     def plant(self, x: np.ndarray, description: str = "") -> PlantSpec:
         parts = self.split(x)
@@ -362,19 +307,20 @@ class Model:
 
         Judged in the estimate's own units: a parameter is at a bound when the bound lies
         within two standard errors of it (from the likelihood's curvature along it), never by
-        a fraction of a wide range. A strength at its physical zero (`NATURAL_ZERO`) means the
-        effect is absent, not a bound hit; phases are circular and never at a bound. Without
+        a fraction of a wide range. A strength at its physical zero (its class's
+        `natural_zero`) means the effect is absent, not a bound hit; circular parameters
+        (phases) are never at a bound. Without
         `data` only an estimate exactly at a bound is reported."""
         out = []
         f0: float | None = None
         for i, p in enumerate(self.defs):
-            if p.effect == "noise" or p.name in ("phase_rad", "phase_mm"):
+            if p.effect == "noise" or p.name in EFFECT_TYPES[p.effect].circular:
                 continue
             if names is not None and p.effect not in names:
                 continue
             v = float(x[i])
             cands = [(p.hi, v - p.hi)]
-            if (p.effect, p.name) not in NATURAL_ZERO:
+            if p.name not in EFFECT_TYPES[p.effect].natural_zero:
                 cands.append((p.lo, v - p.lo))
             b, dist = min(cands, key=lambda c: abs(c[1]))
             d = abs(dist)
@@ -478,7 +424,7 @@ def grid_scan(
     if idx.size > max_steps:
         idx = idx[np.linspace(0, idx.size - 1, max_steps).astype(np.int64)]
     d = data.u_mm[idx] + resid[idx]  # the grid's step: the current model's losses put back
-    lo, hi = param_defs("quantisation", ranges)[0].lo, max(ranges.u_hi, 1e-3)
+    lo, hi = Quantisation.search(ranges)["step_mm"][0], max(ranges.u_hi, 1e-3)
     pitches = np.geomspace(lo, max(hi, 1.01 * lo), int(np.ceil(np.log(hi / lo) / 0.002)) + 2)
     comb = np.concatenate(
         [
@@ -525,102 +471,64 @@ def grid_scan(
     return out
 
 
-def _ls(a: np.ndarray, r: np.ndarray) -> float:
-    den = float(a @ a)
-    return float(a @ r) / den if den > 0 else 0.0
+@dataclass
+class LogProbe:
+    """A log and the current model's residual, as a starting point reads them (the plant's
+    `Probe`: the analysis's algorithms the effect classes call)."""
+
+    data: StepData
+    ranges: DataRanges
+    resid: np.ndarray
+
+    @property
+    def u_mm(self) -> np.ndarray:
+        return self.data.u_mm
+
+    @property
+    def v_mm_s(self) -> np.ndarray:
+        return self.data.v_mm_s
+
+    @property
+    def x_before_mm(self) -> np.ndarray:
+        return self.data.x_before_mm
+
+    @property
+    def travel_mm(self) -> np.ndarray:
+        return self.data.travel_mm
+
+    @property
+    def moving(self) -> np.ndarray:
+        return self.data.moving
+
+    @property
+    def prev(self) -> np.ndarray:
+        return self.data.prev
+
+    def least_squares(self, regressor: np.ndarray) -> float:
+        m = self.data.moving
+        a, r = regressor[m], self.resid[m]
+        den = float(a @ a)
+        return float(a @ r) / den if den > 0 else 0.0
+
+    def periodogram(self, longest_mm: float | None) -> tuple[float, float, float]:
+        amp, per, ph, _, _ = periodogram_start(
+            self.resid, self.data, self.ranges, longest_mm=longest_mm
+        )
+        return amp, per, ph
+
+    def grid_scan(self) -> list[Params]:
+        return grid_scan(self.resid, self.data, self.ranges)
 
 
-def start_grid(
-    name: str, data: StepData, ranges: DataRanges, resid: np.ndarray, current: list | None = None
-) -> list[dict[str, float]]:
-    """Starting points for a new effect: a coarse grid over its nonlinear parameters
-    (`current`: the current model's effects, where a start depends on them), and the effect
-    switched off, so that a candidate never fits worse than the model without it."""
-    return [*_start_grid(name, data, ranges, resid, current), neutral(name, data, ranges)]
+def start_grid(name: str, data: StepData, ranges: DataRanges, resid: np.ndarray) -> list[Params]:
+    """Starting points for a new effect: its class's starts (a coarse grid over its nonlinear
+    parameters, or estimates from the residual), and the effect switched off, so that a
+    candidate never fits worse than the model without it."""
+    cls = EFFECT_TYPES[name]
+    return [*cls.starts(LogProbe(data, ranges, resid)), neutral(name, data, ranges)]
 
 
-def neutral(name: str, data: StepData, ranges: DataRanges) -> dict[str, float]:
+def neutral(name: str, data: StepData, ranges: DataRanges) -> Params:
     """Parameters at which the effect does nothing (or, for a grid, nothing measurable)."""
-    table = {
-        "scale": {"ratio": 0.0},
-        "drift": {"ratio_per_m": 0.0},
-        "stiction": {"loss_mm": 0.0},
-        "depth_friction": {"entry_mm": 0.5 * (ranges.x_lo + ranges.x_hi), "loss_mm_per_mm": 0.0},
-        "step_saturation": {"knee_mm": ranges.u_hi, "slope": 0.0},
-        "velocity_lag": {"knee_mm_s": ranges.v_hi, "slope_s": 0.0},
-        "quantisation": {"step_mm": param_defs(name, ranges)[0].lo, "phase_mm": 0.0},
-        "backlash": {"gap_mm": 0.0},
-        "periodic": {"amplitude_mm": 0.0, "period_mm": min(10.0, ranges.x_span), "phase_rad": 0.0},
-        "carry_over": {"fraction": 0.0},
-        "ar1": {"phi": 0.0},
-        "spread": {"step_ratio": 0.0, "speed_s": 0.0},
-    }
-    return table[name]
-
-
-def _start_grid(
-    name: str, data: StepData, ranges: DataRanges, resid: np.ndarray, current: list | None
-) -> list[dict[str, float]]:
-    m = data.moving
-    au = np.abs(data.u_mm[m])
-    av = np.abs(data.v_mm_s[m])
-    s = np.sign(data.u_mm)
-    if name == "scale":
-        return [{"ratio": r} for r in (-0.05, 0.0, 0.05)]
-    if name == "drift":
-        a = (data.u_mm * data.travel_mm * 1e-3)[m]
-        b = _ls(a, resid[m])
-        return [{"ratio_per_m": b}, {"ratio_per_m": 0.0}]
-    if name == "stiction":
-        return [{"loss_mm": x} for x in (0.01, 0.05, 0.2, 0.5) if x < ranges.u_hi]
-    if name == "depth_friction":
-        out = []
-        for q in (-1.5, -0.6, -0.2, 0.02, 0.2, 0.4, 0.6, 0.8):  # entries before the data too
-            e = ranges.x_lo + q * ranges.x_span
-            a = (-s * np.maximum(0.0, data.x_before_mm - e))[m]
-            out.append({"entry_mm": e, "loss_mm_per_mm": max(0.0, _ls(a, resid[m]))})
-        return out
-    if name == "backlash":
-        return [{"gap_mm": g * max(ranges.u_hi, 1e-3)} for g in (0.01, 0.03, 0.08, 0.2, 0.5)]
-    if name == "step_saturation":
-        return [
-            {"knee_mm": float(np.quantile(au, q)), "slope": sl}
-            for q in (0.1, 0.3, 0.5, 0.7, 0.9)
-            for sl in (0.05, 0.2, 0.5)
-        ]
-    if name == "velocity_lag":
-        return [
-            {"knee_mm_s": float(np.quantile(av, q)), "slope_s": sl * ranges.u_hi / ranges.v_hi}
-            for q in (0.1, 0.3, 0.5, 0.7, 0.9)
-            for sl in (0.02, 0.1, 0.3)
-        ]
-    if name == "quantisation":
-        return grid_scan(resid, data, ranges)
-    if name == "periodic":
-        # the best cycle within the span and the best partial cycle over it: the fit keeps
-        # whichever start has the higher likelihood
-        out = []
-        for longest in (None, ranges.period_hi_mm):
-            amp, per, ph, _, _ = periodogram_start(resid, data, ranges, longest_mm=longest)
-            out.append({"amplitude_mm": amp, "period_mm": per, "phase_rad": ph})
-        return out
-    if name == "carry_over":
-        p = data.prev
-        up = np.where(p >= 0, data.u_mm[np.maximum(p, 0)], 0.0)
-        c = _ls((up - data.u_mm)[m], resid[m])
-        return [{"fraction": float(np.clip(c, 0.0, 0.8))}, {"fraction": 0.05}]
-    if name == "ar1":
-        prev = data.prev
-        ok = prev >= 0
-        rho = float(np.corrcoef(resid[ok], resid[prev[ok]])[0, 1]) if ok.sum() > 3 else 0.0
-        return [{"phi": float(np.clip(rho, -0.9, 0.9))}, {"phi": 0.0}]
-    if name == "spread":
-        s0 = ranges.sigma0
-        return [
-            {
-                "step_ratio": a * s0 / max(ranges.u_hi, 1e-3),
-                "speed_s": b * s0 / max(ranges.v_hi, 1e-3),
-            }
-            for a, b in ((0.5, 0.0), (0.0, 0.5), (2.0, 0.0), (0.0, 2.0), (1.0, 1.0))
-        ]
+    return EFFECT_TYPES[name].neutral(ranges)
     raise ValueError(name)

@@ -8,10 +8,11 @@ paper's in-silico model (Equation 5): `det = u`, `e ~ N(0, sigma^2)`.
 `PlantSpec` is the plant *file* (JSON); `PlantSimulator` is the stateful per-run simulator the
 drives use; `deterministic_response` (vector.py) is the same physics for whole logs at once;
 `generate_steplog` (generate.py) writes synthetic step logs for tests and benchmarks. Effects
-compose in `EFFECT_ORDER`: the drive's step grid (quantisation) on the commanded position, then
-scale, drift, stiction, depth_friction, step_saturation, velocity_lag on the resulting step,
-then backlash on the cumulative position, then periodic, then carry-over into the next step;
-ar1 and spread shape the error.
+compose in `EFFECT_ORDER` (each effect's class, effects.py, says where it acts): the drive's
+step grid (quantisation) on the commanded position, then scale, drift, stiction,
+depth_friction, step_saturation, velocity_lag on the resulting step, then backlash on the
+cumulative position, then periodic, then carry-over into the next step; ar1 and spread shape
+the error.
 Noise: `sigma_mm` is the scale of the innovation η (its standard deviation when Gaussian);
 `noise_df` set makes η Student-t with that many degrees of freedom (heavy tails); `spread`
 makes the scale grow with step size and speed.
@@ -23,7 +24,7 @@ import json
 import os
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -32,21 +33,25 @@ from firmware_shims.world.plant.effects import (
     AR1,
     EFFECT_ORDER,
     EFFECT_TYPES,
+    LIBRARY_NAMES,
     NOISE_EFFECTS,
     PARAM_NAMES,
-    PER_STEP,
     Backlash,
     CarryOver,
     DepthFriction,
     Drift,
     Effect,
     Periodic,
+    PlantEffect,
     Quantisation,
     Scale,
     Spread,
+    Stage,
     StepSaturation,
     Stiction,
     VelocityLag,
+    at_stage,
+    in_slot,
     make_effect,
     sort_effects,
 )
@@ -56,13 +61,15 @@ from firmware_shims.world.plant.vector import (
     deterministic_response,
     deterministic_responses,
     per_step,
-    quantise,
 )
+
+E = TypeVar("E", bound=PlantEffect)
 
 __all__ = [
     "AR1",
     "EFFECT_ORDER",
     "EFFECT_TYPES",
+    "LIBRARY_NAMES",
     "NOISE_EFFECTS",
     "PARAM_NAMES",
     "Backlash",
@@ -72,12 +79,14 @@ __all__ = [
     "Drift",
     "Effect",
     "Periodic",
+    "PlantEffect",
     "PlantSimulator",
     "PlantSpec",
     "Quantisation",
     "RunLayout",
     "Scale",
     "Spread",
+    "Stage",
     "StepSaturation",
     "Stiction",
     "VelocityLag",
@@ -125,9 +134,13 @@ class PlantSpec(BaseModel):
     def effect(self, name: str) -> Any | None:
         return next((e for e in self.effects if e.name == name), None)
 
+    def effect_of(self, kind: type[E]) -> E | None:
+        """The plant's effect of class `kind`, if it has one."""
+        return next((e for e in self.effects if isinstance(e, kind)), None)
+
     @property
     def phi(self) -> float:
-        ar = self.effect("ar1")
+        ar = self.effect_of(AR1)
         return float(ar.phi) if ar is not None else 0.0
 
     def simulator(self, seed: int | None = None, *, noise: bool = True) -> PlantSimulator:
@@ -145,10 +158,8 @@ class PlantSpec(BaseModel):
 
 def noise_scale(spec: PlantSpec, u_mm: Any, v_mm_s: Any) -> Any:
     """Scale of each step's innovation: `sigma_mm`, grown with |u| and |v| by `spread`."""
-    sp = spec.effect("spread")
-    if sp is None:
-        return spec.sigma_mm
-    return spec.sigma_mm + sp.step_ratio * np.abs(u_mm) + sp.speed_s * np.abs(v_mm_s)
+    sp = spec.effect_of(Spread)
+    return spec.sigma_mm if sp is None else sp.scale_mm(spec.sigma_mm, u_mm, v_mm_s)
 
 
 def sample_innovations(
@@ -175,12 +186,12 @@ class PlantSimulator:
         self.spec = spec
         self.noise = noise
         self.rng = np.random.default_rng(seed)
-        self._steps = [e for e in spec.effects if e.name in PER_STEP]
-        self._backlash = spec.effect("backlash")
-        self._periodic = spec.effect("periodic")
-        self._grid = spec.effect("quantisation")
-        carry = spec.effect("carry_over")
-        self._carry = float(carry.fraction) if carry is not None else 0.0
+        self._steps = at_stage(spec.effects, Stage.STEP)
+        self._backlash: Backlash | None = in_slot(spec.effects, Stage.PLAY)
+        self._periodic: Periodic | None = in_slot(spec.effects, Stage.MAP)
+        self._grid: Quantisation | None = in_slot(spec.effects, Stage.GRID)
+        carry: CarryOver | None = in_slot(spec.effects, Stage.CARRY)
+        self._carry = carry if carry is not None and carry.fraction else None
         self._phi = spec.phi
         self.travel_mm = 0.0  # session travel Σ|u| (drift)
         self.reset(0.0)
@@ -204,14 +215,10 @@ class PlantSimulator:
         self._pending = 0.0  # motion of the last step still to land (carry-over)
 
     def _q(self, y: np.ndarray) -> np.ndarray:
-        g = self._grid
-        return y if g is None else quantise(y, g.step_mm, g.phase_mm)
+        return y if self._grid is None else self._grid.grid_mm(y)
 
     def _s(self, x: np.ndarray) -> np.ndarray:
-        p = self._periodic
-        if p is None:
-            return x
-        return x + p.amplitude_mm * np.sin(2.0 * np.pi * x / p.period_mm + p.phase_rad)
+        return x if self._periodic is None else self._periodic.map_mm(x)
 
     def _absorb_rewrite(self) -> None:
         """A change of `command_mm` made from outside (an interrupted move) shifts the state."""
@@ -236,12 +243,11 @@ class PlantSimulator:
         y0 = np.full_like(u, self._y)
         bl = self._backlash
         z1: np.ndarray | None = None
-        if bl is not None and bl.gap_mm > 0:
-            h = 0.5 * bl.gap_mm
+        if bl is not None and bl.active:
             # engaged in this move's direction when not engaged yet
-            z0 = y0 - np.copysign(h, u) if self._z is None else np.full_like(u, self._z)
+            z0 = bl.engaged_mm(y0, u) if self._z is None else np.full_like(u, self._z)
             y1 = y0 + du
-            z1 = np.clip(z0, y1 - h, y1 + h)
+            z1 = bl.follow_mm(z0, y1)
             det = self._s(z1) - self._s(z0)
         else:
             y1 = y0 + du
@@ -254,8 +260,8 @@ class PlantSimulator:
         self._absorb_rewrite()
         u = np.asarray(u_mm, dtype=float)
         det = self._trial(u, np.copysign(abs(v_mm_s), u))[0]
-        if self._carry:
-            det = (1.0 - self._carry) * det + self._pending
+        if self._carry is not None:
+            det = self._carry.landed_mm(det, self._pending)
         return np.where(u != 0, det, 0.0)
 
     def step(self, u_mm: float, v_mm_s: float) -> float:
@@ -266,8 +272,11 @@ class PlantSimulator:
             return 0.0
         det_a, y1, z1 = self._trial(np.array([u_mm]), np.array([v_mm_s]))
         det = float(det_a[0])
-        if self._carry:
-            det, self._pending = (1.0 - self._carry) * det + self._pending, self._carry * det
+        if self._carry is not None:
+            det, self._pending = (
+                self._carry.landed_mm(det, self._pending),
+                self._carry.pending_mm(det),
+            )
         self._y = float(y1[0])
         if z1 is not None:
             self._z = float(z1[0])

@@ -18,7 +18,13 @@ from functools import cached_property
 
 import numpy as np
 
-from firmware_shims.world.plant.effects import PER_STEP
+from firmware_shims.world.plant.effects import (
+    PlantEffect,
+    Stage,
+    StepInputs,
+    at_stage,
+    in_slot,
+)
 
 
 @dataclass(frozen=True)
@@ -93,40 +99,20 @@ class RunLayout:
 def per_step(
     u_mm: np.ndarray,
     v_mm_s: np.ndarray,
-    effects: Sequence,
+    effects: Sequence[PlantEffect],
     x_mm: np.ndarray | None = None,
     travel_mm: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The per-step effects applied to `u`, in the order given (the plant's canonical order).
+    """The per-step effects among `effects` applied to `u`, in the plant's canonical order.
 
-    `x_mm` is the commanded position before each step (depth friction), `travel_mm` the
-    session's travel before it (drift); both default to 0."""
+    `x_mm` is the commanded position before each step, `travel_mm` the session's travel
+    before it (the effects that use them say so); both default to 0."""
     det = np.asarray(u_mm, dtype=float)
     s = np.sign(det)
-    for e in effects:
-        if e.name == "scale":
-            det = (1.0 + e.ratio) * det
-        elif e.name == "drift":
-            t = np.zeros_like(det) if travel_mm is None else travel_mm
-            det = (1.0 + e.ratio_per_m * 1e-3 * t) * det
-        elif e.name == "stiction":
-            det = s * np.maximum(0.0, np.abs(det) - e.loss_mm)
-        elif e.name == "depth_friction":
-            x = np.zeros_like(det) if x_mm is None else x_mm
-            loss = e.loss_mm_per_mm * np.maximum(0.0, x - e.entry_mm)
-            det = s * np.maximum(0.0, np.abs(det) - loss)
-        elif e.name == "step_saturation":
-            a = np.abs(det)
-            det = s * (a - e.slope * np.maximum(0.0, a - e.knee_mm))
-        elif e.name == "velocity_lag":
-            lag = e.slope_s * np.maximum(0.0, np.abs(v_mm_s) - e.knee_mm_s)
-            det = s * np.maximum(0.0, np.abs(det) - lag)
+    inp = StepInputs(np.asarray(v_mm_s), x_mm, travel_mm)
+    for e in at_stage(effects, Stage.STEP):
+        det = e.apply(det, s, inp)
     return det
-
-
-def quantise(y_mm: np.ndarray | float, step_mm: float, phase_mm: float) -> np.ndarray:
-    """The motor's step grid: the nearest grid point `phase_mm + k·step_mm`."""
-    return phase_mm + step_mm * np.round((np.asarray(y_mm) - phase_mm) / step_mm)
 
 
 def play_operator(
@@ -235,7 +221,7 @@ def deterministic_responses(
     u_mm: np.ndarray,
     v_mm_s: np.ndarray,
     start_mm: np.ndarray,
-    effects: Sequence,
+    effects: Sequence[PlantEffect],
     layout: RunLayout,
     carried: np.ndarray | None = None,
     play_lost: Sequence[float] = (0.0,),
@@ -247,52 +233,46 @@ def deterministic_responses(
     gap a chain's first move loses (0: engaged in its first direction, the simulators'
     convention after a reset). Noise effects (ar1, spread) are ignored here."""
     u = np.asarray(u_mm, dtype=float)
-    by = {e.name: e for e in effects}
     ch = Chains.of(layout, carried)
     cl = ch.layout
     cstart = np.asarray(start_mm, dtype=float)[ch.start_run]
-    steps = [by[n] for n in PER_STEP if n in by]
-    grid = by.get("quantisation")
-    need_x = "depth_friction" in by or grid is not None
+    steps = at_stage(effects, Stage.STEP)
+    grid = in_slot(effects, Stage.GRID)
+    need_x = grid is not None or any(e.uses_position for e in steps)
     x_after = cstart[cl.run_of] + cl.cumsum(u) if need_x else None
     x_before = cl.before(x_after, cstart) if x_after is not None else None
     u_in = u
     if grid is not None:  # the drive moves between grid points of the commanded position
         assert x_after is not None and x_before is not None
-        u_in = quantise(x_after, grid.step_mm, grid.phase_mm) - quantise(
-            x_before, grid.step_mm, grid.phase_mm
-        )
-    travel = session_travel(u) if "drift" in by else None
+        u_in = grid.grid_mm(x_after) - grid.grid_mm(x_before)
+    travel = session_travel(u) if any(e.uses_travel for e in steps) else None
     det = per_step(u_in, np.asarray(v_mm_s, dtype=float), steps, x_before, travel)
     moving = u != 0
-    if not ({"backlash", "periodic", "carry_over"} & set(by)):
+    play = in_slot(effects, Stage.PLAY)
+    periodic = in_slot(effects, Stage.MAP)
+    carry = in_slot(effects, Stage.CARRY)
+    if play is None and periodic is None and carry is None:
         return [np.where(moving, det, 0.0)] * len(play_lost)
     y_after = cstart[cl.run_of] + cl.cumsum(det)
     y0 = cstart
-    periodic = by.get("periodic")
-    carry = by.get("carry_over")
     prev = prev_moving(moving, cl) if carry is not None else None
 
     def finish(z_after: np.ndarray, z_before: np.ndarray, mov: np.ndarray = moving) -> np.ndarray:
-        d = z_after - z_before
-        if periodic is not None:
-            w = 2.0 * np.pi / periodic.period_mm
-            d = d + periodic.amplitude_mm * (
-                np.sin(w * z_after + periodic.phase_rad) - np.sin(w * z_before + periodic.phase_rad)
-            )
+        d = z_after - z_before if periodic is None else periodic.moved_mm(z_after, z_before)
         return np.where(mov, d, 0.0)
 
     def carried_over(d: np.ndarray) -> np.ndarray:
         if carry is None:
             return d
         assert prev is not None
-        c = carry.fraction
-        return np.where(moving, (1.0 - c) * d + c * np.where(prev >= 0, d[prev], 0.0), 0.0)
+        return np.where(
+            moving, carry.landed_mm(d, carry.pending_mm(np.where(prev >= 0, d[prev], 0.0))), 0.0
+        )
 
-    if "backlash" not in by or by["backlash"].gap_mm <= 0:
+    if play is None or not play.active:
         d = carried_over(finish(y_after, cl.before(y_after, y0)))
         return [d] * len(play_lost)
-    gap = by["backlash"].gap_mm
+    gap = play.gap_mm
     h = 0.5 * gap
     s = first_direction(u, cl)
     lost = np.asarray(play_lost, dtype=float)
@@ -332,7 +312,7 @@ def deterministic_response(
     u_mm: np.ndarray,
     v_mm_s: np.ndarray,
     start_mm: np.ndarray,
-    effects: Sequence,
+    effects: Sequence[PlantEffect],
     layout: RunLayout,
     carried: np.ndarray | None = None,
 ) -> np.ndarray:
