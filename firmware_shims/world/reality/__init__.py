@@ -6,98 +6,177 @@ passes the section through unread. `WorldSimulator` wraps the library's `PlantSi
 the same interface, so both simulated drives (`SimDrive`, the register-level AZD-KD simulator)
 run it through `PlantSpec.simulator` — one implementation.
 
-Per step, in this order (machine units: mm, mm/s, s; `u` the step the drive executes, `v` its
-signed speed, `T = |u|/|v|` its duration):
-
-    speed_limit      the drive caps its speed at `max_mm_s`; a step has `T + dwell_s` to
-                     finish, so it covers min(|u|, max_mm_s·(T + dwell_s)) and the rest lands
-                     in the next step
-    direction_lead   the lead differs by direction: u·(1 + forward_ratio) forward,
-                     u·(1 + backward_ratio) back
-    warmup_drift     a screw warming up, then settling: u·(1 + ratio·(1 − exp(−s/length_m))),
-                     `s` the distance travelled in the session (m)
-    accel_slip       the step loses loss_mm_per_mm_s2·max(0, |a| − knee_mm_s2) (at most |u|),
-                     a = (|v| − |v_prev|)/T the acceleration from the previous step's speed
-                     (from rest at a run's start)
-    missed_steps     with probability `probability` a step loses `loss_mm` (the motor slipped
-                     a few steps; random, so part of the noise an oracle cannot know)
-
-then the library's effects on the result, then
-
-    dahl_hysteresis  smooth hysteresis on the output (Dahl): the carriage lags the drive
-                     train by h, which approaches ±width_mm with each mm moved, exponentially
-                     over length_mm: h ← s·W + (h − s·W)·exp(−|d|/L), d ← d − Δh
+Each kind is one class in the library's shape (`PhysicalEffect`: definition, bounded
+parameters, its place in the order, its simulation) but without fit hints: nothing fits it.
+Per step, in `KINDS` order (machine units: mm, mm/s, s; `u` the step the drive executes, `v`
+its signed speed, `T = |u|/|v|` its duration): the timing stage, the per-step stage, the
+random stage, then the library's effects on the result, then the output stage.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import Field, TypeAdapter, ValidationError
 
 from firmware_shims.world.plant import PlantSimulator, PlantSpec
+from firmware_shims.world.plant.effects import PhysicalEffect
 
 
-class _World(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+class WorldStage(IntEnum):
+    """Where a world-only effect acts, around the library's physics."""
+
+    TIMING = 0  # what of the step the drive gets done in its time (the rest lands next)
+    STEP = 1  # on the step the drive executes, before the library's effects
+    RANDOM = 2  # random losses (noise to any predictor)
+    OUTPUT = 3  # on the carriage's motion, after the library's effects
 
 
-class SpeedLimit(_World):
+@dataclass(frozen=True)
+class WorldStep:
+    """What a per-step world effect reads: the signed speed, the step's duration (s), the
+    session's travel before it (mm) and the previous step's speed (mm/s, 0 from rest)."""
+
+    v_mm_s: np.ndarray
+    t_s: np.ndarray
+    travel_mm: float
+    v_prev_mm_s: float
+
+
+class WorldEffect(PhysicalEffect):
+    """A world-only effect: `kind` is its plant-file discriminator."""
+
+    kind: str
+    stage: ClassVar[WorldStage]
+    #: its outcome is random (noise to any predictor; a noise floor keeps it)
+    random: ClassVar[bool] = False
+
+    def apply(self, u_mm: np.ndarray, st: WorldStep) -> np.ndarray:
+        """A per-step world effect on the step the drive executes."""
+        raise NotImplementedError(f"{self.kind} acts at stage {self.stage.name}, not per step")
+
+
+class SpeedLimit(WorldEffect):
+    """The drive caps its speed at `max_mm_s`; a step has `T + dwell_s` to finish, so it
+    covers min(|u|, max_mm_s·(T + dwell_s)) and the rest lands in the next step."""
+
     kind: Literal["speed_limit"] = "speed_limit"
     max_mm_s: float = Field(gt=0.0, le=1000.0)
     dwell_s: float = Field(ge=0.0, le=10.0)
+    stage: ClassVar[WorldStage] = WorldStage.TIMING
+
+    def late_mm(self, u_mm: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        """What of each step lands in the next one."""
+        a = np.abs(u_mm)
+        return np.sign(u_mm) * (a - np.minimum(a, self.max_mm_s * (t_s + self.dwell_s)))
 
 
-class DirectionLead(_World):
+class DirectionLead(WorldEffect):
+    """The lead differs by direction: u·(1 + forward_ratio) forward, u·(1 + backward_ratio)
+    back."""
+
     kind: Literal["direction_lead"] = "direction_lead"
     forward_ratio: float = Field(ge=-0.5, le=0.5)
     backward_ratio: float = Field(ge=-0.5, le=0.5)
+    stage: ClassVar[WorldStage] = WorldStage.STEP
+    rank: ClassVar[int] = 0
+
+    def apply(self, u_mm: np.ndarray, st: WorldStep) -> np.ndarray:
+        return u_mm * (1.0 + np.where(u_mm >= 0, self.forward_ratio, self.backward_ratio))
 
 
-class WarmupDrift(_World):
+class WarmupDrift(WorldEffect):
+    """A screw warming up, then settling: u·(1 + ratio·(1 − exp(−s/length_m))), `s` the
+    distance travelled in the session (m)."""
+
     kind: Literal["warmup_drift"] = "warmup_drift"
     ratio: float = Field(ge=-0.5, le=0.5)
     length_m: float = Field(gt=0.0, le=1000.0)
+    stage: ClassVar[WorldStage] = WorldStage.STEP
+    rank: ClassVar[int] = 1
+
+    def apply(self, u_mm: np.ndarray, st: WorldStep) -> np.ndarray:
+        return u_mm * (1.0 + self.ratio * (1.0 - math.exp(-st.travel_mm * 1e-3 / self.length_m)))
 
 
-class AccelSlip(_World):
+class AccelSlip(WorldEffect):
+    """The step loses loss_mm_per_mm_s2·max(0, |a| − knee_mm_s2) (at most |u|),
+    a = (|v| − |v_prev|)/T the acceleration from the previous step's speed (from rest at a
+    run's start)."""
+
     kind: Literal["accel_slip"] = "accel_slip"
     knee_mm_s2: float = Field(ge=0.0, le=1e5)
     loss_mm_per_mm_s2: float = Field(ge=0.0, le=1.0)
+    stage: ClassVar[WorldStage] = WorldStage.STEP
+    rank: ClassVar[int] = 2
+
+    def apply(self, u_mm: np.ndarray, st: WorldStep) -> np.ndarray:
+        acc = np.abs(np.abs(st.v_mm_s) - st.v_prev_mm_s) / np.maximum(st.t_s, 1e-9)
+        excess = self.loss_mm_per_mm_s2 * np.maximum(0.0, acc - self.knee_mm_s2)
+        return u_mm - np.sign(u_mm) * np.minimum(excess, np.abs(u_mm))
 
 
-class MissedSteps(_World):
+class MissedSteps(WorldEffect):
+    """With probability `probability` a step loses `loss_mm` (the motor slipped a few steps;
+    random, so part of the noise an oracle cannot know)."""
+
     kind: Literal["missed_steps"] = "missed_steps"
     probability: float = Field(ge=0.0, le=0.5)
     loss_mm: float = Field(ge=0.0, le=5.0)
+    stage: ClassVar[WorldStage] = WorldStage.RANDOM
+    random: ClassVar[bool] = True
+
+    def draw_mm(self, u_mm: float, rng: np.random.Generator) -> float:
+        """The step after a possible slip (one random draw)."""
+        if rng.random() < self.probability:
+            return u_mm - math.copysign(min(self.loss_mm, abs(u_mm)), u_mm)
+        return u_mm
 
 
-class DahlHysteresis(_World):
+class DahlHysteresis(WorldEffect):
+    """Smooth hysteresis on the output (Dahl): the carriage lags the drive train by h, which
+    approaches ±width_mm with each mm moved, exponentially over length_mm:
+    h ← s·W + (h − s·W)·exp(−|d|/L), d ← d − Δh."""
+
     kind: Literal["dahl_hysteresis"] = "dahl_hysteresis"
     width_mm: float = Field(ge=0.0, le=5.0)
     length_mm: float = Field(gt=0.0, le=100.0)
+    stage: ClassVar[WorldStage] = WorldStage.OUTPUT
+
+    def lag_mm(self, h_mm: float, d_mm: np.ndarray) -> np.ndarray:
+        """The lag after a move `d_mm` of the drive train from lag `h_mm`."""
+        target = np.sign(d_mm) * self.width_mm
+        return target + (h_mm - target) * np.exp(-np.abs(d_mm) / self.length_mm)
 
 
-WorldEffect = Annotated[
-    SpeedLimit | DirectionLead | WarmupDrift | AccelSlip | MissedSteps | DahlHysteresis,
-    Field(discriminator="kind"),
-]
-KINDS = (
-    "speed_limit",
-    "direction_lead",
-    "warmup_drift",
-    "accel_slip",
-    "missed_steps",
-    "dahl_hysteresis",
+_CLASSES: tuple[type[WorldEffect], ...] = (
+    SpeedLimit,
+    DirectionLead,
+    WarmupDrift,
+    AccelSlip,
+    MissedSteps,
+    DahlHysteresis,
 )
+WORLD_TYPES: dict[str, type[WorldEffect]] = {
+    c.model_fields["kind"].default: c
+    for c in sorted(_CLASSES, key=lambda c: (int(c.stage), c.rank))
+}
+#: the order the kinds act in
+KINDS = tuple(WORLD_TYPES)
 #: kinds whose outcome is random (noise to any predictor)
-RANDOM_KINDS = ("missed_steps",)
-_ADAPTER: TypeAdapter[list[WorldEffect]] = TypeAdapter(list[WorldEffect])
+RANDOM_KINDS = tuple(k for k, c in WORLD_TYPES.items() if c.random)
+if TYPE_CHECKING:
+    AnyWorldEffect = WorldEffect
+else:
+    AnyWorldEffect = Annotated[Union[_CLASSES], Field(discriminator="kind")]  # noqa: UP007
+_ADAPTER: TypeAdapter[list[WorldEffect]] = TypeAdapter(list[AnyWorldEffect])
 
 
-def parse(section: list[dict[str, Any]]) -> list[Any]:
+def parse(section: list[dict[str, Any]]) -> list[WorldEffect]:
     """The `world` section, typed; one `ValueError` line for a bad entry."""
     try:
         effects = _ADAPTER.validate_python(section)
@@ -125,13 +204,15 @@ class WorldSimulator:
         self.inner = PlantSimulator(spec.model_copy(update={"world": []}), seed, noise=noise)
         self.noise = noise
         self.rng = np.random.default_rng(None if seed is None else seed + 7919)
-        by = {e.kind: e for e in parse(spec.world)}
-        self._limit: SpeedLimit | None = by.get("speed_limit")
-        self._lead: DirectionLead | None = by.get("direction_lead")
-        self._warm: WarmupDrift | None = by.get("warmup_drift")
-        self._slip: AccelSlip | None = by.get("accel_slip")
-        self._missed: MissedSteps | None = by.get("missed_steps")
-        self._dahl: DahlHysteresis | None = by.get("dahl_hysteresis")
+        effects = parse(spec.world)
+
+        def slot(stage: WorldStage) -> Any:
+            return next((e for e in effects if e.stage is stage), None)
+
+        self._limit: SpeedLimit | None = slot(WorldStage.TIMING)
+        self._steps = [e for e in effects if e.stage is WorldStage.STEP]
+        self._missed: MissedSteps | None = slot(WorldStage.RANDOM)
+        self._dahl: DahlHysteresis | None = slot(WorldStage.OUTPUT)
         self.travel_mm = 0.0
         self.reset(0.0)
 
@@ -154,35 +235,16 @@ class WorldSimulator:
 
     def _pre(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The step the library's physics sees, and what lands in the next step."""
-        a = np.abs(u)
-        speed = np.maximum(np.abs(v), 1e-9)
-        t = a / speed
+        t = np.abs(u) / np.maximum(np.abs(v), 1e-9)
         late = np.zeros_like(u)
-        lim = self._limit
-        if lim is not None:
-            covered = np.minimum(a, lim.max_mm_s * (t + lim.dwell_s))
-            late = np.sign(u) * (a - covered)
+        if self._limit is not None:
+            late = self._limit.late_mm(u, t)
             u = u - late
         u = u + self._late
-        if self._lead is not None:
-            ratio = np.where(u >= 0, self._lead.forward_ratio, self._lead.backward_ratio)
-            u = u * (1.0 + ratio)
-        if self._warm is not None:
-            w = self._warm
-            u = u * (1.0 + w.ratio * (1.0 - math.exp(-self.travel_mm * 1e-3 / w.length_m)))
-        if self._slip is not None:
-            s = self._slip
-            acc = np.abs(np.abs(v) - self._v_prev) / np.maximum(t, 1e-9)
-            loss = np.minimum(s.loss_mm_per_mm_s2 * np.maximum(0.0, acc - s.knee_mm_s2), np.abs(u))
-            u = u - np.sign(u) * loss
+        st = WorldStep(v, t, self.travel_mm, self._v_prev)
+        for e in self._steps:
+            u = e.apply(u, st)
         return u, late
-
-    def _dahl_lag(self, d: np.ndarray) -> np.ndarray:
-        """The lag after a move `d` of the drive train (Dahl's exponential approach)."""
-        dh = self._dahl
-        assert dh is not None
-        target = np.sign(d) * dh.width_mm
-        return target + (self._h - target) * np.exp(-np.abs(d) / dh.length_mm)
 
     def preview(self, u_mm: np.ndarray, v_mm_s: float) -> np.ndarray:
         """Noise-free displacement of each candidate step (nothing changes)."""
@@ -192,7 +254,7 @@ class WorldSimulator:
         eff, _ = self._pre(u, v)
         d = self.inner.preview(eff, abs(v_mm_s))
         if self._dahl is not None:
-            d = d - (self._dahl_lag(d) - self._h)
+            d = d - (self._dahl.lag_mm(self._h, d) - self._h)
         return np.where(u != 0, d, 0.0)
 
     def step(self, u_mm: float, v_mm_s: float) -> float:
@@ -202,13 +264,13 @@ class WorldSimulator:
             return 0.0
         eff_a, late_a = self._pre(np.array([u_mm]), np.array([v_mm_s]))
         eff, self._late = float(eff_a[0]), float(late_a[0])
-        if self.noise and self._missed is not None and self.rng.random() < self._missed.probability:
-            eff -= math.copysign(min(self._missed.loss_mm, abs(eff)), eff)
+        if self.noise and self._missed is not None:
+            eff = self._missed.draw_mm(eff, self.rng)
         inner_before = self.inner.position_mm
         self.inner.step(eff, v_mm_s)
         d = self.inner.position_mm - inner_before
         if self._dahl is not None:
-            h1 = float(self._dahl_lag(np.array([d]))[0])
+            h1 = float(self._dahl.lag_mm(self._h, np.array([d]))[0])
             d -= h1 - self._h
             self._h = h1
         self._v_prev = abs(v_mm_s)
