@@ -9,6 +9,7 @@ import numpy as np
 from scipy import stats
 
 from firmware_shims.world.plant import (
+    EFFECT_TYPES,
     NOISE_EFFECTS,
     PlantSpec,
     baseline_plant,
@@ -191,7 +192,7 @@ def _degenerate(fit: Fit, ci: dict[str, dict[str, tuple[float, float]]]) -> list
     grid: its likelihood is piecewise constant, a sharp grid is identified exactly)."""
     out = []
     for n, ps in ci.items():
-        if n == "quantisation":
+        if EFFECT_TYPES[n].piecewise:
             continue
         for p, (lo, hi) in ps.items():
             d = next(d for d in fit.model.defs if d.effect == n and d.name == p)

@@ -176,16 +176,13 @@ def optimise(
 
     `tol_nats` is the absolute change of the total NLL that counts as converged (L-BFGS-B's
     own tolerance is relative, which on a large log means far more precision than needed).
-    A step grid's pitch and phase are searched on a grid and held fixed in L-BFGS-B;
+    Piecewise-constant parameters (a step grid's pitch and phase) are searched on a grid
+    and held fixed in L-BFGS-B;
     `hold_noise` also holds the noise parameters (bootstrap refits: their interval is not
     reported). Held parameters are left out of the search, so they cost no gradient terms."""
     sc = model.scales
     best: Fit | None = None
-    held = np.zeros(len(model.defs), dtype=bool)
-    if "quantisation" in model.names:
-        held[[model.index("quantisation", "step_mm"), model.index("quantisation", "phase_mm")]] = (
-            True
-        )
+    held = model.piecewise.copy()
     if hold_noise:
         held[-2:] = True
     free = ~held

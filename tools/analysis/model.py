@@ -244,6 +244,13 @@ class Model:
         return len(self.defs) - 2
 
     @cached_property
+    def piecewise(self) -> np.ndarray:
+        """Which parameters the likelihood is piecewise constant in (their class says)."""
+        return np.array(
+            [p.effect != "noise" and p.name in EFFECT_TYPES[p.effect].piecewise for p in self.defs]
+        )
+
+    @cached_property
     def scales(self) -> np.ndarray:
         return np.array([p.scale for p in self.defs])
 
@@ -327,7 +334,7 @@ class Model:
             if d <= 1e-9 * max(p.scale, 1e-12):
                 out.append((p.effect, p.name, v, b))
                 continue
-            if p.effect == "quantisation":  # piecewise constant: no curvature to read
+            if p.name in EFFECT_TYPES[p.effect].piecewise:  # no curvature to read
                 if d <= 0.005 * (p.hi - p.lo):
                     out.append((p.effect, p.name, v, b))
                 continue

@@ -160,6 +160,9 @@ class PlantEffect(PhysicalEffect):
     natural_zero: ClassVar[frozenset[str]] = frozenset()
     #: circular parameters (phases): never at a bound
     circular: ClassVar[frozenset[str]] = frozenset()
+    #: parameters the likelihood is piecewise constant in (no gradient, no curvature): the
+    #: analysis searches them on a grid and holds them in the gradient search
+    piecewise: ClassVar[frozenset[str]] = frozenset()
     #: the per-step effect reads the commanded position / the session's travel
     uses_position: ClassVar[bool] = False
     uses_travel: ClassVar[bool] = False
@@ -409,6 +412,7 @@ class Quantisation(PlantEffect):
     # the drive's own step: a grid no coarser than the drive is none
     natural_zero: ClassVar[frozenset[str]] = frozenset({"step_mm"})
     circular: ClassVar[frozenset[str]] = frozenset({"phase_mm"})
+    piecewise: ClassVar[frozenset[str]] = frozenset({"step_mm", "phase_mm"})
     #: the finest step grid searched: one step of the drive (AZD-KD, 0.006 mm per step)
     DRIVE_STEP_MM: ClassVar[float] = 0.006
 
