@@ -166,6 +166,10 @@ class PlantEffect(PhysicalEffect):
     #: the per-step effect reads the commanded position / the session's travel
     uses_position: ClassVar[bool] = False
     uses_travel: ClassVar[bool] = False
+    #: True when only the carriage sees the effect (it acts after the motor's own sensor),
+    #: False when the motor's sensor sees it too: each class sets it with the plant's
+    #: motor-side / carriage-side split (plant/sensing.py)
+    after_motor_sensor: ClassVar[bool]
 
     @classmethod
     def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:
