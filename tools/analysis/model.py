@@ -478,7 +478,7 @@ def grid_scan(
     return out
 
 
-@dataclass
+@dataclass(frozen=True)
 class LogProbe:
     """A log and the current model's residual, as a starting point reads them (the plant's
     `Probe`: the analysis's algorithms the effect classes call)."""
@@ -486,30 +486,17 @@ class LogProbe:
     data: StepData
     ranges: DataRanges
     resid: np.ndarray
+    u_mm: np.ndarray
+    v_mm_s: np.ndarray
+    x_before_mm: np.ndarray
+    travel_mm: np.ndarray
+    moving: np.ndarray
+    prev: np.ndarray
 
-    @property
-    def u_mm(self) -> np.ndarray:
-        return self.data.u_mm
-
-    @property
-    def v_mm_s(self) -> np.ndarray:
-        return self.data.v_mm_s
-
-    @property
-    def x_before_mm(self) -> np.ndarray:
-        return self.data.x_before_mm
-
-    @property
-    def travel_mm(self) -> np.ndarray:
-        return self.data.travel_mm
-
-    @property
-    def moving(self) -> np.ndarray:
-        return self.data.moving
-
-    @property
-    def prev(self) -> np.ndarray:
-        return self.data.prev
+    @classmethod
+    def of(cls, data: StepData, ranges: DataRanges, resid: np.ndarray) -> LogProbe:
+        d = data
+        return cls(d, ranges, resid, d.u_mm, d.v_mm_s, d.x_before_mm, d.travel_mm, d.moving, d.prev)
 
     def least_squares(self, regressor: np.ndarray) -> float:
         m = self.data.moving
@@ -532,7 +519,7 @@ def start_grid(name: str, data: StepData, ranges: DataRanges, resid: np.ndarray)
     parameters, or estimates from the residual), and the effect switched off, so that a
     candidate never fits worse than the model without it."""
     cls = EFFECT_TYPES[name]
-    return [*cls.starts(LogProbe(data, ranges, resid)), neutral(name, data, ranges)]
+    return [*cls.starts(LogProbe.of(data, ranges, resid)), neutral(name, data, ranges)]
 
 
 def neutral(name: str, data: StepData, ranges: DataRanges) -> Params:

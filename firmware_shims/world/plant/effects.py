@@ -210,6 +210,17 @@ def _strength_loss(det: np.ndarray, sign: np.ndarray, loss: np.ndarray | float) 
     return sign * np.maximum(0.0, np.abs(det) - loss)
 
 
+def _knee_starts(
+    values: np.ndarray, knee: str, slope: str, slopes: Sequence[float]
+) -> list[Params]:
+    """A knee at quantiles of the variable it acts on, with each of a few slopes."""
+    return [
+        {knee: float(np.quantile(values, q)), slope: sl}
+        for q in (0.1, 0.3, 0.5, 0.7, 0.9)
+        for sl in slopes
+    ]
+
+
 class Scale(PlantEffect):
     """Lead error of the screw: `det = (1 + ratio)·u`."""
 
@@ -359,12 +370,7 @@ class StepSaturation(PlantEffect):
 
     @classmethod
     def starts(cls, p: Probe) -> list[Params]:
-        au = np.abs(p.u_mm[p.moving])
-        return [
-            {"knee_mm": float(np.quantile(au, q)), "slope": sl}
-            for q in (0.1, 0.3, 0.5, 0.7, 0.9)
-            for sl in (0.05, 0.2, 0.5)
-        ]
+        return _knee_starts(np.abs(p.u_mm[p.moving]), "knee_mm", "slope", (0.05, 0.2, 0.5))
 
 
 class VelocityLag(PlantEffect):
@@ -395,13 +401,9 @@ class VelocityLag(PlantEffect):
 
     @classmethod
     def starts(cls, p: Probe) -> list[Params]:
-        av = np.abs(p.v_mm_s[p.moving])
         r = p.ranges
-        return [
-            {"knee_mm_s": float(np.quantile(av, q)), "slope_s": sl * r.u_hi / r.v_hi}
-            for q in (0.1, 0.3, 0.5, 0.7, 0.9)
-            for sl in (0.02, 0.1, 0.3)
-        ]
+        slopes = [sl * r.u_hi / r.v_hi for sl in (0.02, 0.1, 0.3)]
+        return _knee_starts(np.abs(p.v_mm_s[p.moving]), "knee_mm_s", "slope_s", slopes)
 
 
 class Quantisation(PlantEffect):
