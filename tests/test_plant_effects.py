@@ -75,9 +75,12 @@ def test_each_class_fit_hints_fit_its_parameters(name: str, data: StepData) -> N
     assert tuple(search) == params
     assert all(lo < hi and typical > 0 for lo, hi, typical in search.values())
     assert {*cls.natural_zero, *cls.circular, *cls.piecewise} <= set(params)
+    assert {ph for _, ph in cls.sign_folds} <= cls.circular
+    assert {sg for sg, _ in cls.sign_folds} <= set(params) - cls.circular
     neutral = cls.neutral(ranges)
     assert tuple(neutral) == params
     make_effect(name, **neutral)  # physically valid
+    assert all(cls.cycle(p, neutral) > 0 for p in cls.circular)
     for p, v in neutral.items():
         lo, hi, _ = search[p]
         assert p in cls.circular or lo <= v <= hi, (p, v, lo, hi)

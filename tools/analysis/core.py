@@ -147,20 +147,21 @@ def _ci(fit: Fit, reps: np.ndarray, widen: float) -> dict[str, dict[str, tuple[f
     est = fit.model.split(fit.x)
     canon = [fit.model.split(r) for r in reps]
     for name in fit.model.names:
+        cls = EFFECT_TYPES[name]
+        signed = {ph: sg for sg, ph in cls.sign_folds}
         for p in est[name]:
             vals = np.array([c[name][p] for c in canon])
             e = est[name][p]
-            if name == "periodic" and p == "phase_rad":
-                # phase is circular: centre the replicates on the estimate, after folding a
-                # negative amplitude into the phase as the plant file does
-                amps = np.array([c[name]["amplitude_mm"] for c in canon])
-                vals = vals + np.where(amps * est[name]["amplitude_mm"] < 0, np.pi, 0.0)
-                vals = e + (vals - e + np.pi) % (2 * np.pi) - np.pi
-            if name == "periodic" and p == "amplitude_mm":
+            if p in cls.circular:
+                # centre the replicates on the estimate, after folding a signed partner's
+                # negative value into the phase as the plant file does
+                cyc = cls.cycle(p, est[name])
+                if p in signed:
+                    sg = np.array([c[name][signed[p]] for c in canon])
+                    vals = vals + np.where(sg * est[name][signed[p]] < 0, 0.5 * cyc, 0.0)
+                vals = e + (vals - e + 0.5 * cyc) % cyc - 0.5 * cyc
+            if p in dict(cls.sign_folds):
                 vals = np.abs(vals) * np.sign(e or 1.0)
-            if name == "quantisation" and p == "phase_mm":  # circular modulo the pitch
-                q = est[name]["step_mm"]
-                vals = e + (vals - e + 0.5 * q) % q - 0.5 * q
             lo, hi = np.percentile(vals, [2.5, 97.5]) if vals.size else (e, e)
             lo, hi = e - widen * (e - lo), e + widen * (hi - e)
             out.setdefault(name, {})[p] = (float(lo), float(hi))
@@ -170,20 +171,18 @@ def _ci(fit: Fit, reps: np.ndarray, widen: float) -> dict[str, dict[str, tuple[f
 def _canonical(
     name: str, params: dict[str, float], ci: dict[str, tuple[float, float]]
 ) -> EffectReport:
-    eff = make_effect(name, **params)
-    cp = eff.params()
+    """The effect in the plant file's canonical form, its intervals moved with it."""
+    cls = EFFECT_TYPES[name]
+    cp = make_effect(name, **params).params()
     ci = dict(ci)
-    if name == "periodic":
-        shift = cp["phase_rad"] - params["phase_rad"]
-        lo, hi = ci["phase_rad"]
-        ci["phase_rad"] = (lo + shift, hi + shift)
-        if params["amplitude_mm"] < 0:
-            lo, hi = ci["amplitude_mm"]
-            ci["amplitude_mm"] = (-hi, -lo)
-    if name == "quantisation":
-        shift = cp["phase_mm"] - params["phase_mm"]
-        lo, hi = ci["phase_mm"]
-        ci["phase_mm"] = (lo + shift, hi + shift)
+    for p in cls.circular:
+        shift = cp[p] - params[p]
+        lo, hi = ci[p]
+        ci[p] = (lo + shift, hi + shift)
+    for sg, _ in cls.sign_folds:
+        if params[sg] < 0:
+            lo, hi = ci[sg]
+            ci[sg] = (-hi, -lo)
     return EffectReport(name=name, params=cp, ci95=ci)
 
 

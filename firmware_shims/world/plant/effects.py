@@ -158,8 +158,11 @@ class PlantEffect(PhysicalEffect):
     #: parameters whose lower bound 0 means "this part of the effect is absent" (an estimate
     #: there is an absent effect, never one "at a bound" of its search range)
     natural_zero: ClassVar[frozenset[str]] = frozenset()
-    #: circular parameters (phases): never at a bound
+    #: circular parameters (phases, each with its `cycle`): never at a bound
     circular: ClassVar[frozenset[str]] = frozenset()
+    #: (signed, phase) pairs: the plant file stores the signed parameter ≥ 0, folding a
+    #: negative value into the phase by half a cycle
+    sign_folds: ClassVar[tuple[tuple[str, str], ...]] = ()
     #: parameters the likelihood is piecewise constant in (no gradient, no curvature): the
     #: analysis searches them on a grid and holds them in the gradient search
     piecewise: ClassVar[frozenset[str]] = frozenset()
@@ -189,6 +192,11 @@ class PlantEffect(PhysicalEffect):
     def apply(self, det: np.ndarray, sign: np.ndarray, inp: StepInputs) -> np.ndarray:
         """A per-step effect on the step `det` (`sign`: the step's direction)."""
         raise NotImplementedError(f"{self.name} acts at stage {self.stage.name}, not per step")
+
+    @classmethod
+    def cycle(cls, param: str, params: Params) -> float:
+        """The cycle of the circular parameter `param` at `params`."""
+        raise NotImplementedError(f"{cls.__name__}.{param} is not circular")
 
     @classmethod
     def search(cls, r: Span) -> dict[str, Search]:
@@ -434,6 +442,10 @@ class Quantisation(PlantEffect):
         return quantise(x_mm, self.step_mm, self.phase_mm)
 
     @classmethod
+    def cycle(cls, param: str, params: Params) -> float:
+        return params["step_mm"]
+
+    @classmethod
     def search(cls, r: Span) -> dict[str, Search]:
         u_hi = max(r.u_hi, 1e-3)
         return {"step_mm": (cls.DRIVE_STEP_MM, u_hi, 0.01), "phase_mm": (-1e3, 1e3, 0.01)}
@@ -496,6 +508,7 @@ class Periodic(PlantEffect):
     phase_rad: float = 0.0
     stage: ClassVar[Stage] = Stage.MAP
     circular: ClassVar[frozenset[str]] = frozenset({"phase_rad"})
+    sign_folds: ClassVar[tuple[tuple[str, str], ...]] = (("amplitude_mm", "phase_rad"),)
 
     @model_validator(mode="before")
     @classmethod
@@ -507,6 +520,10 @@ class Periodic(PlantEffect):
                 amp, phase = -amp, phase + math.pi
             data = {**data, "amplitude_mm": amp, "phase_rad": phase % (2.0 * math.pi)}
         return data
+
+    @classmethod
+    def cycle(cls, param: str, params: Params) -> float:
+        return 2.0 * math.pi
 
     def map_mm(self, x_mm: np.ndarray) -> np.ndarray:
         """`S(x)`: where the carriage is when the screw's nominal position is `x_mm`."""
