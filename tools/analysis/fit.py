@@ -22,6 +22,7 @@ from scipy import stats
 from scipy.optimize import minimize
 
 from firmware_shims.world.plant import (
+    LIBRARY_NAMES,
     NOISE_EFFECTS,
     PlantSpec,
     baseline_plant,
@@ -31,20 +32,8 @@ from firmware_shims.world.plant import (
 from tools.analysis.data import StepData, Units
 from tools.analysis.model import DataRanges, Model, start_grid
 
-CANDIDATES = (
-    "scale",
-    "drift",
-    "stiction",
-    "depth_friction",
-    "step_saturation",
-    "velocity_lag",
-    "quantisation",
-    "backlash",
-    "periodic",
-    "carry_over",
-    "ar1",
-    "spread",
-)
+#: the library's effects, in the order the plant defines them (its candidate order)
+CANDIDATES = LIBRARY_NAMES
 Z_CRIT = 3.0  # paired z of the held-out gain over units needed to add (or keep) an effect
 MIN_GAIN_NATS = 4.0  # and at least this much total held-out log-likelihood
 SCREEN_NATS = 2.0  # an effect that does not gain this much in-sample cannot gain held-out
@@ -187,16 +176,13 @@ def optimise(
 
     `tol_nats` is the absolute change of the total NLL that counts as converged (L-BFGS-B's
     own tolerance is relative, which on a large log means far more precision than needed).
-    A step grid's pitch and phase are searched on a grid and held fixed in L-BFGS-B;
+    Piecewise-constant parameters (a step grid's pitch and phase) are searched on a grid
+    and held fixed in L-BFGS-B;
     `hold_noise` also holds the noise parameters (bootstrap refits: their interval is not
     reported). Held parameters are left out of the search, so they cost no gradient terms."""
     sc = model.scales
     best: Fit | None = None
-    held = np.zeros(len(model.defs), dtype=bool)
-    if "quantisation" in model.names:
-        held[[model.index("quantisation", "step_mm"), model.index("quantisation", "phase_mm")]] = (
-            True
-        )
+    held = model.piecewise.copy()
     if hold_noise:
         held[-2:] = True
     free = ~held
@@ -258,8 +244,7 @@ def fit_new(
     else:
         resid = data.d_mm - data.u_mm
     params.setdefault("noise", noise_start(resid, data.moving))
-    effs = current.model.fast_effects(current.x) if current else []
-    grid = [dict(g) for g in start_grid(new, data, model.ranges, resid, effs)] if new else [{}]
+    grid = [dict(g) for g in start_grid(new, data, model.ranges, resid)] if new else [{}]
     starts = []
     for g in grid:
         p = {k: dict(v) for k, v in params.items()}
