@@ -42,6 +42,10 @@ class _PlantChoice(BaseModel):
     seed: int = 0
     start_mm: float = 15.0  # where the carriage sits at start-up (inside the 15 mm limit zone)
     stroke_mm: tuple[float, float] = (0.0, 150.0)
+    #: what the simulated feedback register reads: "carriage" (every effect of the plant, how
+    #: every loopback figure was made) or "motor" (the real robot: only the effects before the
+    #: motor's sensor, firmware_shims/world/plant/sensing.py)
+    feedback_sees: Literal["carriage", "motor"] = "carriage"
 
     def plant(self) -> PlantSpec:
         # imported here: the plant is the simulated world, never loaded by real backends

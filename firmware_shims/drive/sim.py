@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 from firmware_shims.daemon.clock import Clock
 from firmware_shims.drive import Drive, DriveFault, DriveStats, FaultReason, MoveResult
 from firmware_shims.world.plant import PlantSpec
+from firmware_shims.world.plant.sensing import FeedbackSees, MotorSide
 from protocol.messages import Axis
 
 if TYPE_CHECKING:
@@ -40,6 +41,7 @@ class SimDrive(Drive):
         start_mu: float = 0.0,
         accel_mu_s2: float = 200.0,
         stroke_mu: tuple[float, float] = (-math.inf, math.inf),
+        feedback_sees: FeedbackSees = "carriage",
     ) -> None:
         self.axis = axis
         self.stats = DriveStats()
@@ -48,12 +50,23 @@ class SimDrive(Drive):
         self.stroke_mu = stroke_mu
         self.sim = plant.simulator(seed)
         self.sim.reset(start_mu)
+        self.motor = MotorSide(plant, seed, feedback_sees)
+        self.lost_mu = 0.0  # the mechanism's lost motion: carriage − what the feedback reads
         self._stop = asyncio.Event()
         self._alarm = 0
 
+    @property
+    def feedback_mu(self) -> float:
+        """What the motor's sensor reads (the feedback register)."""
+        return self.sim.position_mm - self.lost_mu
+
+    def carriage_at(self, _t_s: float) -> float:
+        """Where the carriage is (what an external scale on it reads)."""
+        return self.sim.position_mm
+
     async def read_position_mu(self) -> float:
         self.stats.requests += 1
-        return self.sim.position_mm
+        return self.feedback_mu
 
     async def move_absolute(self, target_mu: float, speed_mu_s: float) -> MoveResult:
         if self._alarm:
@@ -81,15 +94,20 @@ class SimDrive(Drive):
             except TimeoutError:
                 pass
         elapsed = self.clock.now() - t0
-        d = self.sim.step(u, speed_mu_s * math.copysign(1.0, u) if u else 0.0)
+        v = speed_mu_s * math.copysign(1.0, u) if u else 0.0
+        d = self.sim.step(u, v)
+        lost = self.motor.step(u, v, d)
         if stopped:
             # the carriage stopped part-way; keep the plant's command in step with it
             frac = min(1.0, elapsed / duration) if duration else 1.0
             self.sim.position_mm = start + d * frac
             self.sim.command_mm = self.sim.command_mm - u + u * frac
+            self.lost_mu += lost * frac
+            self.motor.follow(self.sim.command_mm)
             raise DriveFault(
-                FaultReason.STOPPED, "stopped during the move", position_mu=self.sim.position_mm
+                FaultReason.STOPPED, "stopped during the move", position_mu=self.feedback_mu
             )
+        self.lost_mu += lost
         lo, hi = self.stroke_mu
         if not lo <= self.sim.position_mm <= hi:
             self._alarm = 0x66  # travel beyond the stroke (hardware overtravel)
@@ -98,9 +116,9 @@ class SimDrive(Drive):
                 FaultReason.DRIVE_ALARM,
                 "travel beyond the stroke",
                 alarm_code=self._alarm,
-                position_mu=self.sim.position_mm,
+                position_mu=self.feedback_mu,
             )
-        return MoveResult(self.sim.position_mm, elapsed)
+        return MoveResult(self.feedback_mu, elapsed)
 
     async def stop(self) -> None:
         self._stop.set()
@@ -122,6 +140,7 @@ def build_sim_drives(config: SimDriveConfig, clock: Clock) -> dict[Axis, Drive]:
             start_mu=config.start_mm,
             accel_mu_s2=config.accel_mm_s2,
             stroke_mu=config.stroke_mm,
+            feedback_sees=config.feedback_sees,
         ),
         Axis.ROTATION: SimDrive(
             Axis.ROTATION,

@@ -44,6 +44,7 @@ from firmware_shims.serial_line import char_time_s
 from firmware_shims.serial_line.rtu import RtuReceiver, silences_s
 from firmware_shims.serial_line.sim_pty import PtyPair, RelayPty, make_pty_pair
 from firmware_shims.world.plant import PlantSpec, baseline_plant
+from firmware_shims.world.plant.sensing import FeedbackSees, MotorSide
 from protocol.messages import Axis
 
 if TYPE_CHECKING:
@@ -96,6 +97,7 @@ class SimAxis:
     # the driver's own ZHOME operating speed and rates (parameters the client never writes)
     home_speed_hz: int = 5000
     home_rate_hz_s: int = 30000
+    feedback_sees: FeedbackSees = "carriage"  # what 0x00CC reads (world/plant/sensing.py)
 
 
 @dataclass
@@ -108,15 +110,22 @@ class _Move:
     alarm_code: int = 0
     command_start_steps: float = 0.0  # the command position when the profile began
     homing: bool = False  # a ZHOME: HOME-END comes on when it ends as planned
+    start_lost_mu: float = 0.0  # the mechanism's lost motion when the move began
+    lost_travel_mu: float = 0.0  # and what the move adds to it
 
     @property
     def t_end(self) -> float:
         return self.t0 + self.profile.duration
 
-    def position(self, t: float) -> float:
+    def _fraction(self, t: float) -> float:
         commanded = self.profile.distance
-        frac = self.profile.travelled(t - self.t0) / commanded if commanded else 1.0
-        return self.start_mu + self.travel_mu * frac
+        return self.profile.travelled(t - self.t0) / commanded if commanded else 1.0
+
+    def position(self, t: float) -> float:
+        return self.start_mu + self.travel_mu * self._fraction(t)
+
+    def lost(self, t: float) -> float:
+        return self.start_lost_mu + self.lost_travel_mu * self._fraction(t)
 
 
 class SimAzdKd:
@@ -129,6 +138,8 @@ class SimAzdKd:
         self.plant = axis.plant.simulator(axis.seed)
         self.plant.reset(axis.start_mu)
         self.carriage_mu = axis.start_mu
+        self.motor = MotorSide(axis.plant, axis.seed, axis.feedback_sees)
+        self.lost_mu = 0.0  # the mechanism's lost motion: carriage − what the motor's sensor reads
         self.command_steps = axis.units.to_steps(axis.start_mu)
         self.alarm_code = 0
         self.move: _Move | None = None
@@ -155,7 +166,19 @@ class SimAzdKd:
     # -- state ----------------------------------------------------------------------------------
     @property
     def feedback_steps(self) -> int:
-        return round(self.carriage_mu * self.k)
+        """Feedback position (0x00CC): the motor's sensor, short of the carriage by the lost
+        motion (none unless the axis is built with `feedback_sees="motor"`)."""
+        return round((self.carriage_mu - self.lost_mu) * self.k)
+
+    def carriage_at(self, t: float) -> float:
+        """Where the carriage is at `t` (what an external scale on it reads)."""
+        self.update(t)
+        return self.carriage_mu
+
+    def _at_rest(self) -> None:
+        """The plant (and its motor-side twin) start again from where the axis stopped."""
+        self.plant.reset(self.carriage_mu)
+        self.motor.reset(self.carriage_mu - self.lost_mu)
 
     def update(self, now: float) -> None:
         """Advance the carriage to `now`."""
@@ -164,6 +187,7 @@ class SimAzdKd:
             return
         if move.alarm_at is not None and now >= move.alarm_at:
             self.carriage_mu = move.position(move.alarm_at)
+            self.lost_mu = move.lost(move.alarm_at)
             if move.alarm_code == ALARM_OVERTRAVEL:  # stopped at the end, not a hair past it
                 lo, hi = self.axis.stroke_mu
                 c = self.carriage_mu
@@ -171,10 +195,12 @@ class SimAzdKd:
             self._halt(alarm=move.alarm_code)
         elif now >= move.t_end:
             self.carriage_mu = move.start_mu + move.travel_mu
+            self.lost_mu = move.start_lost_mu + move.lost_travel_mu
             self.move = None
             self.home_end = move.homing
         else:
             self.carriage_mu = move.position(now)
+            self.lost_mu = move.lost(now)
 
     def present_command_steps(self, now: float) -> int:
         """Command position (0x00C6): where the profile has got to, not the move's target."""
@@ -187,7 +213,7 @@ class SimAzdKd:
         """Stop where the carriage is; the command follows it (as after STOP or an alarm)."""
         self.move = None
         self.command_steps = self.feedback_steps
-        self.plant.reset(self.carriage_mu)
+        self._at_rest()
         if alarm:
             self.alarm_code = alarm
             log.info(
@@ -215,6 +241,7 @@ class SimAzdKd:
         profile: Trapezoid | Deceleration,
         travel_mu: float,
         *,
+        lost_mu: float = 0.0,
         alarm_at: float | None = None,
         alarm_code: int = 0,
         homing: bool = False,
@@ -232,10 +259,20 @@ class SimAzdKd:
                 alarm_at, alarm_code = at, ALARM_OVERTRAVEL
         self.home_end = False
         self.move = _Move(
-            now, self.carriage_mu, travel_mu, profile, alarm_at, alarm_code, command_start, homing
+            now,
+            self.carriage_mu,
+            travel_mu,
+            profile,
+            alarm_at,
+            alarm_code,
+            command_start,
+            homing,
+            start_lost_mu=self.lost_mu,
+            lost_travel_mu=lost_mu,
         )
         if profile.duration == 0.0 and alarm_at is None:
             self.carriage_mu += travel_mu
+            self.lost_mu += lost_mu
             self.move = None
             self.home_end = homing
 
@@ -246,16 +283,18 @@ class SimAzdKd:
         speed = move.profile.speed_at(now - move.t0)
         block = self.running_block or []
         stop_rate = R.from_registers(block, 10) if block else self.axis.home_rate_hz_s
-        ratio = move.travel_mu / move.profile.distance if move.profile.distance else 1.0
+        distance = move.profile.distance
+        ratio = move.travel_mu / distance if distance else 1.0
+        lost_ratio = move.lost_travel_mu / distance if distance else 0.0
         command = self.present_command_steps(now)
         self.move = None
-        self.plant.reset(self.carriage_mu)
+        self._at_rest()
         if speed == 0.0 or stop_rate <= 0:
             self.command_steps = self.feedback_steps
             return
         profile = Deceleration(speed, stop_rate / self.k)
         self.command_steps = command
-        self._launch(now, profile, profile.distance * ratio)
+        self._launch(now, profile, profile.distance * ratio, lost_mu=profile.distance * lost_ratio)
         self.command_steps = round(command + profile.distance * self.k)
 
     def _start_move(self, block: list[int], *, homing: bool = False) -> None:
@@ -267,6 +306,7 @@ class SimAzdKd:
         now = self.clock.now()
         if self.move is not None:  # a new trigger mid-move starts from where the carriage is
             self.carriage_mu = self.move.position(now)
+            self.lost_mu = self.move.lost(now)
             command = self.present_command_steps(now)
             self._halt()
             self.command_steps = command
@@ -297,14 +337,24 @@ class SimAzdKd:
         self.pending_stall = False
         profile = Trapezoid(u_mu, v_mu_s / slow, rate / self.k / slow, stop_rate / self.k / slow)
         self.moves_n += 1
-        travel = self.plant.step(u_mu, math.copysign(v_mu_s, u_mu) if u_mu else 0.0)
+        v_signed = math.copysign(v_mu_s, u_mu) if u_mu else 0.0
+        travel = self.plant.step(u_mu, v_signed)
+        lost = self.motor.step(u_mu, v_signed, travel)
         alarm_at: float | None = None
         alarm_code = 0
         if self.pending_alarm and profile.duration > 0:
             alarm_at, alarm_code = now + profile.duration / 2.0, self.pending_alarm
             self.pending_alarm = 0
         self.running_block = list(block)
-        self._launch(now, profile, travel, alarm_at=alarm_at, alarm_code=alarm_code, homing=homing)
+        self._launch(
+            now,
+            profile,
+            travel,
+            lost_mu=lost,
+            alarm_at=alarm_at,
+            alarm_code=alarm_code,
+            homing=homing,
+        )
         self.command_steps = target
 
     def _retrigger(self, trigger: int, written: list[int]) -> None:
@@ -365,12 +415,12 @@ class SimAzdKd:
             log.info("sim_preset_refused", device_id=self.axis.device_id, why="moving")
             return
         new_mu = self.preset_steps / self.k
-        shift = new_mu - self.carriage_mu
+        shift = new_mu - (self.carriage_mu - self.lost_mu)
         lo, hi = self.axis.stroke_mu
         self.axis.stroke_mu = (lo + shift, hi + shift)
-        self.carriage_mu = new_mu
+        self.carriage_mu = new_mu + self.lost_mu  # the feedback reads the preset coordinate
         self.command_steps = self.preset_steps
-        self.plant.reset(self.carriage_mu)
+        self._at_rest()
         self.presets_n += 1
         self.home_end = True
         log.info("sim_position_preset", device_id=self.axis.device_id, position_mu=round(new_mu, 4))
@@ -681,6 +731,12 @@ class SimLine:
             client_end = link_end(client_end, self._client_link)
         return client_end
 
+    def carriage_at(self, device_id: int, t: float) -> float:
+        """Where the carriage of driver `device_id` is at `t` (an external scale's view)."""
+        if self.server is None:
+            raise OSError("the simulated drivers are not running (the bus is not open)")
+        return self.server.driver(device_id).carriage_at(t)
+
     async def close(self) -> None:
         if self.server is not None:
             await self.server.close()
@@ -703,6 +759,7 @@ def sim_axes(config: AzdKdSimConfig) -> list[SimAxis]:
             start_mu=config.start_mm,
             stroke_mu=config.stroke_mm,
             bits=config.bits,
+            feedback_sees=config.feedback_sees,
         ),
         SimAxis(
             r.device_id,
