@@ -732,9 +732,10 @@ class SimLine:
         return client_end
 
     def carriage_at(self, device_id: int, t: float) -> float:
-        """Where the carriage of driver `device_id` is at `t` (an external scale's view)."""
+        """Where the carriage of driver `device_id` is at `t` (an external scale's view); before
+        the drivers run, where it starts."""
         if self.server is None:
-            raise OSError("the simulated drivers are not running (the bus is not open)")
+            return next(a.start_mu for a in self.axes if a.device_id == device_id)
         return self.server.driver(device_id).carriage_at(t)
 
     async def close(self) -> None:
