@@ -16,6 +16,7 @@ from firmware_shims.daemon.tls import require_tls_off_loopback, server_ssl_conte
 from firmware_shims.drive import DriveFault
 from firmware_shims.drive.config import build_drives
 from firmware_shims.force import build_force_sensor
+from firmware_shims.position_sensor import build_position_sensors
 from protocol.messages import Axis
 from slave_daemon.compensation import IdentityCompensator, build_compensator
 from slave_daemon.compensation.admin import ModelAdmin
@@ -31,11 +32,13 @@ def simulated_boundaries(config: SlaveConfig) -> list[str]:
     from firmware_shims.clamp import BACKENDS as CLAMP
     from firmware_shims.drive.config import BACKENDS as DRIVE
     from firmware_shims.force import BACKENDS as FORCE
+    from firmware_shims.position_sensor import BACKENDS as POSITION
 
     chosen = (
         ("drive", DRIVE, config.drive.backend),
         ("clamp", CLAMP, config.clamp.backend),
         ("force", FORCE, config.force.backend),
+        ("position_sensor", POSITION, config.position_sensor.backend),
     )
     return [f"{name} ({backend})" for name, reg, backend in chosen if reg.is_simulated(backend)]
 
@@ -47,17 +50,20 @@ class SlaveApp:
         self.config = config
         self.clock = make_clock(config.time_scale)
         drives = build_drives(config.drive, self.clock)
+        sensors = build_position_sensors(config.position_sensor, drives, self.clock)
         t, r = config.translation, config.rotation
         axes = {
             Axis.TRANSLATION: AxisRunner(
                 drives[Axis.TRANSLATION],
                 t.limits(),
                 build_compensator(config.compensation),
+                sensors[Axis.TRANSLATION],
             ),
             Axis.ROTATION: AxisRunner(
                 drives[Axis.ROTATION],
                 r.limits(),
                 IdentityCompensator(),  # rotation is never compensated
+                sensors[Axis.ROTATION],
             ),
         }
         self.clamp = build_clamp(config.clamp, self.clock)

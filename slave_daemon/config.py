@@ -12,6 +12,7 @@ from firmware_shims.clamp import ClampConfig, SimClampConfig
 from firmware_shims.daemon.config import LinkConfig, machine_units, with_axis_defaults
 from firmware_shims.drive.config import DriveConfig, default_drive_config
 from firmware_shims.force import ForceConfig
+from firmware_shims.position_sensor import DriveFeedbackConfig, PositionSensorConfig
 from slave_daemon.compensation import CompensationConfig
 from slave_daemon.executor import AxisLimits
 
@@ -92,6 +93,7 @@ class SlaveConfig(BaseModel):
     compensation: CompensationConfig = CompensationConfig()  # the shipped GRU, inverted, + trim
     force: ForceConfig = ForceConfig()
     clamp: ClampConfig = Field(default_factory=SimClampConfig)
+    position_sensor: PositionSensorConfig = Field(default_factory=DriveFeedbackConfig)
     max_monitors: int = Field(default=4, ge=0, le=32)
     log_format: Literal["json", "console"] = "json"
     log_level: str = "info"
@@ -112,5 +114,11 @@ class SlaveConfig(BaseModel):
                 f'clamp: backend "{self.clamp.backend}" is simulated but the drives are real '
                 '(drive.backend = "azd_kd"); set [clamp] backend = "gpio" for the real clamp, '
                 'or backend = "none" if this robot has no tool clamp'
+            )
+        if self.drive.backend == "azd_kd" and self.position_sensor.backend == "sim_ls7366r":
+            raise ValueError(
+                'position_sensor: backend "sim_ls7366r" counts a simulated carriage but the '
+                'drives are real (drive.backend = "azd_kd"); set backend = "ls7366r" for the '
+                'real scale, or backend = "drive" for the drive\'s feedback'
             )
         return self

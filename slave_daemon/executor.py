@@ -17,6 +17,7 @@ import structlog
 
 from firmware_shims.clamp import ClampActuator, ClampFault
 from firmware_shims.drive import Drive, DriveFault, FaultReason
+from firmware_shims.position_sensor import DriveFeedback, PositionSensor
 from protocol.messages import AckReason, AckStatus, Axis, Clamp, ClampAck, Step, StepAck
 from slave_daemon.compensation import Compensator, StepContext
 
@@ -80,8 +81,15 @@ class AxisRunner:
     own commanded position (`target_mu`: where the executed steps say the carriage should be,
     in the slave's measured frame — never a value a master sent)."""
 
-    def __init__(self, drive: Drive, limits: AxisLimits, compensator: Compensator) -> None:
+    def __init__(
+        self,
+        drive: Drive,
+        limits: AxisLimits,
+        compensator: Compensator,
+        sensor: PositionSensor | None = None,
+    ) -> None:
         self.drive = drive
+        self.sensor = sensor or DriveFeedback()  # what measures the axis (its drive by default)
         self.axis = drive.axis
         self.limits = limits
         self.compensator = compensator
@@ -108,6 +116,7 @@ class AxisRunner:
             },
             "model_id": self.compensator.model_id,
             "drive": self.drive.status(),
+            "position_sensor": self.sensor.status(),
         }
 
     def swap_compensator(self, compensator: Compensator) -> Compensator:
@@ -117,10 +126,14 @@ class AxisRunner:
         compensator.reset()
         return old
 
-    async def sync(self) -> None:
+    async def sync(self, *, new_frame: bool = False) -> None:
         """Read where the axis really is (start-up, a fault reset, a new reference) and make it
-        the commanded position: what was commanded before no longer moves the carriage."""
-        self.position_mu = await self.drive.read_position_mu()
+        the commanded position: what was commanded before no longer moves the carriage. With
+        `new_frame` (start-up, a reference) the position sensor takes the drive's frame."""
+        drive_mu = await self.drive.read_position_mu()
+        if new_frame:
+            self.sensor.rebase(drive_mu)
+        self.position_mu = self.sensor.measure_mu(drive_mu)
         self.anchor()
 
     def anchor(self) -> None:
@@ -183,7 +196,8 @@ class StepExecutor:
     async def start(self) -> None:
         for runner in self.axes.values():
             await runner.drive.open()
-            await runner.sync()
+            await runner.sensor.open()
+            await runner.sync(new_frame=True)
 
     async def close(self) -> None:
         for runner in self.axes.values():
@@ -191,6 +205,7 @@ class StepExecutor:
                 await runner.drive.stop()
             finally:
                 await runner.drive.close()
+                await runner.sensor.close()
 
     # ------------------------------------------------------------------------------------------
     def _ack(
@@ -339,13 +354,14 @@ class StepExecutor:
         tm = time.perf_counter()
         try:
             result = await runner.drive.move_absolute(drive_target, speed)
+            measured = runner.sensor.measure_mu(result.position_mu)
         except DriveFault as fault:
             return await self._fault(step, runner, fault, sent, before, comp_ms, t0)
         move_ms = (time.perf_counter() - tm) * 1e3  # wall time in the drive call
         runner.command_mu = drive_target
         runner.target_mu = commanded
-        runner.position_mu = result.position_mu
-        runner.compensator.observe(ctx, sent, result.position_mu - before)
+        runner.position_mu = measured
+        runner.compensator.observe(ctx, sent, measured - before)
         latched = self._measured_fault(runner, commanded)
         if latched is not None:
             return await self._latch_motion_fault(
@@ -365,7 +381,7 @@ class StepExecutor:
             runner,
             sent=sent,
             before=before,
-            after=result.position_mu,
+            after=measured,
             comp_ms=comp_ms,
             move_ms=move_ms,
             t0=t0,
@@ -478,11 +494,12 @@ class StepExecutor:
         )
         await self.halt("fault")
         after = fault.position_mu
-        if after is None:
-            try:
+        try:
+            if after is None:
                 after = await runner.drive.read_position_mu()
-            except DriveFault:
-                after = math.nan
+            after = runner.sensor.measure_mu(after)
+        except DriveFault:
+            after = math.nan
         if not math.isnan(after):
             runner.position_mu = after
         detail = fault.detail + (f" (hint: {fault.hint})" if fault.hint else "")
@@ -567,7 +584,7 @@ class StepExecutor:
             if not hasattr(drive, "preset_position"):
                 raise NotImplementedError(f"the {axis.name.lower()} drive cannot be zeroed")
             await drive.preset_position(position_mu)
-        await runner.sync()
+        await runner.sync(new_frame=True)
         log.info(
             "drive_reference",
             axis=axis.name,
