@@ -12,15 +12,15 @@ import sys
 from pathlib import Path
 
 import pytest
+from test_ls7366r import Knob, ManualClock, Spy
 
-from firmware_shims.daemon.clock import Clock, make_clock
+from firmware_shims.daemon.clock import make_clock
 from firmware_shims.daemon.config import ConfigError, load_config
 from firmware_shims.drive import DriveFault
 from firmware_shims.drive.config import AzdKdSimConfig, SimDriveConfig, build_drives
 from firmware_shims.drive.sim import SimDrive
 from firmware_shims.encoder.ls7366r import Ls7366r
 from firmware_shims.encoder.sim import SimLs7366r
-from firmware_shims.encoder.spi import SpiBus
 from firmware_shims.position_sensor import (
     BACKENDS,
     DriveFeedback,
@@ -38,37 +38,13 @@ from slave_daemon.config import SlaveConfig
 pytestmark = pytest.mark.timeout(60)
 
 
-class ManualClock(Clock):
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def now(self) -> float:
-        return self.t
-
-
-class Carriage:
-    def __init__(self) -> None:
-        self.mm = 0.0
-
-    def __call__(self, _t: float) -> float:
-        return self.mm
-
-
-class Spy(SpiBus):
-    def __init__(self, inner: SpiBus) -> None:
-        self.inner = inner
-        self.sent: list[bytes] = []
-        self.got: list[bytes] = []
-
-    def xfer(self, data: bytes) -> bytes:
-        self.sent.append(bytes(data))
-        reply = self.inner.xfer(data)
-        self.got.append(reply)
-        return reply
+def _signed(otr: int) -> int:
+    """The counter value the chip last latched and shifted out (OTR), signed."""
+    return int.from_bytes(otr.to_bytes(4, "big"), "big", signed=True)
 
 
 def _scale(cpm: float = 1000.0, *, reversed: bool = False, sign: float = 1.0):
-    clock, carriage = ManualClock(), Carriage()
+    clock, carriage = ManualClock(), Knob()
     chip = SimLs7366r(lambda t: sign * carriage(t), clock, cpm)
     spy = Spy(chip)
     enc = Ls7366r(spy, "translation_scale", max_counts_per_s=500.0 * cpm, now=clock.now)
@@ -76,29 +52,28 @@ def _scale(cpm: float = 1000.0, *, reversed: bool = False, sign: float = 1.0):
 
 
 def test_the_scale_reads_the_counter_bytes_and_takes_the_drives_frame() -> None:
-    clock, carriage, _chip, spy, scale = _scale()
+    clock, carriage, chip, spy, scale = _scale()
     asyncio.run(scale.open())
     assert spy.sent[:2] == [b"\x88\x03", b"\x90\x00"]  # MDR0 4x free-running, MDR1 4 bytes
     scale.rebase(15.0)  # the drive says 15 mm: the scale's zero is there
     spy.sent.clear()
-    spy.got.clear()
     clock.t, carriage.mm = 1.0, 2.5
     assert scale.measure_mu(99.0) == pytest.approx(17.5)  # the drive's word is not used
     # one sample = RD CNTR (4 bytes out, big-endian) + RD STR
     assert spy.sent == [b"\x60\x00\x00\x00\x00", b"\x70\x00"]
-    assert int.from_bytes(spy.got[0][1:5], "big", signed=True) == 2500
+    assert _signed(chip.otr) == 2500
     clock.t, carriage.mm = 2.0, -1.0  # back past the start: a negative count
     assert scale.measure_mu(0.0) == pytest.approx(14.0)
-    assert int.from_bytes(spy.got[-2][1:5], "big", signed=True) == -1000
+    assert _signed(chip.otr) == -1000
 
 
 def test_a_reversed_scale_still_measures_forward_motion() -> None:
-    clock, carriage, _chip, spy, scale = _scale(reversed=True, sign=-1.0)
+    clock, carriage, chip, _spy, scale = _scale(reversed=True, sign=-1.0)
     asyncio.run(scale.open())
     scale.rebase(0.0)
     clock.t, carriage.mm = 1.0, 3.0
     assert scale.measure_mu(0.0) == pytest.approx(3.0)
-    assert int.from_bytes(spy.got[-2][1:5], "big", signed=True) == -3000  # it counted down
+    assert _signed(chip.otr) == -3000  # it counted down
 
 
 def test_the_first_measurement_aligns_an_unaligned_scale() -> None:
