@@ -179,7 +179,8 @@ from firmware_shims.registry import is_simulation_module
 from slave_daemon.config import SlaveConfig
 from slave_daemon.app import SlaveApp
 app = SlaveApp(load_config(SlaveConfig, None, sys.argv[1:]))
-sensor = type(app.executor.axes[__import__("protocol.messages").messages.Axis.TRANSLATION].sensor)
+from protocol.messages import Axis
+sensor = type(app.executor.axes[Axis.TRANSLATION].sensor)
 print(json.dumps({"sim": [m for m in sorted(sys.modules) if is_simulation_module(m)],
                   "sensor": sensor.__name__}))
 """
@@ -274,7 +275,7 @@ def test_the_default_feedback_is_todays_carriage_exactly() -> None:
 
 async def _azd_there_and_back(sees: str, plant: Path) -> tuple[float, float, float]:
     config = AzdKdSimConfig(plant_file=str(plant), feedback_sees=sees, start_mm=15.0)  # type: ignore[arg-type]
-    clock = make_clock(50.0)
+    clock = make_clock(2.0)  # gentle: the client times the move in wall time
     drives = build_drives(config, clock)
     sensors = build_position_sensors(SimLs7366rScaleConfig(backend="sim_ls7366r"), drives, clock)
     drive, scale = drives[Axis.TRANSLATION], sensors[Axis.TRANSLATION]
@@ -309,3 +310,56 @@ def test_the_register_level_driver_reports_the_motor_side_in_0x00cc(
 def test_sim_drive_config_carries_the_choice() -> None:
     assert SimDriveConfig().feedback_sees == "carriage"
     assert math.isfinite(SimDriveConfig(feedback_sees="motor").start_mm)
+
+
+def test_the_executor_acknowledges_the_scale_and_latches_when_it_dies() -> None:
+    """In process: steps through the executor measure with the scale (the play shows on the
+    reversal); a scale that stops answering latches a fault with one line and a hint."""
+    from firmware_shims.clamp.sim import SimClamp
+    from protocol.messages import AckReason, AckStatus, Step
+    from slave_daemon.compensation import IdentityCompensator
+    from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
+
+    async def run() -> list:
+        clock = make_clock(200.0)
+        drives = {
+            Axis.TRANSLATION: SimDrive(
+                Axis.TRANSLATION, BACKLASH, clock=clock, start_mu=50.0, feedback_sees="motor"
+            )
+        }
+        sensors = build_position_sensors(
+            SimLs7366rScaleConfig(backend="sim_ls7366r"), drives, clock
+        )
+        limits = AxisLimits(15.0, 135.0, 10.0, 0.5, 50.0)
+        runner = AxisRunner(
+            drives[Axis.TRANSLATION], limits, IdentityCompensator(), sensors[Axis.TRANSLATION]
+        )
+        ex = StepExecutor({Axis.TRANSLATION: runner}, SimClamp(clock))
+        await ex.start()
+        acks, target = [], 50.0
+        try:
+            for d in (4.0, -4.0, -4.0):
+                target += d
+                step = Step(axis=Axis.TRANSLATION, delta_mu=d, target_mu=target, master_v_mu_s=20)
+                acks.append(await ex.execute_step(step))
+            scale = sensors[Axis.TRANSLATION]
+            assert isinstance(scale, Ls7366rScale)
+            scale.encoder.bus.connected = False  # type: ignore[attr-defined]
+            acks.append(
+                await ex.execute_step(
+                    Step(axis=Axis.TRANSLATION, delta_mu=1.0, target_mu=target + 1.0)
+                )
+            )
+            acks.append(ex.status()["axes"]["translation"]["position_sensor"])
+        finally:
+            await ex.close()
+        return acks
+
+    out, back, back2, dead, status = asyncio.run(run())
+    assert out.slave_after_mu == pytest.approx(54.0, abs=0.002)
+    assert back.slave_after_mu - back.slave_before_mu == pytest.approx(-3.0, abs=0.002)
+    assert back2.slave_after_mu - back2.slave_before_mu == pytest.approx(-4.0, abs=0.002)
+    assert dead.status is AckStatus.FAULT and dead.reason is AckReason.POSITION_MISMATCH
+    assert "position sensor translation_scale" in dead.detail and "\n" not in dead.detail
+    assert "hint:" in dead.detail
+    assert status["backend"] == "ls7366r" and status["offset_mu"] == pytest.approx(50.0)
