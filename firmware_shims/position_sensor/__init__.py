@@ -45,8 +45,8 @@ class PositionSensor(abc.ABC):
         """The drive's frame was (re)defined (start-up, a home, a zero): this sensor reads
         `drive_mu` now."""
 
-    def status(self) -> dict[str, Any]:
-        return {"backend": "drive"}
+    @abc.abstractmethod
+    def status(self) -> dict[str, Any]: ...
 
 
 class DriveFeedback(PositionSensor):
@@ -54,6 +54,9 @@ class DriveFeedback(PositionSensor):
 
     def measure_mu(self, drive_mu: float) -> float:
         return drive_mu
+
+    def status(self) -> dict[str, Any]:
+        return {"backend": "drive"}
 
 
 class DriveFeedbackConfig(BaseModel):
@@ -63,14 +66,13 @@ class DriveFeedbackConfig(BaseModel):
 
 class _Scale(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    spi_device: int = Field(ge=0, le=15)  # chip select: /dev/spidevBUS.DEVICE
     reversed: bool = False  # the scale counts down when the axis moves forward
 
 
 class TranslationScale(_Scale):
     """A linear scale on the carriage."""
 
-    spi_device: int = Field(default=0, ge=0, le=15)
+    spi_device: int = Field(default=0, ge=0, le=15)  # chip select: /dev/spidevBUS.DEVICE
     #: 4× counts per mm of carriage travel (1000: 1 µm resolution, e.g. a 250 lines/mm scale)
     counts_per_mm: float = Field(default=1000.0, gt=0.0, le=1e6, allow_inf_nan=False)
     #: faster than this between two reads is a glitch, not motion (the EAS4 tops at ~0.1 m/s)
@@ -98,11 +100,10 @@ class RotationScale(_Scale):
         return self.max_speed_deg_s
 
 
-class Ls7366rScaleConfig(BaseModel):
+class ScaleLines(BaseModel):
     """External scales counted by LS7366R chips on the slave Pi's SPI."""
 
     model_config = ConfigDict(extra="forbid")
-    backend: Literal["ls7366r"]
     spi_bus: int = Field(default=0, ge=0, le=7)
     spi_speed_hz: int = Field(default=1_000_000, ge=10_000, le=20_000_000)
     #: None: that axis keeps its drive's feedback
@@ -113,10 +114,14 @@ class Ls7366rScaleConfig(BaseModel):
         return self.translation if axis is Axis.TRANSLATION else self.rotation
 
 
-class SimLs7366rScaleConfig(Ls7366rScaleConfig):
+class Ls7366rScaleConfig(ScaleLines):
+    backend: Literal["ls7366r"]
+
+
+class SimLs7366rScaleConfig(ScaleLines):
     """The same scales over simulated LS7366R chips counting the simulated carriage."""
 
-    backend: Literal["sim_ls7366r"]  # type: ignore[assignment]
+    backend: Literal["sim_ls7366r"]
 
 
 def _backend_of(value: Any) -> str:

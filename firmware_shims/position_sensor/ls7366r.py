@@ -22,12 +22,13 @@ from firmware_shims.position_sensor import (
     Ls7366rScaleConfig,
     PositionSensor,
     RotationScale,
+    ScaleLines,
     TranslationScale,
 )
 from protocol.messages import Axis
 
 #: the SPI bus of one axis' scale, from the section and the axis
-BusFactory = Callable[[Ls7366rScaleConfig, Axis, TranslationScale | RotationScale], SpiBus]
+BusFactory = Callable[[ScaleLines, Axis, TranslationScale | RotationScale], SpiBus]
 
 HINT = "check the scale's cable, the LS7366R's 3.3 V supply and SPI wiring (dtparam=spi=on)"
 
@@ -75,7 +76,7 @@ class Ls7366rScale(PositionSensor):
 
 
 def scales(
-    config: Ls7366rScaleConfig,
+    config: ScaleLines,
     drives: dict[Axis, Drive],
     bus_of: BusFactory,
     now: Callable[[], float],
@@ -97,9 +98,7 @@ def scales(
     return out
 
 
-def _spidev(
-    config: Ls7366rScaleConfig, _axis: Axis, scale: TranslationScale | RotationScale
-) -> SpiBus:
+def _spidev(config: ScaleLines, _axis: Axis, scale: TranslationScale | RotationScale) -> SpiBus:
     return SpidevBus(config.spi_bus, scale.spi_device, config.spi_speed_hz)
 
 

@@ -14,9 +14,9 @@ from firmware_shims.drive.sim import SimDrive
 from firmware_shims.encoder.sim import PositionFn, SimLs7366r
 from firmware_shims.encoder.spi import SpiBus
 from firmware_shims.position_sensor import (
-    Ls7366rScaleConfig,
     PositionSensor,
     RotationScale,
+    ScaleLines,
     SimLs7366rScaleConfig,
     TranslationScale,
 )
@@ -41,9 +41,7 @@ def build_sim_ls7366r_sensors(
 ) -> dict[Axis, PositionSensor]:
     """The chips are reachable as each scale's `encoder.bus` (tests inject faults there)."""
 
-    def chip(
-        _config: Ls7366rScaleConfig, axis: Axis, scale: TranslationScale | RotationScale
-    ) -> SpiBus:
+    def chip(_config: ScaleLines, axis: Axis, scale: TranslationScale | RotationScale) -> SpiBus:
         sign = -1.0 if scale.reversed else 1.0
         where = carriage_of(drives[axis])
         return SimLs7366r(lambda t: sign * where(t), clock, scale.counts_per_mu())
