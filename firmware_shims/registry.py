@@ -29,6 +29,7 @@ if TYPE_CHECKING:
     from firmware_shims.drive import Drive
     from firmware_shims.force import ForceSensor
     from firmware_shims.motion import MotionSource
+    from firmware_shims.position_sensor import SensorsFor
     from protocol.messages import Axis
 
 T = TypeVar("T")
@@ -251,6 +252,30 @@ CLAMP: BackendRegistry[ClampActuator] = BackendRegistry(
             "sim",
             "firmware_shims.clamp:SimClampConfig",
             "firmware_shims.clamp.sim:SimClamp.from_config",
+            SIMULATED,
+        ),
+    ],
+)
+POSITION_SENSOR: BackendRegistry[SensorsFor] = BackendRegistry(
+    "position_sensor",
+    default="drive",
+    backends=[
+        Backend(
+            "drive",
+            "firmware_shims.position_sensor:DriveFeedbackConfig",
+            "firmware_shims.position_sensor:drive_feedback_from_config",
+            REAL,
+        ),
+        Backend(
+            "ls7366r",
+            "firmware_shims.position_sensor:Ls7366rScaleConfig",
+            "firmware_shims.position_sensor.ls7366r:from_config",
+            REAL,
+        ),
+        Backend(
+            "sim_ls7366r",
+            "firmware_shims.position_sensor:SimLs7366rScaleConfig",
+            "firmware_shims.position_sensor.sim_ls7366r:from_config",
             SIMULATED,
         ),
     ],

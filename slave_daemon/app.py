@@ -13,7 +13,7 @@ from firmware_shims.daemon.clock import make_clock
 from firmware_shims.daemon.systemd import notify, watchdog_loop
 from firmware_shims.daemon.tls import require_tls_off_loopback, server_ssl_context
 from firmware_shims.drive import DriveFault
-from firmware_shims.registry import CLAMP, DRIVE, FORCE, Kind, backends_of
+from firmware_shims.registry import CLAMP, DRIVE, FORCE, POSITION_SENSOR, Kind, backends_of
 from protocol.messages import Axis
 from slave_daemon.compensation import IdentityCompensator, build_compensator
 from slave_daemon.compensation.admin import ModelAdmin
@@ -36,17 +36,20 @@ class SlaveApp:
         self.config = config
         self.clock = make_clock(config.time_scale)
         drives = DRIVE.build(config.drive, self.clock)
+        sensors = POSITION_SENSOR.build(config.position_sensor, self.clock)(drives)
         t, r = config.translation, config.rotation
         axes = {
             Axis.TRANSLATION: AxisRunner(
                 drives[Axis.TRANSLATION],
                 t.limits(),
                 build_compensator(config.compensation),
+                sensors[Axis.TRANSLATION],
             ),
             Axis.ROTATION: AxisRunner(
                 drives[Axis.ROTATION],
                 r.limits(),
                 IdentityCompensator(),  # rotation is never compensated
+                sensors[Axis.ROTATION],
             ),
         }
         self.clamp = CLAMP.build(config.clamp, self.clock)

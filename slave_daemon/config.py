@@ -12,6 +12,7 @@ from firmware_shims.registry import (
     CLAMP,
     DRIVE,
     FORCE,
+    POSITION_SENSOR,
     BackendConfig,
     Chosen,
     Kind,
@@ -98,6 +99,9 @@ class SlaveConfig(BaseModel):
     compensation: CompensationConfig = CompensationConfig()  # the shipped GRU, inverted, + trim
     force: Annotated[BackendConfig, FORCE] = Field(default_factory=FORCE.default_config)
     clamp: Annotated[BackendConfig, CLAMP] = Field(default_factory=CLAMP.default_config)
+    position_sensor: Annotated[BackendConfig, POSITION_SENSOR] = Field(
+        default_factory=POSITION_SENSOR.default_config
+    )
     max_monitors: int = Field(default=4, ge=0, le=32)
     log_format: Literal["json", "console"] = "json"
     log_level: str = "info"
@@ -121,7 +125,7 @@ class SlaveConfig(BaseModel):
 
 
 #: the boundaries the slave's safety relies on: never simulated beside real drives
-INTERLOCKS = ("clamp",)
+INTERLOCKS = ("clamp", "position_sensor")
 
 
 def _simulated_beside_real(chosen: Chosen, drive_backend: str) -> str:

@@ -162,8 +162,12 @@ def test_the_registered_backend_is_validated_and_shown_like_any_other() -> None:
         _slave_config("drive.bogus=1")
     config = _slave_config()
     shown = [(c.section, c.backend, c.kind.value) for c in backends_of(config)]
-    assert shown == [("drive", "ideal", "SIMULATED"), ("force", "none", "absent (none)"),
-                     ("clamp", "sim", "SIMULATED")]  # fmt: skip
+    assert shown == [
+        ("drive", "ideal", "SIMULATED"),
+        ("force", "none", "absent (none)"),
+        ("clamp", "sim", "SIMULATED"),
+        ("position_sensor", "drive", "real"),
+    ]
     assert config.model_dump(mode="json")["drive"] == {
         "backend": "ideal",
         "start_mm": 15.0,
