@@ -31,7 +31,7 @@ from firmware_shims.position_sensor.ls7366r import Ls7366rScale
 from firmware_shims.registry import DRIVE, POSITION_SENSOR
 from firmware_shims.world.plant import Backlash, PlantSpec, Quantisation, Stiction, default_plant
 from firmware_shims.world.plant.effects import EFFECT_ORDER
-from firmware_shims.world.plant.sensing import SIDE, motor_plant
+from firmware_shims.world.plant.sensing import motor_plant, sides
 from firmware_shims.world.reality import KINDS
 from protocol.messages import Axis
 from slave_daemon.config import SlaveConfig
@@ -225,7 +225,7 @@ def test_the_real_scale_imports_no_simulation(backend: str) -> None:
 
 # -- the two sides of the motor's sensor ---------------------------------------------------
 def test_every_effect_of_the_world_has_a_side() -> None:
-    assert set(SIDE) == set(EFFECT_ORDER) | set(KINDS)
+    assert set(sides()) == set(EFFECT_ORDER) | set(KINDS)
 
 
 def test_the_motor_sees_only_the_before_sensor_effects() -> None:

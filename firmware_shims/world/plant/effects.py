@@ -46,6 +46,10 @@ class PhysicalEffect(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
     #: the order within its stage (per-step effects compose in it)
     rank: ClassVar[int] = 0
+    #: True when only the carriage sees the effect (it lies in the mechanism, after the motor's
+    #: own sensor), False when the motor's sensor sees it too (plant/sensing.py says why):
+    #: the mechanism unless a class says otherwise
+    after_motor_sensor: ClassVar[bool] = True
 
     def params(self) -> Params:
         return {k: float(v) for k, v in self.model_dump().items() if k not in ("name", "kind")}
@@ -169,10 +173,6 @@ class PlantEffect(PhysicalEffect):
     #: the per-step effect reads the commanded position / the session's travel
     uses_position: ClassVar[bool] = False
     uses_travel: ClassVar[bool] = False
-    #: True when only the carriage sees the effect (it acts after the motor's own sensor),
-    #: False when the motor's sensor sees it too: each class sets it with the plant's
-    #: motor-side / carriage-side split (plant/sensing.py)
-    after_motor_sensor: ClassVar[bool]
 
     @classmethod
     def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:
@@ -419,6 +419,8 @@ class Quantisation(PlantEffect):
     `Q(X) = phase_mm + step_mm·round((X − phase_mm)/step_mm)` and moves `Q(X_i) − Q(X_{i−1})`
     (the step the other effects then act on). Stored with `phase_mm` in [0, step_mm)."""
 
+    after_motor_sensor: ClassVar[bool] = False  # the drive sees it (plant/sensing.py)
+
     name: Literal["quantisation"] = "quantisation"
     step_mm: float = Field(gt=0.0, le=50.0)
     phase_mm: float = 0.0
@@ -598,6 +600,8 @@ class CarryOver(PlantEffect):
 class AR1(PlantEffect):
     """Correlated error: `e_i = phi·e_{i−1} + η_i` within a run."""
 
+    after_motor_sensor: ClassVar[bool] = False  # the drive sees it (plant/sensing.py)
+
     name: Literal["ar1"] = "ar1"
     phi: float = Field(gt=-0.99, lt=0.99)
     stage: ClassVar[Stage] = Stage.NOISE
@@ -622,6 +626,8 @@ class AR1(PlantEffect):
 class Spread(PlantEffect):
     """Heteroscedastic noise: the scale of step i's innovation is
     `sigma_mm + step_ratio·|u| + speed_s·|v|` (its standard deviation when Gaussian)."""
+
+    after_motor_sensor: ClassVar[bool] = False  # the drive sees it (plant/sensing.py)
 
     name: Literal["spread"] = "spread"
     step_ratio: float = Field(ge=0.0, le=1.0)

@@ -5,7 +5,8 @@ effect BEFORE that sensor moves the shaft itself, so the register shows it; an e
 lies in the mechanism between the shaft and the carriage (coupling, screw, slide, catheter),
 which only an external scale on the carriage sees. The AZ is closed-loop: its shaft ends on
 its step grid where it was told, within its settling band, or the drive alarms. So a silent
-shortfall of a step is the mechanism's, never the shaft's:
+shortfall of a step is the mechanism's, never the shaft's. Each effect's class declares its
+side (`after_motor_sensor`, the mechanism unless it says otherwise); the reasons:
 
     before   quantisation (the drive's step grid), the per-step noise (sigma_mm, noise_df,
              ar1, spread: the actuator's settling band, the paper's "±0.02 mm accuracy" of the
@@ -34,34 +35,23 @@ if TYPE_CHECKING:
 Side = Literal["before", "after"]
 FeedbackSees = Literal["carriage", "motor"]
 
-#: every effect of the plant file (`effects` by name, `world` by kind) → its side of the sensor
-SIDE: dict[str, Side] = {
-    "quantisation": "before",
-    "ar1": "before",
-    "spread": "before",
-    "speed_limit": "before",
-    "missed_steps": "before",
-    "scale": "after",
-    "drift": "after",
-    "stiction": "after",
-    "depth_friction": "after",
-    "step_saturation": "after",
-    "velocity_lag": "after",
-    "backlash": "after",
-    "periodic": "after",
-    "carry_over": "after",
-    "direction_lead": "after",
-    "warmup_drift": "after",
-    "accel_slip": "after",
-    "dahl_hysteresis": "after",
-}
+
+def sides() -> dict[str, Side]:
+    """Every effect of the plant file (`effects` by name, `world` by kind) → its side of the
+    sensor, as each effect's class declares it (`after_motor_sensor`)."""
+    from firmware_shims.world.plant.effects import EFFECT_TYPES
+    from firmware_shims.world.reality import WORLD_TYPES
+
+    classes = {**EFFECT_TYPES, **WORLD_TYPES}
+    return {n: "after" if c.after_motor_sensor else "before" for n, c in classes.items()}
 
 
 def motor_plant(spec: PlantSpec) -> PlantSpec:
     """The plant the motor's sensor sees: `spec` with only its before-sensor effects (the
     noise, `sigma_mm` and `noise_df`, is kept: it lies before the sensor)."""
-    effects = [e for e in spec.effects if SIDE[e.name] == "before"]
-    world = [w for w in spec.world if SIDE[str(w.get("kind"))] == "before"]
+    side = sides()
+    effects = [e for e in spec.effects if side[e.name] == "before"]
+    world = [w for w in spec.world if side[str(w.get("kind"))] == "before"]
     return spec.model_copy(update={"effects": effects, "world": world})
 
 

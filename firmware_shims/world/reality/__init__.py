@@ -64,6 +64,8 @@ class SpeedLimit(WorldEffect):
     """The drive caps its speed at `max_mm_s`; a step has `T + dwell_s` to finish, so it
     covers min(|u|, max_mm_s·(T + dwell_s)) and the rest lands in the next step."""
 
+    after_motor_sensor: ClassVar[bool] = False  # the drive sees it (plant/sensing.py)
+
     kind: Literal["speed_limit"] = "speed_limit"
     max_mm_s: float = Field(gt=0.0, le=1000.0)
     dwell_s: float = Field(ge=0.0, le=10.0)
@@ -123,6 +125,8 @@ class AccelSlip(WorldEffect):
 class MissedSteps(WorldEffect):
     """With probability `probability` a step loses `loss_mm` (the motor slipped a few steps;
     random, so part of the noise an oracle cannot know)."""
+
+    after_motor_sensor: ClassVar[bool] = False  # the drive sees it (plant/sensing.py)
 
     kind: Literal["missed_steps"] = "missed_steps"
     probability: float = Field(ge=0.0, le=0.5)
