@@ -10,9 +10,9 @@ pymodbus nor the simulation.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from firmware_shims.drive.azd_kd.registers import BitTable
 from firmware_shims.drive.azd_kd.units import AxisUnits
@@ -58,6 +58,16 @@ class AzdKdBusConfig(BaseModel):
     bits: BitTable = BitTable()
     translation: AzdKdAxisConfig = Field(default_factory=_translation)
     rotation: AzdKdAxisConfig = Field(default_factory=_rotation)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _axes_over_their_defaults(cls, data: Any) -> Any:
+        """A partial `[drive.rotation]` (say only `device_id = 2`) keeps the rotation axis'
+        own defaults (360° a turn), not the generic axis' (a 6 mm lead)."""
+        from firmware_shims.daemon.config import with_axis_defaults
+
+        axes = {"translation": _translation, "rotation": _rotation}
+        return with_axis_defaults(data, AzdKdAxisConfig, axes)  # type: ignore[arg-type]
 
 
 class AzdKdConfig(AzdKdBusConfig):
