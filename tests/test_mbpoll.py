@@ -95,6 +95,7 @@ def test_mbpoll_reads_status_writes_a_move_and_the_carriage_moves(sim_port: Path
         "sys_bsy": False,
         "move": False,
         "in_pos": True,
+        "home_end": False,  # no return to home or preset since power-up
     }
     start = mbpoll(sim_port, "-t", "4:int", "-r", str(R.FEEDBACK_POSITION))[R.FEEDBACK_POSITION]
     assert start == 2500  # 15 mm at 6 µm a step
