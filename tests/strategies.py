@@ -9,7 +9,7 @@ import typing
 
 from hypothesis import strategies as st
 
-from protocol.messages import MESSAGE_TYPES, HelloAck, Message
+from protocol.messages import MESSAGE_TYPES, AckStatus, Axis, HelloAck, Message, Step, StepAck
 from protocol.session import SlaveSession, StepLedger
 
 
@@ -78,6 +78,24 @@ def hello_ack(**kw: object) -> HelloAck:
         link_timeout_ms=500,
     )
     return HelloAck(**{**base, **kw})  # type: ignore[arg-type]
+
+
+def step(n: int) -> Step:
+    """The n-th of a run of 1 mm translation steps from 15 mm, for session tests."""
+    return Step(axis=Axis.TRANSLATION, delta_mu=1.0, target_mu=15.0 + n, master_v_mu_s=5.0)
+
+
+def ack_for(s: Step) -> StepAck:
+    """The slave's DONE answer to `s`, as if the drive had moved exactly as asked."""
+    return StepAck(
+        axis=s.axis,
+        status=AckStatus.DONE,
+        cmd_delta_mu=s.delta_mu,
+        sent_delta_mu=s.delta_mu,
+        target_mu=s.target_mu,
+        slave_before_mu=s.target_mu - 1,
+        slave_after_mu=s.target_mu,
+    )
 
 
 async def answer_hello(

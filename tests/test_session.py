@@ -6,7 +6,7 @@ tests/test_session_replay.py.)"""
 from __future__ import annotations
 
 import pytest
-from strategies import hello_ack
+from strategies import ack_for, hello_ack, step
 
 from protocol import (
     FLAG_REPLAY,
@@ -27,7 +27,6 @@ from protocol import (
 )
 from protocol.messages import (
     AckStatus,
-    Axis,
     Clamp,
     ClampAck,
     Heartbeat,
@@ -44,22 +43,6 @@ from protocol.messages import (
 from protocol.timers import Deadman, HeartbeatSchedule
 
 SID = 0xABCD
-
-
-def step(n: int) -> Step:
-    return Step(axis=Axis.TRANSLATION, delta_mu=1.0, target_mu=15.0 + n, master_v_mu_s=5.0)
-
-
-def ack_for(s: Step) -> StepAck:
-    return StepAck(
-        axis=s.axis,
-        status=AckStatus.DONE,
-        cmd_delta_mu=s.delta_mu,
-        sent_delta_mu=s.delta_mu,
-        target_mu=s.target_mu,
-        slave_before_mu=s.target_mu - 1,
-        slave_after_mu=s.target_mu,
-    )
 
 
 def pair(ledger: StepLedger | None = None) -> tuple[MasterSession, SlaveSession]:

@@ -10,7 +10,7 @@ import asyncio
 import random
 
 import pytest
-from strategies import hello_ack
+from strategies import ack_for, hello_ack, step
 
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.daemon.config import LinkConfig
@@ -54,22 +54,6 @@ from slave_daemon.compensation import CompensationConfig
 from slave_daemon.config import SlaveConfig
 
 X, Y = 0x0000_00A1, 0x0000_00B2
-
-
-def step(n: int) -> Step:
-    return Step(axis=Axis.TRANSLATION, delta_mu=1.0, target_mu=15.0 + n, master_v_mu_s=5.0)
-
-
-def ack_for(s: Step) -> StepAck:
-    return StepAck(
-        axis=s.axis,
-        status=AckStatus.DONE,
-        cmd_delta_mu=s.delta_mu,
-        sent_delta_mu=s.delta_mu,
-        target_mu=s.target_mu,
-        slave_before_mu=s.target_mu - 1,
-        slave_after_mu=s.target_mu,
-    )
 
 
 class Wire:
