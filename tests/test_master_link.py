@@ -11,17 +11,14 @@ import time
 
 import numpy as np
 import pytest
+from link_helpers import AckProxy, stroke_master
 
-from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.daemon.config import LinkConfig
-from firmware_shims.motion.sim import ProfileMotionSource
-from firmware_shims.world.profiles import UniformProfile
-from master_daemon.app import build_master, run_master
+from master_daemon.app import run_master
 from master_daemon.config import MasterConfig, ProfileConfig, ReconnectConfig
 from master_daemon.segmenter import SegmenterConfig
-from protocol import FrameDecoder
-from protocol.messages import Axis, StepAck
-from protocol.steplog import LINK_DOWN, StepLogWriter, read_steplog
+from protocol.messages import Axis
+from protocol.steplog import LINK_DOWN, read_steplog
 from slave_daemon.app import SlaveApp
 from slave_daemon.config import SlaveConfig
 
@@ -29,73 +26,41 @@ SCALE = 20.0
 LINK = dict(link_timeout_s=1.0)
 
 
-class CuttingProxy:
-    """Forwards TCP both ways. Every `every`-th StepAck it cuts the connection — swallowing the
-    ack, after forwarding it, or halfway through its bytes, in turn — and then refuses new
-    connections (accept and close at once) for `outage_s`. `upstream_port` may be changed
-    between connections (a restarted slave)."""
+class CuttingProxy(AckProxy):
+    """Every `every`-th StepAck it cuts the connection — swallowing the ack, after forwarding
+    it, or halfway through its bytes, in turn — and then refuses new connections (accept and
+    close at once) for `outage_s`."""
 
     KINDS = ("swallow", "forward", "mid_frame")
 
     def __init__(self, upstream_port: int, every: int, outage_s: float, max_cuts: int) -> None:
-        self.upstream_port = upstream_port
+        super().__init__(upstream_port)
         self.every = every
         self.outage_s = outage_s
         self.max_cuts = max_cuts
-        self.acks = 0
-        self.cuts = 0
         self.refused = 0
         self.down_until = 0.0
         self.on_cut: list = []  # callbacks run at each cut
 
-    async def start(self) -> int:
-        self.server = await asyncio.start_server(self._handle, "127.0.0.1", 0)
-        return self.server.sockets[0].getsockname()[1]
-
-    async def close(self) -> None:
-        self.server.close()
-        await self.server.wait_closed()
-
-    async def _handle(self, cr: asyncio.StreamReader, cw: asyncio.StreamWriter) -> None:
+    def admit(self) -> bool:
         if time.monotonic() < self.down_until:
             self.refused += 1
-            cw.close()
-            return
-        try:
-            sr, sw = await asyncio.open_connection("127.0.0.1", self.upstream_port)
-        except OSError:
-            cw.close()
-            return
+            return False
+        return True
 
-        async def up() -> None:
-            while data := await cr.read(65536):
-                sw.write(data)
-            sw.close()
-
-        async def down() -> None:
-            dec = FrameDecoder()
-            while data := await sr.read(65536):
-                dec.feed(data)
-                if any(isinstance(f.message, StepAck) for f in dec.frames()):
-                    self.acks += 1
-                    if self.cuts < self.max_cuts and self.acks % self.every == 0:
-                        kind = self.KINDS[self.cuts % len(self.KINDS)]
-                        if kind == "forward":
-                            cw.write(data)
-                        elif kind == "mid_frame":
-                            cw.write(data[: len(data) // 2])
-                        await cw.drain()
-                        self.cuts += 1
-                        self.down_until = time.monotonic() + self.outage_s
-                        for callback in self.on_cut:
-                            callback()
-                        cw.close()
-                        sw.close()
-                        return
-                cw.write(data)
-            cw.close()
-
-        await asyncio.gather(up(), down(), return_exceptions=True)
+    async def cut_at_ack(self, data: bytes, client: asyncio.StreamWriter) -> bool:
+        if self.cuts >= self.max_cuts or self.acks % self.every != 0:
+            return False
+        kind = self.KINDS[self.cuts % len(self.KINDS)]
+        if kind == "forward":
+            client.write(data)
+        elif kind == "mid_frame":
+            client.write(data[: len(data) // 2])
+        await client.drain()
+        self.down_until = time.monotonic() + self.outage_s
+        for callback in self.on_cut:
+            callback()
+        return True
 
 
 def _master_config(port: int, give_up_after_s: float, **kw) -> MasterConfig:
@@ -117,14 +82,8 @@ async def test_many_short_cuts_never_make_the_master_give_up(tmp_path) -> None:
     port = await slave.start()
     proxy = CuttingProxy(port, every=3, outage_s=0.25, max_cuts=20)
     cfg = _master_config(await proxy.start(), give_up_after_s=1.0)
-    clock = ScaledClock(SCALE)
     log_path = tmp_path / "steps.csv"
-    master = build_master(
-        cfg,
-        motion=ProfileMotionSource(UniformProfile(120.0, 10.0), clock),
-        clock=clock,
-        step_log=StepLogWriter(log_path),
-    )
+    master = stroke_master(cfg, 120.0, log_path)
     try:
         code = await asyncio.wait_for(master.run(), 120)
     finally:
@@ -166,14 +125,8 @@ async def test_travel_lost_to_a_slave_restart_is_recorded_and_fails_the_run(tmp_
 
     proxy.on_cut.append(restart)
     cfg = _master_config(await proxy.start(), give_up_after_s=5.0)
-    clock = ScaledClock(SCALE)
     log_path = tmp_path / "steps.csv"
-    master = build_master(
-        cfg,
-        motion=ProfileMotionSource(UniformProfile(60.0, 10.0), clock),
-        clock=clock,
-        step_log=StepLogWriter(log_path),
-    )
+    master = stroke_master(cfg, 60.0, log_path)
     try:
         code = await asyncio.wait_for(master.run(), 60)
     finally:
@@ -239,14 +192,8 @@ async def test_a_daemon_stopped_during_an_outage_records_it(tmp_path) -> None:
     proxy = CuttingProxy(port, every=2, outage_s=3600.0, max_cuts=1)
     cfg = _master_config(await proxy.start(), give_up_after_s=None)
     cfg = cfg.model_copy(update={"exit_when_done": False})
-    clock = ScaledClock(SCALE)
     log_path = tmp_path / "steps.csv"
-    master = build_master(
-        cfg,
-        motion=ProfileMotionSource(UniformProfile(30.0, 10.0), clock),
-        clock=clock,
-        step_log=StepLogWriter(log_path),
-    )
+    master = stroke_master(cfg, 30.0, log_path)
     task = asyncio.create_task(master.run())
     try:
         for _ in range(1000):

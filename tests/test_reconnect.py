@@ -8,6 +8,7 @@ import asyncio
 
 import numpy as np
 import pytest
+from link_helpers import AckProxy, stroke_master
 from strategies import answer_hello
 
 from firmware_shims.daemon.clock import ScaledClock
@@ -17,51 +18,22 @@ from firmware_shims.world.profiles import UniformProfile
 from master_daemon.app import build_master
 from master_daemon.config import MasterConfig, ReconnectConfig
 from protocol import FrameDecoder
-from protocol.messages import StepAck
-from protocol.steplog import StepLogWriter, read_steplog
+from protocol.steplog import read_steplog
 from slave_daemon.app import SlaveApp
 from slave_daemon.config import SlaveConfig
 
 SCALE = 20.0
 
 
-class AckEatingProxy:
-    """Forwards TCP both ways; swallows the `eat`-th StepAck and then cuts the connection."""
+class AckEatingProxy(AckProxy):
+    """Swallows the `eat`-th StepAck and then cuts the connection."""
 
     def __init__(self, upstream_port: int, eat: int) -> None:
-        self.upstream_port = upstream_port
+        super().__init__(upstream_port)
         self.eat = eat
-        self.acks_seen = 0
-        self.cuts = 0
 
-    async def start(self) -> int:
-        self.server = await asyncio.start_server(self._handle, "127.0.0.1", 0)
-        return self.server.sockets[0].getsockname()[1]
-
-    async def _handle(self, cr: asyncio.StreamReader, cw: asyncio.StreamWriter) -> None:
-        sr, sw = await asyncio.open_connection("127.0.0.1", self.upstream_port)
-
-        async def up() -> None:
-            while data := await cr.read(65536):
-                sw.write(data)
-            sw.close()
-
-        async def down() -> None:
-            dec = FrameDecoder()
-            while data := await sr.read(65536):
-                dec.feed(data)
-                frames = dec.frames()
-                if any(isinstance(f.message, StepAck) for f in frames):
-                    self.acks_seen += 1
-                    if self.acks_seen == self.eat:
-                        self.cuts += 1
-                        cw.close()
-                        sw.close()
-                        return
-                cw.write(data)
-            cw.close()
-
-        await asyncio.gather(up(), down(), return_exceptions=True)
+    async def cut_at_ack(self, data: bytes, client: asyncio.StreamWriter) -> bool:
+        return self.acks == self.eat
 
 
 @pytest.mark.parametrize("eat", [3, 10])
@@ -78,14 +50,8 @@ async def test_lost_ack_is_replayed_after_reconnect(tmp_path, eat: int) -> None:
         time_scale=SCALE,
         exit_when_done=True,
     )
-    clock = ScaledClock(SCALE)
     log_path = tmp_path / "steps.csv"
-    master = build_master(
-        cfg,
-        motion=ProfileMotionSource(UniformProfile(60.0, 10.0), clock),
-        clock=clock,
-        step_log=StepLogWriter(log_path),
-    )
+    master = stroke_master(cfg, 60.0, log_path)
     assert await asyncio.wait_for(master.run(), 60) == 0
     cols = read_steplog(log_path)
     assert proxy.cuts == 1 and master.link.stats.connects == 2
