@@ -21,21 +21,15 @@ from firmware_shims.drive.azd_kd import registers as R
 
 pytestmark = pytest.mark.timeout(60)
 RCS = str(Path(sys.executable).with_name("rcs"))
+#: mbpoll's options for the simulator's line: RTU, unit 1, 115200 8N1, PDU (0-based) addressing
+SERIAL_LINE = ("-m", "rtu", "-a", "1", "-b", "115200", "-P", "none", "-0")
 
 
 def mbpoll(port: Path, *args: str, values: list[int] | None = None) -> dict[int, int]:
     """Run mbpoll once (PDU addressing, big-endian words, 8N1 on the pty); parse `[ref]: v`."""
     cmd = [
         require_tool("mbpoll", "mbpoll"),
-        "-m",
-        "rtu",
-        "-a",
-        "1",
-        "-b",
-        "115200",
-        "-P",
-        "none",
-        "-0",
+        *SERIAL_LINE,
         "-B",
         "-o",
         "2",
@@ -136,15 +130,7 @@ def test_mbpoll_reads_status_writes_a_move_and_the_carriage_moves(sim_port: Path
 def test_mbpoll_sees_an_exception_for_a_read_only_register(sim_port: Path) -> None:
     cmd = [
         require_tool("mbpoll", "mbpoll"),
-        "-m",
-        "rtu",
-        "-a",
-        "1",
-        "-b",
-        "115200",
-        "-P",
-        "none",
-        "-0",
+        *SERIAL_LINE,
         "-1",
         "-o",
         "2",
