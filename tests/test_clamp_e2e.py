@@ -5,52 +5,30 @@ slave opens its clamp and refuses translation with CLAMP_OPEN, the master gives 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from clamp_runs import lever_run
 
-from tools.loopback import LoopbackRun, run_loopback
+from tools.loopback import run_loopback
+from tools.procs import read_log
 
 OPEN_S, CLOSE_S = 1.2, 2.2  # script time of the lever's open span
 
 
-def _events(path: Path) -> list[dict]:
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
-
-
 @pytest.mark.parametrize("backend", ["operator", "sim_hardware"])
 def test_clamp_open_refuses_translation_in_loopback(tmp_path: Path, backend: str) -> None:
-    spec = LoopbackRun(
-        profile="operator",
-        time_scale=5.0,
-        seed=1,
-        timeout_s=60.0,
-        master_set=[
-            f'motion.backend="{backend}"',
-            "motion.targets_mm=[45.0]",
-            "motion.retract=false",
-            "motion.start_delay_s=0.2",
-            "motion.reversal_prob=0.0",
-            f"motion.clamp_open_s=[[{OPEN_S}, {CLOSE_S}]]",
-        ],
-    )
+    spec = lever_run(backend, OPEN_S, CLOSE_S)
     result = run_loopback(spec, tmp_path / "clamp.csv")
     assert result.exit_codes == [0]
-    events = _events(result.logs_dir / "master-run0.jsonl")
+    events = read_log(result.logs_dir / "master-run0.jsonl")
     clamp = [(e["closed"], e["status"]) for e in events if e.get("event") == "clamp_ack"]
     assert clamp == [(False, "DONE"), (True, "DONE")]
     refused = [e for e in events if e.get("event") == "step_rejected"]
     assert refused and all(e["reason"] == "CLAMP_OPEN" for e in refused)
     assert all(e["axis"] == "TRANSLATION" for e in refused)
-    slave = _events(result.logs_dir / "slave.jsonl")
+    slave = read_log(result.logs_dir / "slave.jsonl")
     assert [e["closed"] for e in slave if e.get("event") == "clamp"] == [False, True]
 
     cols = result.columns

@@ -5,13 +5,13 @@ beside real drives."""
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from clamp_runs import lever_run
 
 from firmware_shims.clamp import ClampFault, NoClamp, NoClampConfig, SimGpioClampConfig
 from firmware_shims.clamp.gpio import GpioClamp
@@ -22,7 +22,8 @@ from firmware_shims.gpio.sim import SimActuator
 from firmware_shims.registry import CLAMP
 from protocol.steplog import read_steplog
 from slave_daemon.config import SlaveConfig
-from tools.loopback import LoopbackError, LoopbackRun, run_loopback
+from tools.loopback import LoopbackError, run_loopback
+from tools.procs import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -136,44 +137,22 @@ def test_the_slave_process_refuses_to_start_with_a_simulated_clamp(tmp_path: Pat
     assert 'backend "sim" is simulated but the drives are real' in proc.stderr
 
 
-def _events(path: Path) -> list[dict]:
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
-
-
 def test_interlock_with_the_real_clamp_code_through_the_slave(tmp_path: Path) -> None:
     """rcs loopback with `[clamp] backend = "sim_gpio"`: the master's lever opens the clamp
     mid-stroke, the real clamp code drives the simulated line and waits for its switch, the
     slave refuses translation with CLAMP_OPEN until the switch confirms closed again."""
     open_s, close_s = 1.2, 2.2
-    spec = LoopbackRun(
-        profile="operator",
-        time_scale=5.0,
-        seed=1,
-        timeout_s=60.0,
-        slave_set=['clamp.backend="sim_gpio"', "clamp.travel_s=0.2"],
-        master_set=[
-            'motion.backend="sim_hardware"',
-            "motion.targets_mm=[45.0]",
-            "motion.retract=false",
-            "motion.start_delay_s=0.2",
-            "motion.reversal_prob=0.0",
-            f"motion.clamp_open_s=[[{open_s}, {close_s}]]",
-        ],
+    spec = lever_run(
+        "sim_hardware", open_s, close_s, ['clamp.backend="sim_gpio"', "clamp.travel_s=0.2"]
     )
     result = run_loopback(spec, tmp_path / "clamp.csv")
     assert result.exit_codes == [0]
-    slave = _events(result.logs_dir / "slave.jsonl")
+    slave = read_log(result.logs_dir / "slave.jsonl")
     warned = [e for e in slave if e.get("event") == "simulated_boundaries"]
     assert warned and "clamp (sim_gpio)" in warned[0]["simulated"]
     assert [e["closed"] for e in slave if e.get("event") == "clamp"] == [False, True]
     assert not [e for e in slave if e.get("event") == "clamp_fault"]
-    master = _events(result.logs_dir / "master-run0.jsonl")
+    master = read_log(result.logs_dir / "master-run0.jsonl")
     refused = [e for e in master if e.get("event") == "step_rejected"]
     assert refused and all(e["reason"] == "CLAMP_OPEN" for e in refused)
     cols = result.columns
@@ -186,34 +165,20 @@ def test_interlock_with_the_real_clamp_code_through_the_slave(tmp_path: Path) ->
 def test_a_clamp_jammed_closed_faults_the_slave_through_the_daemons(tmp_path: Path) -> None:
     """The lever opens, the real clamp code drives the line, the switch never releases: the
     clamp latches its fault (with a hint), the slave answers FAULT and executes nothing more."""
-    spec = LoopbackRun(
-        profile="operator",
-        time_scale=5.0,
-        seed=1,
-        timeout_s=60.0,
-        slave_set=['clamp.backend="sim_gpio"', "clamp.jammed=true"],
-        master_set=[
-            'motion.backend="sim_hardware"',
-            "motion.targets_mm=[45.0]",
-            "motion.retract=false",
-            "motion.start_delay_s=0.2",
-            "motion.reversal_prob=0.0",
-            "motion.clamp_open_s=[[1.2, 2.2]]",
-        ],
-    )
+    spec = lever_run("sim_hardware", 1.2, 2.2, ['clamp.backend="sim_gpio"', "clamp.jammed=true"])
     # the faulted run fails the loopback, naming it; the step log of what ran is kept
     with pytest.raises(LoopbackError, match="run 0: master exited with 1") as failed:
         run_loopback(spec, tmp_path / "jam.csv", tmp_path / "jam.logs")
     assert "FAULT" in str(failed.value)
     logs_dir = tmp_path / "jam.logs"
-    slave = _events(logs_dir / "slave.jsonl")
+    slave = read_log(logs_dir / "slave.jsonl")
     faults = [e for e in slave if e.get("event") == "clamp_fault"]
     assert len(faults) == 1
     assert faults[0]["detail"] == (
         "clamp did not confirm open within 1 s (position switch reads closed)"
     )
     assert "jammed" in faults[0]["hint"]
-    master = _events(logs_dir / "master-run0.jsonl")
+    master = read_log(logs_dir / "master-run0.jsonl")
     acks = [e for e in master if e.get("event") == "clamp_ack"]
     assert acks and acks[0]["status"] == "FAULT"
     cols = read_steplog(tmp_path / "jam.csv")
