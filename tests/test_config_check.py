@@ -4,26 +4,17 @@ the default configuration directory the daemons and `rcs` read (`$RCS_CONFIG_DIR
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
+
+import processes
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMD = ROOT / "systemd"
 
 
 def rcs(*args: str, config_dir: Path | str = "") -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "RCS_CONFIG_DIR": str(config_dir), "PYTHONPATH": str(ROOT)}
-    return subprocess.run(
-        [sys.executable, "-m", "tools", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-        env=env,
-        check=False,
-    )
+    return processes.rcs(*args, RCS_CONFIG_DIR=str(config_dir))
 
 
 def test_check_accepts_the_shipped_examples_and_names_real_backends() -> None:
@@ -107,15 +98,6 @@ def test_default_config_directory_is_read_by_rcs_and_the_daemons(tmp_path: Path)
     assert data["settings"]["translation.max_mu"]["value"] == 99.0
     # the slave daemon reads the same default file: a bad value in it stops the daemon
     (tmp_path / "slave.toml").write_text("[translation]\nmax_mm = 1.0\n")
-    env = {**os.environ, "RCS_CONFIG_DIR": str(tmp_path), "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run(
-        [sys.executable, "-m", "slave_daemon"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-        env=env,
-        check=False,
-    )
+    proc = processes.run_module("slave_daemon", RCS_CONFIG_DIR=str(tmp_path))
     assert proc.returncode == 2
     assert str(tmp_path / "slave.toml") in proc.stderr and "min must be below max" in proc.stderr

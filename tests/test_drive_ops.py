@@ -6,29 +6,15 @@ the driver's registers say."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from processes import ENV, ROOT, rcs
 
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT), "RCS_CONFIG_DIR": ""}
 STEP_MM = 6.0 / 1000  # one motor step of the EAS4 (6 mm lead, 1000 steps a turn)
-
-
-def rcs(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "tools", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env=ENV,
-        cwd=ROOT,
-        check=False,
-    )
 
 
 @pytest.fixture
