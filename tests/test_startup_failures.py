@@ -24,6 +24,11 @@ def _file(tmp: Path, name: str, content: str | bytes) -> Path:
     return p
 
 
+def _config_file(content: str | bytes, expected: str) -> Case:
+    """The case of a daemon started on a config file `a.toml` holding `content`."""
+    return lambda t: (["--config", str(_file(t, "a.toml", content))], expected)
+
+
 def _busy_port(tmp: Path) -> tuple[list[str], str]:
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
@@ -47,26 +52,11 @@ def _tls(tmp: Path, **broken: str) -> list[str]:
 
 
 SLAVE: dict[str, Case] = {
-    "broken TOML": lambda t: (
-        ["--config", str(_file(t, "a.toml", "[link\nport = 1"))],
-        "not valid TOML",
-    ),
-    "wrong type": lambda t: (
-        ["--config", str(_file(t, "a.toml", '[link]\nport = "x"\n'))],
-        "link.port",
-    ),
-    "unknown key": lambda t: (
-        ["--config", str(_file(t, "a.toml", "[link]\nprot = 1\n"))],
-        "link.prot",
-    ),
-    "unknown section": lambda t: (
-        ["--config", str(_file(t, "a.toml", "[lnk]\nport = 1\n"))],
-        "lnk",
-    ),
-    "non-UTF-8 file": lambda t: (
-        ["--config", str(_file(t, "a.toml", b"port = \xff\xfe\n"))],
-        "not a UTF-8 text file",
-    ),
+    "broken TOML": _config_file("[link\nport = 1", "not valid TOML"),
+    "wrong type": _config_file('[link]\nport = "x"\n', "link.port"),
+    "unknown key": _config_file("[link]\nprot = 1\n", "link.prot"),
+    "unknown section": _config_file("[lnk]\nport = 1\n", "lnk"),
+    "non-UTF-8 file": _config_file(b"port = \xff\xfe\n", "not a UTF-8 text file"),
     "missing config file": lambda t: (["--config", str(t / "absent.toml")], "absent.toml"),
     "config is a folder": lambda t: (["--config", str(t)], str(t)),
     "override without =": lambda t: (["--set", "link.port"], "expected key=value"),
