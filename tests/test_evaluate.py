@@ -4,6 +4,7 @@ through the slave's StepExecutor with a SimDrive, the oracle, the JSON, the repo
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -13,34 +14,38 @@ from tools.evaluation.inprocess import run_strokes
 from tools.evaluation.metrics import summarize
 
 
+def _evaluate_argv(tmp_path: Path, experiments: str, report: str, json_path: Path) -> list[str]:
+    """A small `rcs evaluate` (two runs, GRU only, short training, no loopback) that keeps its
+    models in `tmp_path/work`, so that a second call reuses them."""
+    return [
+        "evaluate",
+        "--runs",
+        "2",
+        "--variants",
+        "gru",
+        "--experiments",
+        experiments,
+        "--epochs-scale",
+        "0.1",
+        "--per-value",
+        "100",
+        "--loopback-runs",
+        "0",
+        "--report",
+        str(tmp_path / report),
+        "--json",
+        str(json_path),
+        "--work",
+        str(tmp_path / "work"),
+        "--no-progress",
+    ]
+
+
 def test_small_evaluate_end_to_end(tmp_path, capsys):
     from tools.cli import main
 
     out = tmp_path / "ev.json"
-    rc = main(
-        [
-            "evaluate",
-            "--runs",
-            "2",
-            "--variants",
-            "gru",
-            "--experiments",
-            "in_silico_s1.0,in_rcs",
-            "--epochs-scale",
-            "0.1",
-            "--per-value",
-            "100",
-            "--loopback-runs",
-            "0",
-            "--report",
-            str(tmp_path / "rep"),
-            "--json",
-            str(out),
-            "--work",
-            str(tmp_path / "work"),
-            "--no-progress",
-        ]
-    )
+    rc = main(_evaluate_argv(tmp_path, "in_silico_s1.0,in_rcs", "rep", out))
     assert rc == 0
     res = json.loads(out.read_text())
     names = {c.name for c in compensators(["gru"])}
@@ -70,33 +75,7 @@ def test_small_evaluate_end_to_end(tmp_path, capsys):
     assert "paper (GRU): final error per step 0.014–0.04 mm" in capsys.readouterr().out
     # a second run reuses the cached models instead of training again
     res2_path = tmp_path / "ev2.json"
-    assert (
-        main(
-            [
-                "evaluate",
-                "--runs",
-                "2",
-                "--variants",
-                "gru",
-                "--experiments",
-                "in_rcs",
-                "--epochs-scale",
-                "0.1",
-                "--per-value",
-                "100",
-                "--loopback-runs",
-                "0",
-                "--report",
-                str(tmp_path / "rep2"),
-                "--json",
-                str(res2_path),
-                "--work",
-                str(tmp_path / "work"),
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    assert main(_evaluate_argv(tmp_path, "in_rcs", "rep2", res2_path)) == 0
     again = json.loads(res2_path.read_text())["experiments"]["in_rcs"]
     assert again["models"]["gru"]["origin"] in ("cached", "shipped default")
     assert again["compensators"] == res["experiments"]["in_rcs"]["compensators"]  # seeded
