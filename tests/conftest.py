@@ -13,6 +13,7 @@ os.environ["RCS_CONFIG_DIR"] = ""
 
 from hypothesis import HealthCheck, settings  # noqa: E402
 
+from firmware_shims.daemon.clock import Clock  # noqa: E402
 from firmware_shims.daemon.logs import configure_logging  # noqa: E402
 
 settings.register_profile(
@@ -40,3 +41,13 @@ def require_tool(name: str, package: str) -> str:
     if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
         pytest.fail(f"{name} is not installed: .ci/run must install it (apt-get install {package})")
     pytest.skip(f"{name} is not installed (apt-get install {package}; required in CI)")
+
+
+class ManualClock(Clock):
+    """Time that moves only when the test sets it (`clock.t += dt`), for deterministic timing."""
+
+    def __init__(self, t: float = 0.0) -> None:
+        self.t = t
+
+    def now(self) -> float:
+        return self.t

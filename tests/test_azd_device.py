@@ -10,22 +10,14 @@ import asyncio
 import math
 
 import pytest
+from conftest import ManualClock
 
-from firmware_shims.daemon.clock import Clock
 from firmware_shims.drive.azd_kd import registers as R
 from firmware_shims.drive.azd_kd.sim import ALARM_OVERTRAVEL, SimAxis, SimAzdKd
 from firmware_shims.drive.azd_kd.units import Trapezoid
 
 BITS = R.BitTable()
 K = 1000 / 6.0  # steps per mm, the default axis
-
-
-class ManualClock(Clock):
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def now(self) -> float:
-        return self.t
 
 
 def make(stroke_mm: tuple[float, float] = (-math.inf, math.inf)) -> tuple[SimAzdKd, ManualClock]:

@@ -6,10 +6,10 @@ from __future__ import annotations
 import asyncio
 
 import numpy as np
+from conftest import ManualClock
 
 from firmware_shims.adc.pcf8591 import AnalogMonitor, Pcf8591
 from firmware_shims.adc.sim import SimI2cBus, SimPcf8591
-from firmware_shims.daemon.clock import Clock
 from firmware_shims.encoder.ls7366r import Ls7366r
 from firmware_shims.encoder.sim import SimLs7366r
 from firmware_shims.gpio import DebouncedSwitch
@@ -20,14 +20,6 @@ from firmware_shims.motion.sim_hardware import build_sim_handle
 
 CPM = 500.0
 DT = 0.001
-
-
-class ManualClock(Clock):
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def now(self) -> float:
-        return self.t
 
 
 class Rig:

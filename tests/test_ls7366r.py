@@ -5,20 +5,12 @@ from __future__ import annotations
 import asyncio
 
 import pytest
+from conftest import ManualClock
 
-from firmware_shims.daemon.clock import Clock
 from firmware_shims.encoder import EncoderError
 from firmware_shims.encoder.ls7366r import Ls7366r
 from firmware_shims.encoder.sim import SimLs7366r
 from firmware_shims.encoder.spi import SpiBus
-
-
-class ManualClock(Clock):
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def now(self) -> float:
-        return self.t
 
 
 class Knob:

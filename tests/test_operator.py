@@ -7,20 +7,12 @@ import asyncio
 
 import numpy as np
 import pytest
+from conftest import ManualClock
 
-from firmware_shims.daemon.clock import Clock
 from firmware_shims.motion.config import OperatorMotionConfig, OperatorParams
 from firmware_shims.motion.sim import OperatorMotionSource
 from firmware_shims.registry import MOTION
 from firmware_shims.world.operator_model import build_script
-
-
-class ManualClock(Clock):
-    def __init__(self) -> None:
-        self.t = 100.0
-
-    def now(self) -> float:
-        return self.t
 
 
 def _knob(script, dt: float = 0.005):
@@ -69,7 +61,7 @@ def test_clutch_regrip_keeps_the_knob_on_the_handle() -> None:
 
 
 def test_motion_source_applies_the_clutch() -> None:
-    clock = ManualClock()
+    clock = ManualClock(100.0)
     src = MOTION.build(
         OperatorMotionConfig(backend="operator", seed=5, targets_mm=[200.0], retract=False), clock
     )

@@ -8,10 +8,10 @@ import math
 
 import numpy as np
 import pytest
+from conftest import ManualClock
 from hypothesis import given
 from hypothesis import strategies as st
 
-from firmware_shims.daemon.clock import Clock
 from firmware_shims.encoder.gpiod_edges import GpiodEncoder
 from firmware_shims.encoder.quadrature import (
     DELTA,
@@ -137,14 +137,6 @@ def test_simulated_random_walk_decodes_exactly(walk) -> None:
 
 
 # -- the gpiod backend over the simulated edge stream ------------------------------------------
-class ManualClock(Clock):
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def now(self) -> float:
-        return self.t
-
-
 def _encoder(req: SimEdgeRequest) -> GpiodEncoder:
     def open_request() -> SimEdgeRequest:
         return req
