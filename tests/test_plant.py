@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -105,24 +106,6 @@ def all_effects_spec(sigma: float = 0.0) -> PlantSpec:
             make_effect("periodic", amplitude_mm=0.1, period_mm=8, phase_rad=2.0),
         ],
     )
-
-
-@pytest.mark.parametrize("n_runs", [30, 1])  # numpy-over-runs and plain-Python play loops
-def test_stateful_and_vectorised_simulators_agree(n_runs: int) -> None:
-    spec = all_effects_spec()
-    m = generate_motion(n_runs, 40 if n_runs > 1 else 600, np.random.default_rng(3))
-    layout = RunLayout.from_runs(m["run"])
-    det = deterministic_response(m["u_mm"], m["v_mm_s"], m["start_mm"], spec.effects, layout)
-    sim = spec.simulator(0)
-    out = []
-    for r in range(layout.n_runs):
-        sim.reset(float(m["start_mm"][r]))
-        a = layout.first[r]
-        for i in range(a, a + layout.length[r]):
-            out.append(sim.step(float(m["u_mm"][i]), float(m["v_mm_s"][i])))
-        assert sim.command_mm == pytest.approx(m["start_mm"][r] + m["u_mm"][a : i + 1].sum())
-        assert sim.position_mm == pytest.approx(m["start_mm"][r] + sum(out[a : i + 1]))
-    np.testing.assert_allclose(out, det, atol=1e-9)
 
 
 def test_noise_sigma_heavy_tails_and_ar1() -> None:
@@ -286,21 +269,26 @@ def new_effects_spec(sigma: float = 0.0) -> PlantSpec:
     )
 
 
-@pytest.mark.parametrize("n_runs", [30, 1])
-def test_stateful_and_vectorised_agree_with_every_effect(n_runs: int) -> None:
-    spec = new_effects_spec()
-    m = generate_motion(n_runs, 40 if n_runs > 1 else 600, np.random.default_rng(4))
+@pytest.mark.parametrize("n_runs", [30, 1])  # numpy-over-runs and plain-Python play loops
+@pytest.mark.parametrize(("make_spec", "seed"), [(all_effects_spec, 3), (new_effects_spec, 4)])
+def test_stateful_and_vectorised_simulators_agree(
+    n_runs: int, make_spec: Callable[[], PlantSpec], seed: int
+) -> None:
+    """The stateful simulator, reset per run (nothing carried but the travel), plays each run as
+    the vectorised response does: with the classic effects and with every effect."""
+    spec = make_spec()
+    m = generate_motion(n_runs, 40 if n_runs > 1 else 600, np.random.default_rng(seed))
     layout = RunLayout.from_runs(m["run"])
     det = deterministic_response(m["u_mm"], m["v_mm_s"], m["start_mm"], spec.effects, layout)
     sim = spec.simulator(0)
     out = []
     for r in range(layout.n_runs):
-        sim.reset(float(m["start_mm"][r]))  # a reset per run: nothing carried but the travel
+        sim.reset(float(m["start_mm"][r]))
         a = layout.first[r]
-        out += [
-            sim.step(float(m["u_mm"][i]), float(m["v_mm_s"][i]))
-            for i in range(a, a + layout.length[r])
-        ]
+        for i in range(a, a + layout.length[r]):
+            out.append(sim.step(float(m["u_mm"][i]), float(m["v_mm_s"][i])))
+        assert sim.command_mm == pytest.approx(m["start_mm"][r] + m["u_mm"][a : i + 1].sum())
+        assert sim.position_mm == pytest.approx(m["start_mm"][r] + sum(out[a : i + 1]))
     np.testing.assert_allclose(out, det, atol=1e-9)
 
 
