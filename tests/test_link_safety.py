@@ -23,7 +23,6 @@ from test_slave_server import RawClient, make_server
 from firmware_shims.daemon.config import TlsConfig
 from firmware_shims.daemon.tls import (
     AmbiguousRole,
-    client_ssl_context,
     is_loopback,
     peer_role,
     require_tls_off_loopback,
@@ -456,20 +455,13 @@ async def test_a_certificate_naming_two_roles_is_refused_over_tls(
     tmp_path: Path, ous: tuple[str, ...]
 ) -> None:
     import trustme
-    from test_tls_and_units import _slave, _tls
+    from test_tls_and_units import _slave, _tls, _tls_hello
 
     ca = trustme.CA()
     slave = await _slave(_tls(tmp_path, ca, "rcs-slave", peer="rcs-master"))
     try:
         tls = _two_ou_cert(tmp_path, ca, ous)
-        c = RawClient()
-        c.reader, c.writer = await asyncio.open_connection(
-            "127.0.0.1",
-            slave.server.port,
-            ssl=client_ssl_context(tls),
-            server_hostname="rcs-slave",
-        )
-        c.writer.write(c.session.connect())
+        c = await _tls_hello(slave.server.port, tls)
         (frame,) = await c.frames()
         assert isinstance(frame.message, Error) and frame.message.reason is Reason.UNAUTHORISED
         one_line(frame.message.detail, "several roles", "OU=admin", "OU=monitor")

@@ -45,18 +45,22 @@ async def _slave(tls: TlsConfig) -> SlaveApp:
     return app
 
 
+async def _tls_hello(port: int, tls: TlsConfig) -> RawClient:
+    """A raw client on a TLS connection to the slave (as rcs-master's peer) that has sent its
+    Hello; the answer is the caller's to read."""
+    c = RawClient()
+    c.reader, c.writer = await asyncio.open_connection(
+        "127.0.0.1", port, ssl=client_ssl_context(tls), server_hostname="rcs-slave"
+    )
+    c.writer.write(c.session.connect())
+    return c
+
+
 async def test_mutual_tls_link_carries_steps(tmp_path: Path) -> None:
     ca = trustme.CA()
     slave = await _slave(_tls(tmp_path, ca, "rcs-slave", peer="rcs-master"))
     master_tls = _tls(tmp_path, ca, "rcs-master", peer="rcs-slave", role="master")
-    c = RawClient()
-    c.reader, c.writer = await asyncio.open_connection(
-        "127.0.0.1",
-        slave.server.port,
-        ssl=client_ssl_context(master_tls),
-        server_hostname="rcs-slave",
-    )
-    c.writer.write(c.session.connect())
+    c = await _tls_hello(slave.server.port, master_tls)
     await c.frames()
     ack = await c.step(1.0, 16.0)
     assert ack.status is AckStatus.DONE
