@@ -61,6 +61,15 @@ EXCEPTION_NAMES = {
 }
 
 
+def _registers_from(device_id: int, function_code: int, count: int) -> Callable[[ModbusPDU], bool]:
+    """The check of a reading's answer: from `device_id`, to `function_code`, `count` registers."""
+    return lambda rr: (
+        rr.dev_id == device_id
+        and rr.function_code == function_code
+        and len(getattr(rr, "registers", ())) == count
+    )
+
+
 class Line(Protocol):
     """What the bus connects to: a real port, or a simulated driver on a pty. A line may also
     say how long a character really takes on it (`char_s`: the emulated line of the simulator,
@@ -232,11 +241,7 @@ class ModbusBus:
             retries=self.read_retries,
             what=f"read 0x{address:04X}x{count}",
             device_id=device_id,
-            check=lambda rr: (
-                rr.dev_id == device_id
-                and rr.function_code == R.FC_READ_HOLDING
-                and len(getattr(rr, "registers", ())) == count
-            ),
+            check=_registers_from(device_id, R.FC_READ_HOLDING, count),
         )
         return list(rr.registers)
 
@@ -288,11 +293,7 @@ class ModbusBus:
             retries=0,
             what=f"write 0x{write_address:04X}x{len(values)} + read 0x{read_address:04X}",
             device_id=device_id,
-            check=lambda rr: (
-                rr.dev_id == device_id
-                and rr.function_code == R.FC_READ_WRITE
-                and len(getattr(rr, "registers", ())) == read_count
-            ),
+            check=_registers_from(device_id, R.FC_READ_WRITE, read_count),
         )
         return list(rr.registers)
 
