@@ -14,7 +14,7 @@ import pytest
 from link_helpers import AckProxy, stroke_master
 
 from firmware_shims.daemon.config import LinkConfig
-from master_daemon.app import run_master
+from master_daemon.app import MasterApp, run_master
 from master_daemon.config import MasterConfig, ProfileConfig, ReconnectConfig
 from master_daemon.segmenter import SegmenterConfig
 from protocol.messages import Axis
@@ -74,6 +74,18 @@ def _master_config(port: int, give_up_after_s: float, **kw) -> MasterConfig:
     )
 
 
+async def _run_then_close(
+    master: MasterApp, timeout_s: float, *closing: CuttingProxy | SlaveApp
+) -> int:
+    """The scripted master's exit code (within `timeout_s`); the proxy and slaves are closed
+    after it, whatever happened."""
+    try:
+        return await asyncio.wait_for(master.run(), timeout_s)
+    finally:
+        for other in closing:
+            await other.close()
+
+
 async def test_many_short_cuts_never_make_the_master_give_up(tmp_path) -> None:
     """20 cuts, each followed by a 0.25 s outage; the master gives up only after 1 s without a
     session. The outages add up to 5 s: a give-up clock that never restarts would give up at
@@ -84,11 +96,7 @@ async def test_many_short_cuts_never_make_the_master_give_up(tmp_path) -> None:
     cfg = _master_config(await proxy.start(), give_up_after_s=1.0)
     log_path = tmp_path / "steps.csv"
     master = stroke_master(cfg, 120.0, log_path)
-    try:
-        code = await asyncio.wait_for(master.run(), 120)
-    finally:
-        await proxy.close()
-        await slave.close()
+    code = await _run_then_close(master, 120, proxy, slave)
     assert code == 0, master.failure
     assert proxy.cuts == 20
     assert master.link.stats.outages == 20 == master.teleop.stats.link_outages
@@ -127,12 +135,7 @@ async def test_travel_lost_to_a_slave_restart_is_recorded_and_fails_the_run(tmp_
     cfg = _master_config(await proxy.start(), give_up_after_s=5.0)
     log_path = tmp_path / "steps.csv"
     master = stroke_master(cfg, 60.0, log_path)
-    try:
-        code = await asyncio.wait_for(master.run(), 60)
-    finally:
-        await proxy.close()
-        await first.close()
-        await second.close()
+    code = await _run_then_close(master, 60, proxy, first, second)
     assert code == 1
     assert master.failure is not None and "\n" not in master.failure
     assert master.failure.startswith("commanded travel not executed:")
