@@ -6,41 +6,28 @@ the carriage, as every loopback figure was made)."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import rcs_loopback
 
 from firmware_shims.world.plant import Backlash, PlantSpec
-from protocol.steplog import read_steplog
 
 pytestmark = pytest.mark.timeout(240)
 
-RCS = str(Path(sys.executable).with_name("rcs"))
 GAP_MM = 1.0
 
 
 def out_and_back(tmp_path: Path, *slave_sets: str) -> dict[str, np.ndarray]:
     plant = tmp_path / "play.json"
     PlantSpec(effects=[Backlash(gap_mm=GAP_MM)], description="1 mm coupling play").dump(plant)
-    out = tmp_path / "steps.csv"
     args = ["--plant", str(plant), "--compensator", "none", "--no-feedback", "--runs", "2"]
     args += ["--step-mm", "5", "--distance-mm", "20", "--seed", "1"]
     for s in slave_sets:
         args += ["--slave-set", s]
-    proc = subprocess.run(
-        [RCS, "loopback", "--json", "--out", str(out), *args],
-        capture_output=True,
-        text=True,
-        timeout=200,
-        cwd=tmp_path,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout
-    assert json.loads(proc.stdout)["steps"] == 8
-    cols = read_steplog(out)
+    summary, cols = rcs_loopback(tmp_path, *args, timeout_s=200)
+    assert summary["steps"] == 8
     assert (cols["status"] == "DONE").all()
     return cols
 

@@ -4,20 +4,15 @@ the two daemons."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import rcs_loopback
 
 from firmware_shims.drive.azd_kd.units import Trapezoid
-from protocol.steplog import read_steplog
 from protocol.tracking import HandTrace
 from tools.bench.tracking import queued_limits_s, step_limits_s
-
-RCS = str(Path(sys.executable).with_name("rcs"))
 
 
 def ramp(trace: HandTrace, t0: float, t1: float, x0: float, x1: float, n: int = 11) -> None:
@@ -80,17 +75,7 @@ def test_limits_are_motion_plus_wire_and_chain_one_step_at_a_time() -> None:
 
 
 def test_loopback_logs_the_lag_of_every_step(tmp_path: Path) -> None:
-    out = tmp_path / "steps.csv"
-    proc = subprocess.run(
-        [RCS, "loopback", "--json", "--out", str(out), "--distance-mm", "20", "--step-mm", "5"],
-        capture_output=True,
-        text=True,
-        timeout=240,
-        cwd=tmp_path,
-    )
-    assert proc.returncode == 0, proc.stderr + proc.stdout
-    summary = json.loads(proc.stdout)
-    cols = read_steplog(out)
+    summary, cols = rcs_loopback(tmp_path, "--distance-mm", "20", "--step-mm", "5")
     lag_ms, rtt_ms = cols["lag_ms"], cols["rtt_ms"]
     assert np.isfinite(lag_ms).all() and lag_ms.size == 4
     # the hand reached a target no later than the step was sent, so the lag is at least the
