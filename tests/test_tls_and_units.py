@@ -7,7 +7,6 @@ import asyncio
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -20,6 +19,7 @@ from firmware_shims.daemon.tls import client_ssl_context, require_tls_off_loopba
 from protocol.messages import AckStatus
 from slave_daemon.app import SlaveApp
 from slave_daemon.config import SlaveConfig
+from tools.procs import start_slave
 
 REPO = Path(__file__).resolve().parents[1]
 RCS = str(Path(sys.executable).with_name("rcs"))
@@ -152,28 +152,10 @@ def test_plaintext_is_refused_off_loopback_and_needs_saying_so_on_it() -> None:
 def test_rcs_status_reset_stop_against_a_slave_process(tmp_path: Path) -> None:
     ready = tmp_path / "port"
     admin = tmp_path / "slave.sock"
-    slave = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "slave_daemon",
-            "--ready-file",
-            str(ready),
-            "--set",
-            "link.port=0",
-            "--set",
-            "link.plaintext=true",
-            "--set",
-            f'link.admin_socket="{admin}"',
-        ],
-        stderr=subprocess.DEVNULL,
-    )
+    sets = ["link.port=0", "link.plaintext=true", f'link.admin_socket="{admin}"']
+    slave, port_n = start_slave("slave", sets, tmp_path / "slave.log", ready, timeout_s=20)
+    port = str(port_n)
     try:
-        deadline = time.monotonic() + 20
-        while not ready.exists():
-            assert slave.poll() is None and time.monotonic() < deadline
-            time.sleep(0.02)
-        port = ready.read_text().strip()
         out = subprocess.run(
             [RCS, "status", "--port", port, "--json"],
             capture_output=True,
@@ -206,8 +188,7 @@ def test_rcs_status_reset_stop_against_a_slave_process(tmp_path: Path) -> None:
         )
         assert out.returncode == 0, out.stderr
     finally:
-        slave.terminate()
-        assert slave.wait(10) == 0  # clean shutdown on SIGTERM
+        assert slave.stop(timeout_s=10) == 0  # clean shutdown on SIGTERM
     out = subprocess.run(
         [RCS, "status", "--port", port], capture_output=True, text=True, timeout=30
     )
