@@ -3,40 +3,59 @@ opened)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from firmware_shims.gpio import InputPin, OutputPin
 
 
-class GpiodInputPin(InputPin):
-    def __init__(
-        self, chip_path: str, offset: int, name: str = "clutch", pull_up: bool = True
-    ) -> None:
+def _gpiod() -> tuple[Any, Any]:
+    """`gpiod` and its `gpiod.line` (the enums), imported when a line is opened: a Pi extra."""
+    try:
+        import gpiod
+        import gpiod.line
+    except ImportError as exc:
+        raise OSError(
+            "gpiod (libgpiod v2 bindings) is not installed: pip install 'rcs-teleop[pi]'"
+        ) from exc
+    return gpiod, gpiod.line
+
+
+class _GpiodLine:
+    """What an input and an output line share: where the line is, its request and release."""
+
+    def __init__(self, chip_path: str, offset: int, name: str) -> None:
         self.chip_path = chip_path
         self.offset = offset
         self.name = name
-        self.pull_up = pull_up
-        self._req = None
-        self._high = None
+        self._req: Any = None
 
-    def open(self) -> None:
-        try:
-            import gpiod
-            from gpiod.line import Bias, Direction, Value
-        except ImportError as exc:
-            raise OSError(
-                "gpiod (libgpiod v2 bindings) is not installed: pip install 'rcs-teleop[pi]'"
-            ) from exc
-        settings = gpiod.LineSettings(
-            direction=Direction.INPUT, bias=Bias.PULL_UP if self.pull_up else Bias.DISABLED
-        )
+    def _request(self, gpiod: Any, settings: Any) -> None:
         self._req = gpiod.request_lines(
             self.chip_path, consumer=f"rcs-{self.name}", config={self.offset: settings}
         )
-        self._high = Value.ACTIVE
 
     def close(self) -> None:
         if self._req is not None:
             self._req.release()
             self._req = None
+
+
+class GpiodInputPin(_GpiodLine, InputPin):
+    def __init__(
+        self, chip_path: str, offset: int, name: str = "clutch", pull_up: bool = True
+    ) -> None:
+        super().__init__(chip_path, offset, name)
+        self.pull_up = pull_up
+        self._high: Any = None
+
+    def open(self) -> None:
+        gpiod, line = _gpiod()
+        settings = gpiod.LineSettings(
+            direction=line.Direction.INPUT,
+            bias=line.Bias.PULL_UP if self.pull_up else line.Bias.DISABLED,
+        )
+        self._request(gpiod, settings)
+        self._high = line.Value.ACTIVE
 
     def level(self) -> bool:
         if self._req is None:
@@ -44,39 +63,23 @@ class GpiodInputPin(InputPin):
         return self._req.get_value(self.offset) == self._high
 
 
-class GpiodOutputPin(OutputPin):
+class GpiodOutputPin(_GpiodLine, OutputPin):
     """An output line, requested at `initial` so that opening never moves the actuator."""
 
     def __init__(
         self, chip_path: str, offset: int, name: str = "out", initial: bool = False
     ) -> None:
-        self.chip_path = chip_path
-        self.offset = offset
-        self.name = name
+        super().__init__(chip_path, offset, name)
         self._level = initial
-        self._req = None
         self._values: tuple[object, object] | None = None  # (Value.INACTIVE, Value.ACTIVE)
 
     def open(self) -> None:
-        try:
-            import gpiod
-            from gpiod.line import Direction, Value
-        except ImportError as exc:
-            raise OSError(
-                "gpiod (libgpiod v2 bindings) is not installed: pip install 'rcs-teleop[pi]'"
-            ) from exc
-        self._values = (Value.INACTIVE, Value.ACTIVE)
+        gpiod, line = _gpiod()
+        self._values = (line.Value.INACTIVE, line.Value.ACTIVE)
         settings = gpiod.LineSettings(
-            direction=Direction.OUTPUT, output_value=self._values[self._level]
+            direction=line.Direction.OUTPUT, output_value=self._values[self._level]
         )
-        self._req = gpiod.request_lines(
-            self.chip_path, consumer=f"rcs-{self.name}", config={self.offset: settings}
-        )
-
-    def close(self) -> None:
-        if self._req is not None:
-            self._req.release()
-            self._req = None
+        self._request(gpiod, settings)
 
     def set_level(self, high: bool) -> None:
         if self._req is None or self._values is None:
