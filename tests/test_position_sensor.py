@@ -12,7 +12,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_ls7366r import Knob, ManualClock, Spy
+from conftest import ManualClock
+from test_ls7366r import Knob, Spy
 
 from firmware_shims.daemon.clock import make_clock
 from firmware_shims.daemon.config import ConfigError, load_config
