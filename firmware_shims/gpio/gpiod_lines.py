@@ -21,13 +21,12 @@ def _gpiod() -> tuple[Any, Any]:
 
 
 class _GpiodLine:
-    """What an input and an output line share: where the line is, its request and release."""
+    """What an input and an output line share: the request of the line, and its release."""
 
-    def __init__(self, chip_path: str, offset: int, name: str) -> None:
-        self.chip_path = chip_path
-        self.offset = offset
-        self.name = name
-        self._req: Any = None
+    chip_path: str
+    offset: int
+    name: str
+    _req: Any
 
     def _request(self, gpiod: Any, settings: Any) -> None:
         self._req = gpiod.request_lines(
@@ -44,9 +43,12 @@ class GpiodInputPin(_GpiodLine, InputPin):
     def __init__(
         self, chip_path: str, offset: int, name: str = "clutch", pull_up: bool = True
     ) -> None:
-        super().__init__(chip_path, offset, name)
+        self.chip_path = chip_path
+        self.offset = offset
+        self.name = name
         self.pull_up = pull_up
-        self._high: Any = None
+        self._req = None
+        self._high = None
 
     def open(self) -> None:
         gpiod, line = _gpiod()
@@ -69,8 +71,11 @@ class GpiodOutputPin(_GpiodLine, OutputPin):
     def __init__(
         self, chip_path: str, offset: int, name: str = "out", initial: bool = False
     ) -> None:
-        super().__init__(chip_path, offset, name)
+        self.chip_path = chip_path
+        self.offset = offset
+        self.name = name
         self._level = initial
+        self._req = None
         self._values: tuple[object, object] | None = None  # (Value.INACTIVE, Value.ACTIVE)
 
     def open(self) -> None:
