@@ -167,7 +167,7 @@ class _FrictionMaster:
     (friction deep in the stroke): `move_to` itself, the link replaced by the plant."""
 
     def __init__(self, position_mm: float, loss_mm: float) -> None:
-        from tools.calibrate.link import ScriptedMaster, Target
+        from tools.client import ScriptedMaster, Target
 
         self.master = ScriptedMaster(Target("127.0.0.1", 1))
         self.master.position_mm = position_mm
@@ -191,11 +191,11 @@ def test_positioning_ends_where_short_steps_no_longer_move() -> None:
     a carriage that does not come near its goal at all is still an error, in one line."""
     import asyncio
 
-    from tools.calibrate.link import STUCK_MM, LinkError
+    from tools.client import STUCK_MM, ClientError
 
     fm = _FrictionMaster(120.0, loss_mm=0.096)
     asyncio.run(fm.master.move_to(134.5, 10.0, 10.0, tol_mm=0.05))
     assert 0.05 < 134.5 - fm.master.position_mm < STUCK_MM and fm.steps_n < 6
     blocked = _FrictionMaster(120.0, loss_mm=20.0)
-    with pytest.raises(LinkError, match=r"could not bring the carriage to 134\.500"):
+    with pytest.raises(ClientError, match=r"could not bring the carriage to 134\.500"):
         asyncio.run(blocked.master.move_to(134.5, 10.0, 10.0, tol_mm=0.05))

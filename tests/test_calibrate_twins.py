@@ -17,9 +17,9 @@ import pytest
 
 from firmware_shims.world.plant import PlantSpec
 from tools.bench.calibrate import STEP_MM, excess_steps, robot_plant
-from tools.calibrate.link import ScriptedMaster, Target
 from tools.calibrate.pipeline import ORACLE, Twins
 from tools.calibrate.runs import positioning_moves, run_validation, validation_strokes
+from tools.client import ScriptedMaster, Target
 from tools.evaluation.inprocess import RunTrace
 
 SIGMA_MM = 0.05

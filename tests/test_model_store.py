@@ -23,7 +23,7 @@ from slave_daemon.compensation.store import ModelStore, StoreError
 from slave_daemon.compensation.watch import WatchedCompensator
 from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
 from slave_daemon.server import SlaveServer
-from tools.calibrate.link import AdminLink, LinkError, ScriptedMaster, Target
+from tools.client import AdminLink, ClientError, ScriptedMaster, Target
 from tools.training.export import sign
 
 SHIPPED_ID = OnnxModel(DEFAULT_MODEL).model_id
@@ -309,7 +309,7 @@ def test_admin_refused_while_a_master_is_in_control(tmp_path: Path) -> None:
                 assert master.hello.model_id == f"{SHIPPED_ID}+fb"
                 ack = await master.step(5.0, 10.0, master.position_mm + 5.0)
                 assert ack.sent_delta_mu != 5.0
-            with pytest.raises(LinkError, match="cannot reach"):
+            with pytest.raises(ClientError, match="cannot reach"):
                 async with AdminLink(
                     Target("127.0.0.1", 1, timeout_s=1.0, unix_path=str(tmp_path / "absent.sock"))
                 ):

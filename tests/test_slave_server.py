@@ -36,7 +36,7 @@ from protocol.messages import (
 from slave_daemon.compensation import IdentityCompensator
 from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
 from slave_daemon.server import SlaveServer
-from tools.monitor import monitor_call
+from tools.client import monitor_call
 
 LIMITS = AxisLimits(15.0, 135.0, 10.0, 0.5, 50.0)
 

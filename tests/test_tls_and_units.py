@@ -187,9 +187,9 @@ def test_rcs_status_reset_stop_against_a_slave_process(tmp_path: Path) -> None:
         assert out.returncode == 1 and "admin" in out.stderr and "Traceback" not in out.stderr
         # ... and a monitor that claims it anyway is refused by the slave
         from protocol.messages import Reset, ResetAck, Role
-        from tools.monitor import MonitorError, monitor_call
+        from tools.client import ClientError, monitor_call
 
-        with pytest.raises(MonitorError, match="UNAUTHORISED"):  # plaintext TCP: master at most
+        with pytest.raises(ClientError, match="UNAUTHORISED"):  # plaintext TCP: master at most
             asyncio.run(monitor_call("127.0.0.1", int(port), Reset(), ResetAck, role=Role.ADMIN))
         # ... and granted on the local admin socket (its file permissions are the credential)
         assert admin.stat().st_mode & 0o777 == 0o660

@@ -4,12 +4,7 @@ the end-to-end test and the data recorder of the offline tooling."""
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import tempfile
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +20,7 @@ from protocol.steplog import (
     read_steplog,
     write_steplog,
 )
+from tools.procs import DaemonProcess, ProcessError, start_master, start_slave, stopping
 
 
 class LoopbackError(RuntimeError):
@@ -70,23 +66,6 @@ class LoopbackResult:
 #: where the simulated carriage starts for the operator profile: 2 mm inside the lower soft
 #: limit (15 mm), with the longest operator target (115 mm) still 3 mm short of the upper one
 OPERATOR_START_MM = 17.0
-
-
-def _python() -> list[str]:
-    return [sys.executable, "-m"]
-
-
-def wait_ready(path: Path, proc: subprocess.Popen, timeout_s: float) -> int:
-    """The port the slave started with `--ready-file path` listens on, once it has written the
-    file; `LoopbackError` if the process exits first or `timeout_s` passes."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if path.exists():
-            return int(path.read_text().strip())
-        if proc.poll() is not None:
-            raise LoopbackError(f"slave exited with {proc.returncode} before listening")
-        time.sleep(0.01)
-    raise LoopbackError(f"slave not listening after {timeout_s} s")
 
 
 def slave_overrides(spec: LoopbackRun) -> list[str]:
@@ -140,14 +119,6 @@ def master_overrides(spec: LoopbackRun, port: int, run: int, log_path: Path) -> 
         f"motion.steps_mm=[{spec.steps_mm[0]}, {spec.steps_mm[1]}]",
     ]
     return sets + spec.master_set
-
-
-def set_args(sets: list[str]) -> list[str]:
-    """`key=value` overrides as daemon arguments: `--set k1=v1 --set k2=v2 ...`."""
-    out: list[str] = []
-    for s in sets:
-        out += ["--set", s]
-    return out
 
 
 def run_failure(run: int, code: int, part: Path, master_log: Path) -> str | None:
@@ -206,70 +177,41 @@ def run_loopback(
     out = Path(out)
     logs_dir = Path(logs_dir) if logs_dir else out.with_suffix(".logs")
     logs_dir.mkdir(parents=True, exist_ok=True)
-    # the daemons here run on their --set overrides only, never on this machine's /etc/rcs files
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RCS_CONFIG_DIR": ""}
     with tempfile.TemporaryDirectory(prefix="rcs-loopback-") as tmp:
-        ready = Path(tmp) / "slave.port"
-        slave_log = (logs_dir / "slave.jsonl").open("w")
-        slave = subprocess.Popen(
-            [
-                *_python(),
-                "slave_daemon",
-                "--ready-file",
-                str(ready),
-                *set_args(slave_overrides(spec)),
-            ],
-            stdout=slave_log,
-            stderr=subprocess.STDOUT,
-            env=env,
-        )
         codes: list[int] = []
         parts: list[Path] = []
         failure: str | None = None
         interrupted: list[Path] | None = None
         try:
-            port = wait_ready(ready, slave, 30.0)
-            for run in range(spec.runs):
-                part = Path(tmp) / f"run{run}.csv"
-                mlog_path = logs_dir / f"master-run{run}.jsonl"
-                with mlog_path.open("w") as mlog:
-                    try:
-                        master = subprocess.run(
-                            [
-                                *_python(),
-                                "master_daemon",
-                                *set_args(master_overrides(spec, port, run, part)),
-                            ],
-                            stdout=mlog,
-                            stderr=subprocess.STDOUT,
-                            env=env,
-                            timeout=spec.timeout_s,
-                            check=False,
-                        )
-                        code = master.returncode
-                    except subprocess.TimeoutExpired:
-                        code = -1
-                        failure = (
-                            f"run {run}: did not finish within {spec.timeout_s} s (see {mlog_path})"
-                        )
-                codes.append(code)
-                if part.exists():
-                    parts.append(part)
-                failure = failure or run_failure(run, code, part, mlog_path)
-                if failure is not None:
-                    break
-                if progress is not None:
-                    progress(run + 1, spec.runs)
+            slave, port = start_loopback_slave(
+                spec, logs_dir / "slave.jsonl", Path(tmp) / "slave.port"
+            )
+            with stopping(slave):
+                for run in range(spec.runs):
+                    part = Path(tmp) / f"run{run}.csv"
+                    mlog_path = logs_dir / f"master-run{run}.jsonl"
+                    master = start_master(
+                        f"master run {run}", master_overrides(spec, port, run, part), mlog_path
+                    )
+                    with stopping(master, timeout_s=5.0):
+                        try:
+                            code = master.wait(spec.timeout_s)
+                        except ProcessError:
+                            code = -1
+                            failure = (
+                                f"run {run}: did not finish within {spec.timeout_s} s "
+                                f"(see {mlog_path})"
+                            )
+                    codes.append(code)
+                    if part.exists():
+                        parts.append(part)
+                    failure = failure or run_failure(run, code, part, mlog_path)
+                    if failure is not None:
+                        break
+                    if progress is not None:
+                        progress(run + 1, spec.runs)
         except KeyboardInterrupt:
             interrupted = [*parts, Path(tmp) / f"run{len(parts)}.csv"]  # + the one running
-        finally:
-            if slave.poll() is None:
-                slave.send_signal(signal.SIGTERM)
-                try:
-                    slave.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    slave.kill()
-            slave_log.close()
         if interrupted is not None:
             done = [
                 p for p in dict.fromkeys(interrupted) if _readable(p)
@@ -282,6 +224,20 @@ def run_loopback(
     summary = summarise(columns, spec)
     summary["link_outages"] = int(np.sum(events.get("status", np.array([])) == LINK_DOWN))
     return LoopbackResult(out, logs_dir, columns, codes, summary)
+
+
+def start_loopback_slave(
+    spec: LoopbackRun, log_path: Path, ready: Path, *, name: str = "slave", timeout_s: float = 30.0
+) -> tuple[DaemonProcess, int]:
+    """The slave of `spec`, listening: (process, port); `LoopbackError` if it exits first or
+    is not listening within `timeout_s`."""
+    try:
+        return start_slave(name, slave_overrides(spec), log_path, ready, timeout_s=timeout_s)
+    except ProcessError as exc:
+        why = f"not listening after {timeout_s:g} s"
+        if exc.returncode is not None:
+            why = f"exited with {exc.returncode} before listening"
+        raise LoopbackError(f"slave {why}") from exc
 
 
 def _readable(path: Path) -> bool:

@@ -24,7 +24,12 @@ _PRIORITY = re.compile(r"^<\d>")
 
 
 class ProcessError(RuntimeError):
-    """A daemon that did not start, or did not finish in time (the message names it)."""
+    """A daemon that did not start, or did not finish in time (the message names it);
+    `returncode` is the exit code of one that exited first, else None."""
+
+    def __init__(self, message: str, returncode: int | None = None) -> None:
+        super().__init__(message)
+        self.returncode = returncode
 
 
 def set_args(sets: list[str]) -> list[str]:
@@ -170,7 +175,8 @@ def wait_until_up(p: DaemonProcess, ready: Callable[[], bool], timeout_s: float,
     while not ready():
         if not p.alive():
             raise ProcessError(
-                f"{what}: {p.name} exited with {p.returncode} (see {p.log_path})\n{p.log_tail()}"
+                f"{what}: {p.name} exited with {p.returncode} (see {p.log_path})\n{p.log_tail()}",
+                p.returncode,
             )
         if time.monotonic() > deadline:
             raise ProcessError(f"{what} within {timeout_s} s (see {p.log_path})")

@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pretrain-steps", type=int, default=2000, help="per pre-training robot")
     parser.add_argument("--test-steps", type=int, default=1000, help="the scoring recording")
     parser.add_argument("--epochs", type=int, default=60, help="epochs of every fit")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the robots and training")
     parser.add_argument("--plot", help="write the steps-to-target curve (PNG) here")
 
 

@@ -15,7 +15,7 @@
                    end-of-stroke error by more than run-to-run noise and not worse beyond it
                    on the other (or with --deploy); otherwise the slave rolls back to the
                    model it had
-    7 report       markdown with plots, and --json
+    7 report       markdown with plots (and the result, which `rcs calibrate --json` prints)
 
 Every stage's wall time is in the result. `loopback_slave` starts a slave process whose
 simulated robot is a given plant file (for `--loopback`, its twins, the benchmark and the
@@ -28,10 +28,7 @@ import asyncio
 import contextlib
 import json
 import math
-import os
 import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -48,11 +45,12 @@ from firmware_shims.drive.azd_kd.units import AxisUnits
 from firmware_shims.world.plant import PlantSpec, load_plant
 from protocol.messages import ModelAction
 from tools.calibrate.design import Limits, excitation
-from tools.calibrate.link import AdminLink, Target
 from tools.calibrate.runs import per_run, record_excitation, run_validation, validation_strokes
 from tools.calibrate.train import PLANT_GRU
+from tools.client import AdminLink, Target
 from tools.evaluation.inprocess import RunTrace, Stroke
 from tools.evaluation.metrics import summarize
+from tools.procs import stopping
 
 log = structlog.get_logger("calibrate")
 
@@ -79,7 +77,6 @@ class Options:
     time_scale: float = 1.0  # the slave's simulated time scale (loopback); 1 on a real robot
     deploy: str = "auto"  # auto | force | never
     report_dir: Path | None = None
-    json_out: Path | None = None
     #: twin robots with one noise seed, one per compensator (loopback): the before / after /
     #: oracle comparison on the same noise (see `Twins`)
     twins: Twins | None = None
@@ -257,7 +254,7 @@ def quiet_logs() -> None:
 
 
 def calibrate(target: Target, opts: Options) -> dict[str, Any]:
-    """Run stages 1–7; returns the result (also written as --json)."""
+    """Run stages 1–7; returns the result (`rcs calibrate --json`)."""
     from tools.calibrate.report import write_report
 
     work = opts.work
@@ -419,11 +416,6 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
         if opts.report_dir is not None:
             result["report"] = str(write_report(result, traces, training, opts.report_dir))
     result["total_s"] = round(sum(opts.stages_s.values()), 2)
-    if opts.json_out is not None:
-        opts.json_out.parent.mkdir(parents=True, exist_ok=True)
-        opts.json_out.write_text(
-            json.dumps(result, indent=2, default=float) + "\n", encoding="utf-8"
-        )
     return result
 
 
@@ -453,7 +445,7 @@ def loopback_slave(
     name: str = "slave",
 ) -> Iterator[Target]:
     """A slave daemon process on 127.0.0.1 whose simulated robot is `plant_file`."""
-    from tools.loopback import LoopbackRun, set_args, slave_overrides, wait_ready
+    from tools.loopback import LoopbackError, LoopbackRun, start_loopback_slave
 
     with tempfile.TemporaryDirectory(prefix="rcs-calibrate-") as tmp:
         admin = Path(tmp) / "slave.sock"  # the admin connection's way in (its credential)
@@ -463,39 +455,15 @@ def loopback_slave(
             seed=seed,
             slave_set=[f'link.admin_socket="{admin}"', *(extra or [])],
         )
-        logs.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "RCS_CONFIG_DIR": ""}
-        ready = Path(tmp) / "port"
-        with (logs / f"{name}.jsonl").open("w") as out:
-            proc = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "slave_daemon",
-                    "--ready-file",
-                    str(ready),
-                    *set_args(slave_overrides(spec)),
-                ],
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                env=env,
+        log_path = logs / f"{name}.jsonl"
+        try:
+            slave, port = start_loopback_slave(
+                spec, log_path, Path(tmp) / "port", name=name, timeout_s=60.0
             )
-            try:
-                try:
-                    port = wait_ready(ready, proc, 60.0)
-                except Exception as exc:
-                    raise CalibrationError(
-                        f"{name} did not start: {exc}; see {logs / (name + '.jsonl')}"
-                    ) from exc
-                yield Target("127.0.0.1", port, unix_path=str(admin))
-            finally:
-                if proc.poll() is None:
-                    proc.send_signal(signal.SIGTERM)
-                    try:
-                        proc.wait(timeout=10)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
-                        proc.wait()
+        except LoopbackError as exc:
+            raise CalibrationError(f"{name} did not start: {exc}; see {log_path}") from exc
+        with stopping(slave):
+            yield Target("127.0.0.1", port, unix_path=str(admin))
 
 
 #: the twins' compensator "the inversion of the true plant"

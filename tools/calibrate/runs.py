@@ -20,7 +20,7 @@ from firmware_shims.world.profiles import VaryingProfile
 from protocol.messages import AckStatus, StepMode
 from protocol.steplog import COLUMNS, StepLogWriter
 from tools.calibrate.design import TAKE_UP_MM, Design, Director
-from tools.calibrate.link import LinkError, ScriptedMaster, Target
+from tools.client import ClientError, ScriptedMaster, Target
 from tools.evaluation.experiments import IN_RCS_V_MM_S
 from tools.evaluation.inprocess import RunTrace, Stroke
 
@@ -63,9 +63,9 @@ async def record_excitation(
             hello = master.hello
             assert hello is not None
             if not hello.clamp_closed:
-                raise LinkError("the tool clamp is open: close it before calibrating")
+                raise ClientError("the tool clamp is open: close it before calibrating")
             if hello.fault:
-                raise LinkError("the slave has a latched fault: check the robot, `rcs reset`")
+                raise ClientError("the slave has a latched fault: check the robot, `rcs reset`")
             director = Director(design.limits, master.position_mm)
             target_mm = hello.translation_target_mm
             run, run_t0, step_i = 0, time.monotonic(), 0
@@ -91,7 +91,7 @@ async def record_excitation(
                         rejected += 1
                         target_mm = ack.slave_after_mu  # start again from where it is
                         if ack.status is AckStatus.FAULT or rejected > 20:
-                            raise LinkError(f"step {ack.reason.name}: {ack.detail}")
+                            raise ClientError(f"step {ack.reason.name}: {ack.detail}")
                         continue
                     writer.write(
                         {
@@ -211,7 +211,7 @@ async def run_validation(
                 rec["t"][i] = time.monotonic() - t0
                 ack = await master.step(float(cmd), float(v), tgt, st.mode)
                 if ack.status is not AckStatus.DONE:
-                    raise LinkError(
+                    raise ClientError(
                         f"validation step {i} {ack.status.name}: {ack.reason.name} {ack.detail}"
                     )
                 rec["cmd"][i], rec["v"][i], rec["sent"][i] = cmd, v, ack.sent_delta_mu

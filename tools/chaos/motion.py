@@ -48,7 +48,7 @@ from slave_daemon.compensation.compensators import PredictiveCompensator, Predic
 from slave_daemon.config import rotation_limits, translation_limits
 from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
 from slave_daemon.server import SlaveServer
-from tools.monitor import monitor_call
+from tools.client import monitor_call
 
 TIME_SCALE = 50.0
 STEP_MM = 5.0

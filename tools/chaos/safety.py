@@ -30,11 +30,11 @@ from protocol.messages import (
     Step,
     Stop,
 )
-from tools.calibrate.link import AdminLink, Target
-from tools.chaos.harness import Harness, event_time, set_args, wait_until
+from tools.chaos.harness import Harness, wait_until
 from tools.chaos.models import constant_model
 from tools.chaos.scenarios import LINK_TIMEOUT_S, _slave_sets, flood_status
-from tools.monitor import monitor_call
+from tools.client import AdminLink, Target, monitor_call
+from tools.procs import event_time, set_args
 
 VIOLATIONS = ("second_step", "garbage", "pipelined")
 

@@ -19,7 +19,7 @@ from protocol import encode_frame
 from protocol.errors import ProtocolError
 from protocol.messages import Hello, Role, StatusRequest, Step
 from protocol.steplog import read_steplog
-from tools.chaos.harness import Harness, HarnessError, event_time, wait_until
+from tools.chaos.harness import Harness, wait_until
 from tools.chaos.proxy import (
     CUT_MODES,
     LOOKAHEAD_MODES,
@@ -27,7 +27,8 @@ from tools.chaos.proxy import (
     frame_type,
     split_frames,
 )
-from tools.monitor import MonitorError, monitor_call
+from tools.client import ClientError, monitor_call
+from tools.procs import ProcessError, event_time
 
 LINK_TIMEOUT_S = 0.5
 
@@ -90,7 +91,7 @@ def status(port: int, timeout_s: float = 5.0) -> dict[str, Any]:
                 )
             )
             break
-        except MonitorError as exc:
+        except ClientError as exc:
             if "BUSY" not in str(exc) or time.monotonic() > deadline:
                 raise
             time.sleep(0.1)
@@ -578,7 +579,7 @@ def monitor_flood(
             codes.append((quiet_code, loud_code))
             logs = [workdir / f"quiet-{i}.csv", workdir / f"loud-{i}.csv"]
             if not all(p.is_file() for p in logs):  # a master that never ran
-                raise HarnessError(
+                raise ProcessError(
                     f"monitor flood pair {i}: a master logged no step (exits quiet "
                     f"{quiet_code}, flood {loud_code}; its log is in {workdir})"
                 )
@@ -660,7 +661,7 @@ def monitor_flood_interleaved(
             codes.append(master.wait(5.0))
             cols = read_steplog(log) if log.exists() else {}
             if "rtt_ms" not in cols:  # a master that executed no step
-                raise HarnessError(
+                raise ProcessError(
                     f"monitor flood run {i}: the master (exit {codes[-1]}) logged no step; "
                     f"its log is in {workdir}"
                 )

@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import sys
+from pathlib import Path
+from typing import Any
 
 #: command name → its module in this package (a module may register several: `status` also
 #: registers `reset` and `stop`); tests/test_cli_conventions.py checks it against the modules
@@ -13,6 +16,7 @@ COMMANDS: dict[str, str] = {
     "analyze": "analyze",
     "bench": "bench",
     "calibrate": "calibrate",
+    "certs": "certs",
     "config": "config",
     "drive": "drive",
     "evaluate": "evaluate",
@@ -68,6 +72,19 @@ def json_targets(args: argparse.Namespace, prog: str) -> tuple[bool, str | None]
         print(f"{prog}: note: --json PATH is deprecated, use --json-out PATH", file=sys.stderr)
         return False, args.json_out or args.json
     return bool(args.json), args.json_out
+
+
+def emit_json(args: argparse.Namespace, data: Any, prog: str) -> bool:
+    """`data` as JSON where `add_json_options`' arguments say (stdout, a file, both); True when
+    it went to stdout, where it is then the whole output (no human text beside it)."""
+    to_stdout, path = json_targets(args, prog)
+    text = json.dumps(data, indent=2, default=float)
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(text + "\n", encoding="utf-8")
+    if to_stdout:
+        print(text)
+    return to_stdout
 
 
 def add_out_option(

@@ -18,7 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-from tools.commands.status import _target
+from tools.client import ClientError, add_target_options, args_target
+from tools.commands import add_json_options, add_out_option, emit_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,18 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="measure the robot and install a model that fits it",
         description=__doc__,
     )
-    p.add_argument("--host", default=None, help="slave address (default: from --config)")
-    p.add_argument(
-        "--port", type=int, default=None, help="the slave's TCP port (default: from --config)"
-    )
-    p.add_argument("--config", default=None, help="a TOML file with a [link] section")
-    p.add_argument(
-        "--socket",
-        default=None,
-        metavar="PATH",
-        help="the slave's local admin socket for the model store (default: "
-        "link.admin_socket from --config), or use an admin certificate",
-    )
+    add_target_options(p)
     p.add_argument(
         "--loopback",
         action="store_true",
@@ -87,14 +77,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--work",
         help="directory for the step log, analysis and candidate (default: calibrate-DATE here)",
     )
-    p.add_argument("--report", help="directory for REPORT.md (default: WORK/report)")
-    p.add_argument("--json", dest="json_out", metavar="OUT", help="write the result as JSON")
+    add_out_option(p, "directory for REPORT.md (default: WORK/report)", aliases=("--report",))
+    add_json_options(p, "the result")
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.calibrate.link import LinkError
     from tools.calibrate.pipeline import (
         CalibrationError,
         Options,
@@ -102,7 +91,6 @@ def run(args: argparse.Namespace) -> int:
         calibrate_loopback,
         quiet_logs,
     )
-    from tools.monitor import MonitorError
 
     work = Path(args.work or f"calibrate-{time.strftime('%Y%m%d-%H%M%S')}")
     opts = Options(
@@ -113,8 +101,7 @@ def run(args: argparse.Namespace) -> int:
         sim_steps_n=args.sim_steps,
         validation_runs_n=args.runs,
         deploy="force" if args.deploy else "never" if args.no_deploy else "auto",
-        report_dir=Path(args.report) if args.report else work / "report",
-        json_out=Path(args.json_out) if args.json_out else None,
+        report_dir=Path(args.out) if args.out else work / "report",
         progress=not args.no_progress,
         kind=args.candidate,
     )
@@ -139,11 +126,8 @@ def run(args: argparse.Namespace) -> int:
             result = calibrate_loopback(plant, opts)
         else:
             opts.time_scale = args.time_scale or 1.0
-            host, port, ctx, name, socket_path = _target(args)
-            from tools.calibrate.link import Target
-
-            result = calibrate(Target(host, port, ctx, name, unix_path=socket_path), opts)
-    except (CalibrationError, LinkError, MonitorError, OSError) as exc:
+            result = calibrate(args_target(args), opts)
+    except (CalibrationError, ClientError, OSError) as exc:
         print(f"rcs calibrate: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
@@ -153,6 +137,8 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
+    if emit_json(args, result, "rcs calibrate"):
+        return 0
     print(
         f"recorded {result['steps_recorded']} steps; effects: "
         + (", ".join(e["name"] for e in result["effects"]) or "none")

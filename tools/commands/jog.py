@@ -11,11 +11,17 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import math
 import sys
 
-from tools.commands.status import _common, _target
+from tools.client import (
+    AdminLink,
+    ClientError,
+    ScriptedMaster,
+    add_target_options,
+    args_target,
+)
+from tools.commands import add_json_options, emit_json
 
 JOG_SPEED_MM_S = 5.0
 #: what frees a slave a master holds: ending that master (a Stop only halts and latches)
@@ -43,7 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("axis", choices=["translation"], help="the axis to move")
     p.add_argument("distance_mm", type=finite_float, help="signed distance, mm (+ inserts)")
     p.add_argument("--speed-mm-s", type=finite_float, default=JOG_SPEED_MM_S, help="jog speed")
-    _common(p)
+    add_target_options(p)
+    add_json_options(p, "where the carriage went")
     p.set_defaults(func=run)
     for name, help_text in (
         ("home", "return an axis to its home, through the slave daemon"),
@@ -64,22 +71,20 @@ def register(sub: argparse._SubParsersAction) -> None:
                 default=0.0,
                 help="the value the present position becomes (mm or degrees)",
             )
-        _common(q)
+        add_target_options(q)
+        add_json_options(q, "the axis's position before and after")
         q.set_defaults(func=run_reference)
 
 
 async def _jog(args: argparse.Namespace) -> dict[str, float]:
-    from tools.calibrate.link import LinkError, ScriptedMaster, Target
-
-    host, port, ctx, name, socket_path = _target(args)
-    async with ScriptedMaster(Target(host, port, ctx, name, unix_path=socket_path)) as master:
+    async with ScriptedMaster(args_target(args)) as master:
         hello = master.hello
         assert hello is not None
         start = master.position_mm
         target = start + args.distance_mm
         lo, hi = hello.translation_min_mm, hello.translation_max_mm
         if not lo <= target <= hi:
-            raise LinkError(
+            raise ClientError(
                 f"{target:.6g} mm is outside the soft limits [{lo:g}, {hi:g}] mm; nothing moved"
             )
         speed = min(args.speed_mm_s, hello.max_speed_mm_s)
@@ -93,9 +98,6 @@ async def _jog(args: argparse.Namespace) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.calibrate.link import LinkError
-    from tools.monitor import MonitorError
-
     if not math.isfinite(args.distance_mm) or args.distance_mm == 0:
         print("rcs jog: DISTANCE must be a non-zero number of mm", file=sys.stderr)
         return 2
@@ -104,15 +106,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         moved = asyncio.run(_jog(args))
-    except (LinkError, MonitorError) as exc:
+    except ClientError as exc:
         why = str(exc)
         if "BUSY" in why:
             why = MASTER_IN_CONTROL.format(what="jog")
         print(f"rcs jog: {why}", file=sys.stderr)
         return 1
-    if args.json:
-        print(json.dumps(moved))
-    else:
+    if not emit_json(args, moved, "rcs jog"):
         print(
             f"jogged translation {args.distance_mm:+.3f} mm at {moved['speed_mm_s']:g} mm/s: "
             f"{moved['from_mm']:.3f} → {moved['to_mm']:.3f} mm (measured by the slave)"
@@ -122,24 +122,19 @@ def run(args: argparse.Namespace) -> int:
 
 async def _reference(args: argparse.Namespace) -> tuple[bool, str, float, float]:
     from protocol.messages import Axis, DriveAction
-    from tools.calibrate.link import AdminLink, Target
 
-    host, port, ctx, name, socket_path = _target(args)
     action = DriveAction.ZERO
     if args.command == "home":
         action = DriveAction.HOME_PAST_LIMITS if args.past_limits else DriveAction.HOME
-    async with AdminLink(Target(host, port, ctx, name, unix_path=socket_path)) as admin:
+    async with AdminLink(args_target(args)) as admin:
         ack = await admin.drive(Axis[args.axis.upper()], action, getattr(args, "at", 0.0))
     return ack.ok, ack.detail, ack.before_mu, ack.after_mu
 
 
 def run_reference(args: argparse.Namespace) -> int:
-    from tools.calibrate.link import LinkError
-    from tools.monitor import MonitorError
-
     try:
         ok, detail, before, after = asyncio.run(_reference(args))
-    except (LinkError, MonitorError) as exc:
+    except ClientError as exc:
         print(f"rcs {args.command}: {exc}", file=sys.stderr)
         return 1
     if not ok:
@@ -148,9 +143,11 @@ def run_reference(args: argparse.Namespace) -> int:
         print(f"rcs {args.command}: {detail}", file=sys.stderr)
         return 1
     unit = "mm" if args.axis == "translation" else "deg"
-    if args.json:
-        print(json.dumps({"axis": args.axis, "before": before, "after": after}))
-    elif args.command == "home":
+    if emit_json(
+        args, {"axis": args.axis, "before": before, "after": after}, f"rcs {args.command}"
+    ):
+        return 0
+    if args.command == "home":
         past = " — past the soft limits, as --past-limits allowed" if args.past_limits else ""
         print(f"homed {args.axis}: {before:.3f} → {after:.3f} {unit} (measured by the slave){past}")
     else:

@@ -12,8 +12,9 @@ import json
 import sys
 from pathlib import Path
 
-from protocol.messages import ModelAction
-from tools.commands.status import _common, _target
+from protocol.messages import ModelAction, ModelCommandAck, ModelUploadAck
+from tools.client import AdminLink, ClientError, add_target_options, args_target
+from tools.commands import add_json_options, emit_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         ("upload", "store an artefact made by rcs train (not activated)"),
     ):
         q = msub.add_parser(name, help=helptext)
-        _common(q)
+        add_target_options(q)
+        add_json_options(q, "the slave's answer")
         if name in ("show", "activate"):
             q.add_argument("model_id", metavar="ID", help="the model's content id (rcs model list)")
         if name == "upload":
@@ -57,14 +59,11 @@ def _artefact(path: Path) -> tuple[bytes, str]:
     return path.read_bytes(), model.model_id
 
 
-async def _call(args: argparse.Namespace):
-    from tools.calibrate.link import AdminLink, Target
-
+async def _call(args: argparse.Namespace) -> ModelCommandAck | ModelUploadAck:
     cmd = args.model_command
     if cmd == "upload":
         data, model_id = _artefact(Path(args.file))  # refused before any connection is made
-    host, port, ctx, name, socket_path = _target(args)
-    async with AdminLink(Target(host, port, ctx, name, unix_path=socket_path)) as admin:
+    async with AdminLink(args_target(args)) as admin:
         if cmd == "upload":
             return await admin.upload(
                 data, model_id, {"label": f"rcs model upload {Path(args.file).name}"}
@@ -79,21 +78,16 @@ async def _call(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.calibrate.link import LinkError
-    from tools.monitor import MonitorError
-
     try:
         ack = asyncio.run(_call(args))
-    except (LinkError, MonitorError, ValueError, OSError) as exc:
+    except (ClientError, ValueError, OSError) as exc:
         print(f"rcs model: {exc}", file=sys.stderr)
         return 1
     data = ack.model_dump(mode="json")
     if "detail_json" in data:
         data["detail"] = data["detail"]
         data["data"] = json.loads(data.pop("detail_json") or "{}")
-    if args.json:
-        json.dump(data, sys.stdout, indent=2)
-        print()
+    if emit_json(args, data, f"rcs model {args.model_command}"):
         return 0 if ack.ok else 1
     if not ack.ok:
         print(f"rcs model {args.model_command}: {ack.detail}", file=sys.stderr)
@@ -102,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         print(ack.detail)
         return 0
     if args.model_command == "list":
+        assert isinstance(ack, ModelCommandAck)
         listing = data["data"]
         print(
             f"active    {ack.active_model_id}  (from {listing.get('source')}; "

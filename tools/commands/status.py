@@ -7,41 +7,9 @@ import asyncio
 import json
 import sys
 
-from protocol.errors import ProtocolError
-from protocol.messages import Reset, ResetAck, Role, Status, StatusRequest, Stop
-from tools.monitor import MonitorError, monitor_call, role_for
-from tools.watch.client import MonitorClient
-from tools.watch.targets import master_target, slave_target
-
-
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--host",
-        default=None,
-        help="slave address (default: from the configuration, else 127.0.0.1)",
-    )
-    p.add_argument(
-        "--port",
-        type=int,
-        default=None,
-        help="the slave's TCP port (default: from the configuration, else 5710)",
-    )
-    p.add_argument(
-        "--config",
-        default=None,
-        help="a TOML file with a [link] section (host, port, tls) — e.g. the "
-        "master's configuration, whose [link] names the slave (default: "
-        "/etc/rcs/master.toml, else /etc/rcs/slave.toml, when present)",
-    )
-    p.add_argument(
-        "--socket",
-        default=None,
-        metavar="PATH",
-        help="the slave's local admin socket (default: link.admin_socket from the "
-        "configuration); `rcs reset` and `rcs stop` need it, or an admin "
-        "certificate",
-    )
-    p.add_argument("--json", action="store_true", help="print JSON on stdout")
+from protocol.messages import Message, Reset, ResetAck, Role, Status, StatusRequest, Stop
+from tools.client import ClientError, MonitorClient, add_target_options, args_target, call, role_for
+from tools.commands import add_json_options, emit_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,7 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="show the slave's (or with --master the master's) state, "
         "positions, faults, link stats",
     )
-    _common(p)
+    add_target_options(p)
+    add_json_options(p, "the status")
     p.add_argument(
         "--master",
         action="store_true",
@@ -61,62 +30,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.set_defaults(func=_status)
     p = sub.add_parser("reset", help="clear the slave's latched fault (after checking the robot)")
-    _common(p)
+    add_target_options(p)
+    add_json_options(p, "the slave's answer")
     p.set_defaults(func=_reset)
     p = sub.add_parser("stop", help="halt every slave axis now")
-    _common(p)
+    add_target_options(p)
+    add_json_options(p, "what was sent")
     p.add_argument("--reason", default="rcs stop", help="logged by the slave with the stop")
     p.set_defaults(func=_stop)
 
 
-def _target(args: argparse.Namespace):
-    t = slave_target(args.config, args.host, args.port, args.socket)
-    return t.host, t.port, t.ssl_context, t.server_hostname, t.unix_path
-
-
-def _call(args: argparse.Namespace, request, reply_type):
-    """One monitor exchange; None (after saying why on stderr) when the slave cannot answer."""
-    role = role_for(request)
-    host, port = args.host or "?", args.port
+def _call(args: argparse.Namespace, request: Message, reply_type: type[Message] | None) -> object:
+    """One request to the slave; None (after saying why on stderr) when it cannot answer."""
     try:
-        host, port, ctx, name, socket_path = _target(args)
-        if role is Role.ADMIN and socket_path is None and ctx is None:
-            raise MonitorError(
-                "needs the admin role: give the slave's admin socket "
-                "(--socket /run/rcs/slave.sock) or a [link.tls] admin certificate"
-            )
-        return (
-            asyncio.run(
-                monitor_call(
-                    host,
-                    port,
-                    request,
-                    reply_type,
-                    ssl_context=ctx,
-                    server_hostname=name,
-                    unix_path=socket_path,
-                    role=role,
-                )
-            )[1]
-            or True
-        )
-    except MonitorError as exc:
-        cause = exc.__cause__
-        if isinstance(cause, ProtocolError) and cause.reason.name in ("BAD_MAGIC", "BAD_VERSION"):
-            print(
-                f"rcs {args.command}: {host}:{port} is not an RCS slave (it answered: "
-                f"{' '.join(str(cause).split())})",
-                file=sys.stderr,
-            )
-        else:
-            print(f"rcs {args.command}: {exc}", file=sys.stderr)
-        return None
-    except ProtocolError as exc:  # something answered, but not in our protocol
-        print(
-            f"rcs {args.command}: {host}:{port} is not an RCS slave (it answered: "
-            f"{' '.join(str(exc).split())})",
-            file=sys.stderr,
-        )
+        target = args_target(args, timeout_s=5.0)
+        if role_for(request) is Role.ADMIN:
+            target.require_admin()
+        return asyncio.run(call(target, request, reply_type))[1] or True
+    except ClientError as exc:
+        print(f"rcs {args.command}: {exc}", file=sys.stderr)
         return None
 
 
@@ -124,17 +56,15 @@ def _master_status(args: argparse.Namespace) -> Status | None:
     """One status exchange with the master's endpoint; None (said on stderr) if it failed."""
 
     async def once() -> Status:
-        client = MonitorClient(
-            master_target(args.config, args.host, args.port, args.socket), timeout_s=5.0
-        )
+        client = MonitorClient(args_target(args, "master", timeout_s=5.0))
         try:
             return await client.status()
         finally:
-            client.close()
+            await client.close()
 
     try:
         return asyncio.run(once())
-    except MonitorError as exc:
+    except ClientError as exc:
         print(f"rcs {args.command}: {exc}", file=sys.stderr)
         return None
 
@@ -146,9 +76,7 @@ def _status(args: argparse.Namespace) -> int:
     assert isinstance(status, Status)
     data = status.model_dump(mode="json")
     data["extra"] = json.loads(data.pop("extra_json") or "{}")
-    if args.json:
-        json.dump(data, sys.stdout, indent=2)
-        print()
+    if emit_json(args, data, f"rcs {args.command}"):
         return 0
     lines = master_lines if args.master else status_lines
     for line in lines(status, data["extra"]):
@@ -267,12 +195,14 @@ def _reset(args: argparse.Namespace) -> int:
     if ack is None:
         return 1
     assert isinstance(ack, ResetAck)
-    print(("reset: " if ack.ok else "reset refused: ") + ack.detail)
+    if not emit_json(args, ack.model_dump(mode="json"), "rcs reset"):
+        print(("reset: " if ack.ok else "reset refused: ") + ack.detail)
     return 0 if ack.ok else 1
 
 
 def _stop(args: argparse.Namespace) -> int:
     if _call(args, Stop(reason=args.reason), None) is None:
         return 1
-    print("stop sent: the slave halts every axis (rcs status shows the result)")
+    if not emit_json(args, {"stop_sent": True, "reason": args.reason}, "rcs stop"):
+        print("stop sent: the slave halts every axis (rcs status shows the result)")
     return 0

@@ -13,54 +13,19 @@ import signal
 import sys
 from collections.abc import Iterator
 
-from tools.monitor import MonitorError
-from tools.watch.client import MonitorClient, Target
-from tools.watch.targets import master_target, slave_target
+from tools.client import ClientError, MonitorClient, Target, add_target_options, args_target
 from tools.watch.view import Seen, frame
 
 #: slowest poll while a daemon is unreachable (each attempt waits up to the timeout)
 RETRY_MAX_S = 2.0
+#: how long a poll waits for a daemon to connect or answer
+POLL_TIMEOUT_S = 2.0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("watch", help="live view of the slave and the master (q or Ctrl-C quits)")
-    p.add_argument(
-        "--slave-host",
-        default=None,
-        help="slave address (default: [link] of the configuration, else 127.0.0.1)",
-    )
-    p.add_argument(
-        "--slave-port",
-        type=int,
-        default=None,
-        help="the slave's TCP port (default: [link] of the configuration, else 5710)",
-    )
-    p.add_argument(
-        "--socket",
-        default=None,
-        metavar="PATH",
-        help="the slave's local admin socket (default: link.admin_socket of the "
-        "configuration, when no slave address is given)",
-    )
-    p.add_argument(
-        "--master-host",
-        default=None,
-        help="the master's status endpoint (default: [status] of the "
-        "configuration, else 127.0.0.1)",
-    )
-    p.add_argument(
-        "--master-port",
-        type=int,
-        default=None,
-        help="the master's status port (default: [status] of the configuration, else 5711)",
-    )
-    p.add_argument(
-        "--config",
-        default=None,
-        help="a daemon's TOML file: the master's names both ([link] the slave, "
-        "[status] itself) (default: /etc/rcs/master.toml, else "
-        "/etc/rcs/slave.toml, when present)",
-    )
+    add_target_options(p, "slave", prefix="slave-")
+    add_target_options(p, "master", prefix="master-")
     p.add_argument(
         "--interval-s",
         type=float,
@@ -80,9 +45,9 @@ def _watch(args: argparse.Namespace) -> int:
         print("rcs watch: --interval-s must be between 0.05 and 60", file=sys.stderr)
         return 2
     try:
-        slave = slave_target(args.config, args.slave_host, args.slave_port, args.socket)
-        master = master_target(args.config, args.master_host, args.master_port, None)
-    except MonitorError as exc:
+        slave = args_target(args, "slave", prefix="slave-", timeout_s=POLL_TIMEOUT_S)
+        master = args_target(args, "master", prefix="master-", timeout_s=POLL_TIMEOUT_S)
+    except ClientError as exc:
         print(f"rcs watch: {exc}", file=sys.stderr)
         return 1
     if args.once:
@@ -94,7 +59,7 @@ async def _poll(client: MonitorClient, seen: Seen) -> bool:
     try:
         seen.update(await client.status())
         return True
-    except MonitorError as exc:
+    except ClientError as exc:
         seen.fail(str(exc))
         return False
 
@@ -108,7 +73,7 @@ async def _once(slave: Target, master: Target, interval_s: float) -> int:
         ok = await asyncio.gather(*(_poll(c, s) for c, s in zip(clients, seen, strict=True)))
     finally:
         for c in clients:
-            c.close()
+            await c.close()
     Console().print(frame(seen[0], seen[1], interval_s, live=False))
     return 0 if all(ok) else 1
 
@@ -190,7 +155,7 @@ async def _live(slave: Target, master: Target, interval_s: float) -> int:
             task.cancel()
         await asyncio.gather(*pollers, return_exceptions=True)
         for c in clients:
-            c.close()
+            await c.close()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
     return 0

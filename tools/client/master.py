@@ -1,0 +1,131 @@
+"""`ScriptedMaster`: a master connection that sends exactly the steps it is given (size, speed,
+mode), one at a time, with heartbeats so the slave's deadman stays fed, and returns each
+`StepAck`. It is the operator of the calibration's excitation and validation, and of `rcs jog`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+
+from protocol.messages import (
+    AckStatus,
+    Axis,
+    Heartbeat,
+    HeartbeatAck,
+    Role,
+    Step,
+    StepAck,
+    StepMode,
+    Stop,
+)
+from tools.client.connection import ClientError, Connection, Target
+
+#: positioning: within this of its goal, a step that gets no nearer ends it (see `move_to`)
+STUCK_MM = 0.5
+
+
+class ScriptedMaster(Connection):
+    """A master that plays given steps. `position_mm` is the last measured slave position."""
+
+    def __init__(self, target: Target, heartbeat_s: float = 0.1) -> None:
+        super().__init__(target, Role.MASTER, software="rcs calibrate")
+        self.heartbeat_s = heartbeat_s
+        self.position_mm = math.nan
+        self._beat: asyncio.Task[None] | None = None
+
+    async def __aenter__(self) -> ScriptedMaster:
+        # the slave may not yet have seen our previous master connection close: a refusal as
+        # BUSY right after one is retried for a moment
+        for attempt in range(40):
+            try:
+                hello = await self.open()
+                break
+            except ClientError as exc:
+                await self.close()
+                if "BUSY" not in str(exc) or attempt == 39:
+                    raise
+                await asyncio.sleep(0.05)
+        self.position_mm = hello.translation_mm
+        self._beat = asyncio.create_task(self._heartbeats())
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self._beat is not None:
+            self._beat.cancel()
+        await self.close()
+
+    async def _heartbeats(self) -> None:
+        while True:
+            with contextlib.suppress(ClientError):
+                self.send(Heartbeat(sent_ns=time.monotonic_ns()))
+            await asyncio.sleep(self.heartbeat_s)
+
+    async def step(
+        self,
+        delta_mm: float,
+        v_mm_s: float,
+        target_mm: float,
+        mode: StepMode = StepMode.VARYING,
+        timeout_s: float = 60.0,
+    ) -> StepAck:
+        step = Step(
+            axis=Axis.TRANSLATION,
+            mode=mode,
+            delta_mu=delta_mm,
+            target_mu=target_mm,
+            master_v_mu_s=v_mm_s,
+            master_mu=target_mm,
+        )
+        self.send_bytes(self.session.send_action(step))
+        while True:
+            msg = await self.receive((StepAck, HeartbeatAck), timeout_s)
+            if isinstance(msg, StepAck):
+                self.position_mm = msg.slave_after_mu
+                return msg
+
+    async def stop(self, reason: str) -> None:
+        with contextlib.suppress(ClientError):
+            self.send(Stop(reason=reason))
+            await self.drain()
+
+    async def _position_step(self, delta: float, v_mm_s: float) -> None:
+        ack = await self.step(delta, math.copysign(v_mm_s, delta), self.position_mm + delta)
+        if ack.status is not AckStatus.DONE:
+            raise ClientError(f"positioning step refused: {ack.reason.name} {ack.detail}")
+
+    async def move_in(self, x_mm: float, moves_n: int, v_mm_s: float, max_step_mm: float) -> None:
+        """Bring the carriage towards `x_mm` in exactly `moves_n` steps (not recorded), each the
+        rest of the way over the moves left, from where it was measured. The count never depends
+        on how well the robot follows: two twin robots with the same noise seed then see the
+        same noise draws in the run after it (the validation's common random numbers)."""
+        for left in range(moves_n, 0, -1):
+            err = x_mm - self.position_mm
+            await self._position_step(max(-max_step_mm, min(max_step_mm, err / left)), v_mm_s)
+
+    async def move_to(
+        self,
+        x_mm: float,
+        v_mm_s: float,
+        max_step_mm: float,
+        tol_mm: float = 0.01,
+        tries_n: int = 60,
+    ) -> None:
+        """Bring the carriage to `x_mm` (not recorded): steps towards it until within `tol_mm`.
+        Each step's target is where it is meant to end, so the slave's trim adds nothing. On a
+        robot whose short steps do not move (stiction, friction deep in the stroke) it stops
+        where a step within `STUCK_MM` of the goal no longer gets nearer: the run then starts
+        from there (a run's figures are relative to where it starts)."""
+        for _ in range(tries_n):
+            err = x_mm - self.position_mm
+            if abs(err) <= tol_mm:
+                return
+            await self._position_step(max(-max_step_mm, min(max_step_mm, err)), v_mm_s)
+            if abs(err) <= STUCK_MM and abs(x_mm - self.position_mm) >= abs(err) - tol_mm / 4:
+                return
+        raise ClientError(
+            f"could not bring the carriage to {x_mm:.3f} mm "
+            f"(at {self.position_mm:.3f} mm after {tries_n} steps)"
+        )
