@@ -15,7 +15,7 @@ from slave_daemon.compensation.watch import HINT, WatchedCompensator
 from tools.calibrate.design import MARGIN_MM, Director, Limits, excitation
 from tools.calibrate.pipeline import paired_better
 from tools.calibrate.runs import validation_strokes
-from tools.evaluation.inprocess import run_strokes
+from tools.inprocess import run_strokes
 
 LIMITS = Limits(15.0, 135.0, 10.0, 50.0)
 #: the robot of the issue: step saturation knee 2 mm, slope 0.2, backlash 0.15 mm

@@ -20,7 +20,7 @@ from tools.bench.calibrate import STEP_MM, excess_steps, robot_plant
 from tools.calibrate.pipeline import ORACLE, Twins
 from tools.calibrate.runs import positioning_moves, run_validation, validation_strokes
 from tools.client import ScriptedMaster, Target
-from tools.evaluation.inprocess import RunTrace
+from tools.inprocess import RunTrace
 
 SIGMA_MM = 0.05
 

@@ -20,7 +20,7 @@ from firmware_shims.world.plant import PlantSpec, Scale, StepSaturation, baselin
 from slave_daemon.compensation import CompensationConfig, IdentityCompensator, build_compensator
 from slave_daemon.compensation.features import FeatureWindow
 from slave_daemon.compensation.onnx import DEFAULT_MODEL, OnnxModel
-from tools.evaluation.inprocess import run_strokes, uniform_stroke
+from tools.inprocess import run_strokes, uniform_stroke
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the known effect: the screw's lead is 8 % short and steps above 3 mm lose 10 % more

@@ -9,8 +9,8 @@ import numpy as np
 
 from firmware_shims.world.plant import PlantSpec, StepSaturation
 from tools.evaluation.experiments import compensators, experiments
-from tools.evaluation.inprocess import run_strokes
 from tools.evaluation.metrics import summarize
+from tools.inprocess import run_strokes
 
 
 def test_small_evaluate_end_to_end(tmp_path, capsys):

@@ -14,7 +14,7 @@ from firmware_shims.world.profiles import VaryingProfile
 from protocol.messages import Axis, StepMode
 from slave_daemon.compensation import StepContext
 from tools.evaluation.floor import maxima, noise_floor, oracle, simulate_session
-from tools.evaluation.inprocess import Stroke
+from tools.inprocess import Stroke
 
 SIGMA_MM = 0.005
 #: each deterministic effect at a size a real drive train has (corrections within 2 mm)

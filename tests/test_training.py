@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from firmware_shims.world.plant import PlantSpec, Scale, StepSaturation, baseline_plant
-from protocol.steplog import read_steplog, write_steplog
+from protocol.steplog import REQUIRED_COLUMNS, read_steplog, write_steplog
 from slave_daemon.compensation.onnx import OnnxModel
 from tools.training.dataset import load_steplogs, oracle_predictions, split_by_run
 from tools.training.fit import train_and_export
@@ -113,22 +113,7 @@ def test_windows_stay_within_a_run(steplog):
 
 def test_compensated_log_is_refused(tmp_path, steplog):
     cols = read_steplog(steplog)
-    cols = {
-        k: v
-        for k, v in cols.items()
-        if k
-        in (
-            "run",
-            "step",
-            "t_s",
-            "master_mm",
-            "cmd_mm",
-            "master_v_mm_s",
-            "sent_mm",
-            "slave_before_mm",
-            "slave_after_mm",
-        )
-    }
+    cols = {k: v for k, v in cols.items() if k in REQUIRED_COLUMNS}
     cols["sent_mm"] = cols["cmd_mm"] * 1.1
     write_steplog(tmp_path / "comp.csv", cols)
     with pytest.raises(ValueError, match="sent compensated"):

@@ -18,7 +18,7 @@ from firmware_shims.world.plant import PlantSpec, load_plant
 from firmware_shims.world.reality import KINDS, WorldSimulator
 from protocol.messages import StepMode
 from tools.evaluation.floor import maxima, noise_floor, oracle, simulate_session
-from tools.evaluation.inprocess import Stroke
+from tools.inprocess import Stroke
 
 WORLD: dict[str, dict[str, Any]] = {
     "speed_limit": {"kind": "speed_limit", "max_mm_s": 12.0, "dwell_s": 0.05},

@@ -48,8 +48,8 @@ from tools.calibrate.design import Limits, excitation
 from tools.calibrate.runs import per_run, record_excitation, run_validation, validation_strokes
 from tools.calibrate.train import PLANT_GRU
 from tools.client import AdminLink, Target
-from tools.evaluation.inprocess import RunTrace, Stroke
 from tools.evaluation.metrics import summarize
+from tools.inprocess import RunTrace, Stroke
 from tools.procs import stopping
 
 log = structlog.get_logger("calibrate")
@@ -179,37 +179,26 @@ async def _upload(target: Target, path: Path, model_id: str, meta: dict[str, Any
 
 
 def analyse(steplog: Path, out_dir: Path, opts: Options) -> dict[str, Any]:
-    """`rcs analyze STEPLOG --json-out --out` (the command itself, parsed as the CLI parses it);
-    the extended plant."""
-    from tools.cli import build_parser
+    """Stage 3, `rcs analyze`'s analysis of the recording (OUT_DIR/analysis.json, the report in
+    OUT_DIR/analysis): the effects found and the extended plant."""
+    from tools.commands.analyze import analyze_steplog
 
-    argv = [
-        "analyze",
-        str(steplog),
-        "--json-out",
-        str(out_dir / "analysis.json"),
-        "--out",
-        str(out_dir / "analysis"),
-        "--bootstrap",
-        str(opts.analyze_bootstrap),
-        "--seed",
-        str(opts.seed),
-        *([] if opts.progress else ["--no-progress"]),
-    ]
-    args = build_parser().parse_args(argv)
-    with contextlib.redirect_stdout(sys.stderr):  # its summary is progress here
-        code = args.func(args)
-    if code != 0:
-        return {"error": f"rcs analyze exited with {code}", "effects": [], "plant": None}
-    out = json.loads((out_dir / "analysis.json").read_text(encoding="utf-8"))
+    try:
+        out = analyze_steplog(
+            steplog,
+            json_out=out_dir / "analysis.json",
+            report_dir=out_dir / "analysis",
+            bootstrap=opts.analyze_bootstrap,
+            seed=opts.seed,
+            progress=opts.progress,
+        )
+    except ValueError as exc:
+        return {"error": f"rcs analyze: {exc}", "effects": [], "plant": None}
+    found = out.model_dump(mode="json")
+    kept = ("effects", "noise", "baseline", "extended", "unexplained", "unexplained_by")
     return {
-        "effects": out["effects"],
-        "noise": out["noise"],
-        "baseline": out["baseline"],
-        "extended": out["extended"],
-        "unexplained": out["unexplained"],
-        "unexplained_by": out["unexplained_by"],
-        "plant": out["plant_file"],
+        **{k: found[k] for k in kept},
+        "plant": out.plant_file,
         "report": str(out_dir / "analysis" / "report.md"),
     }
 
@@ -372,12 +361,11 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
             with contextlib.suppress(Exception):
                 asyncio.run(_admin(target, ModelAction.ROLLBACK))
             raise
-    from protocol.steplog import write_steplog
-    from tools.evaluation.inprocess import traces_to_steplog
+    from tools.inprocess import write_traces
 
     for name, tr in traces.items():
         result[name] = metrics_block(tr)
-        write_steplog(work / f"validation-{name}.csv", traces_to_steplog(tr))
+        write_traces(work / f"validation-{name}.csv", tr)
     result["oracle"] = None  # the true plant of a real robot is unknown
     cur, cand = per_run(traces["before"]), per_run(traces["after"])
     tests = {

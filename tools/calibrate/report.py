@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from tools.evaluation.floor import ratio_to_floor
-from tools.evaluation.inprocess import RunTrace
+from tools.inprocess import RunTrace
 
 
 def _f(v: Any) -> str:

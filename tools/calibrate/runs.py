@@ -22,7 +22,7 @@ from protocol.steplog import COLUMNS, StepLogWriter
 from tools.calibrate.design import TAKE_UP_MM, Design, Director
 from tools.client import ClientError, ScriptedMaster, Target
 from tools.evaluation.experiments import IN_RCS_V_MM_S
-from tools.evaluation.inprocess import RunTrace, Stroke
+from tools.inprocess import RunTrace, Stroke
 
 #: what the design asked for, recorded beside each step
 DESIGN_COLUMNS = ("block", "asked_mm", "asked_v_mm_s", "dwell_s")

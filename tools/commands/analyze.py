@@ -66,58 +66,74 @@ def run(args: argparse.Namespace) -> int:
     if not (to_stdout or args.json_out or args.report):
         print("rcs analyze: give --json, --json-out OUT.json and/or --out DIR", file=sys.stderr)
         return 2
+    try:
+        out = analyze_steplog(
+            Path(args.steplog),
+            baseline=args.baseline,
+            json_out=Path(args.json_out) if args.json_out else None,
+            report_dir=Path(args.report) if args.report else None,
+            plant_out=Path(args.plant_out) if args.plant_out else None,
+            folds=args.folds,
+            bootstrap=args.bootstrap,
+            seed=args.seed,
+            plots=not args.no_plots,
+            progress=not args.no_progress,
+        )
+    except ValueError as exc:  # a step log or plant file that cannot be read, or analysed
+        print(f"rcs analyze: {exc}", file=sys.stderr)
+        return 2
+    if to_stdout:
+        print(out.model_dump_json(indent=2))
+        return 0
+    print_summary(out)
+    return 0
+
+
+def analyze_steplog(
+    steplog: Path,
+    *,
+    baseline: str | None = None,
+    json_out: Path | None = None,
+    report_dir: Path | None = None,
+    plant_out: Path | None = None,
+    folds: int = 5,
+    bootstrap: int = 60,
+    seed: int = 0,
+    plots: bool = True,
+    progress: bool = True,
+) -> AnalysisOut:
+    """The analysis of one step log as a library call (`rcs analyze`, `rcs calibrate`): the
+    result, written as JSON to `json_out`, the report with its plots to `report_dir`, and the
+    extended plant to `plant_out` (default: REPORT_DIR/extended_plant.json). A step log or
+    baseline that cannot be read, or a log too small to analyse, raises `ValueError`."""
     from tqdm import tqdm
 
     from firmware_shims.world.plant import load_plant
-    from protocol.steplog import StepLogError, read_steplog
+    from protocol.steplog import read_steplog
     from tools.analysis.core import analyze
     from tools.analysis.data import StepData
     from tools.analysis.report import to_out, write_report
 
-    try:
-        data = StepData.from_columns(read_steplog(args.steplog))
-        baseline = load_plant(args.baseline) if args.baseline else None
-    except (StepLogError, ValueError) as exc:
-        print(f"rcs analyze: {exc}", file=sys.stderr)
-        return 2
+    data = StepData.from_columns(read_steplog(steplog))
+    base = load_plant(baseline) if baseline else None
     bar = tqdm(
-        total=None,
-        desc="analyze",
-        unit="fit",
-        file=sys.stderr,
-        disable=args.no_progress,
-        leave=False,
+        total=None, desc="analyze", unit="fit", file=sys.stderr, disable=not progress, leave=False
     )
 
-    def progress(msg: str) -> None:
+    def step(msg: str) -> None:
         bar.set_postfix_str(msg, refresh=False)
         bar.update(1)
 
     try:
-        res = analyze(
-            data,
-            baseline,
-            k_folds=args.folds,
-            n_boot=args.bootstrap,
-            seed=args.seed,
-            progress=progress,
-        )
-    except ValueError as exc:
-        print(f"rcs analyze: {exc}", file=sys.stderr)
-        return 2
+        res = analyze(data, base, k_folds=folds, n_boot=bootstrap, seed=seed, progress=step)
     finally:
         bar.close()
-    report_dir = Path(args.report) if args.report else None
-    plant_out = (
-        Path(args.plant_out)
-        if args.plant_out
-        else (report_dir / "extended_plant.json" if report_dir else None)
-    )
+    plant_out = plant_out or (report_dir / "extended_plant.json" if report_dir else None)
     plant = res.extended_plant.model_copy(
         update={
-            "description": f"extended by rcs analyze from {args.steplog}",
+            "description": f"extended by rcs analyze from {steplog}",
             "provenance": {
-                "steplog": str(args.steplog),
+                "steplog": str(steplog),
                 "n_runs": data.n_runs,
                 "n_steps": data.n_steps,
                 "effects": [e.name for e in res.effects],
@@ -127,23 +143,14 @@ def run(args: argparse.Namespace) -> int:
     if plant_out:
         plant_out.parent.mkdir(parents=True, exist_ok=True)
         plant.dump(plant_out)
-    settings = {
-        "folds": args.folds,
-        "bootstrap": args.bootstrap,
-        "seed": args.seed,
-        "baseline": args.baseline,
-    }
-    out = to_out(res, str(args.steplog), str(plant_out) if plant_out else None, settings)
-    if args.json_out:
-        Path(args.json_out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json_out).write_text(out.model_dump_json(indent=2) + "\n", encoding="utf-8")
+    settings = {"folds": folds, "bootstrap": bootstrap, "seed": seed, "baseline": baseline}
+    out = to_out(res, str(steplog), str(plant_out) if plant_out else None, settings)
+    if json_out:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(out.model_dump_json(indent=2) + "\n", encoding="utf-8")
     if report_dir:
-        write_report(res, out, report_dir, plots=not args.no_plots)
-    if to_stdout:
-        print(out.model_dump_json(indent=2))
-        return 0
-    print_summary(out)
-    return 0
+        write_report(res, out, report_dir, plots=plots)
+    return out
 
 
 def print_summary(out: AnalysisOut) -> None:

@@ -14,7 +14,7 @@ import numpy as np
 from firmware_shims.world.plant import PlantSpec, baseline_plant, default_plant
 from firmware_shims.world.profiles import VaryingProfile
 from protocol.messages import StepMode
-from tools.evaluation.inprocess import Stroke, uniform_stroke
+from tools.inprocess import Stroke, uniform_stroke
 
 IN_SILICO_V_MM_S = 10.0
 IN_RCS_V_MM_S = (5.0, 16.0)  # the operator's speed per run (the paper: ≤ 16 mm/s keeps it small)

@@ -25,7 +25,7 @@ import numpy as np
 from firmware_shims.world.plant import NOISE_EFFECTS, PlantSpec
 from protocol.messages import Axis
 from slave_daemon.compensation import Compensator, StepContext
-from tools.evaluation.inprocess import EVAL_LIMITS, RunTrace, Stroke
+from tools.inprocess import EVAL_LIMITS, RunTrace, Stroke
 
 #: how many noise draws an expected floor is the median of
 FLOOR_DRAWS_N = 16

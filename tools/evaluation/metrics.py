@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from tools.evaluation.inprocess import RunTrace
+from tools.inprocess import RunTrace
 
 
 def summarize(traces: Sequence[RunTrace]) -> dict[str, Any]:

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from tools.evaluation.experiments import TABLE3
-from tools.evaluation.inprocess import RunTrace
+from tools.inprocess import RunTrace
 
 COLUMNS = (
     ("step_error_min_mm", "step min"),

@@ -1,5 +1,5 @@
 """`rcs evaluate`: every compensator on every experiment, in-process through the slave's
-StepExecutor (inprocess.py), one configuration also through the real daemons (`rcs loopback`
+StepExecutor (tools/inprocess.py), one configuration also through the real daemons (`rcs loopback`
 processes), against the oracle (the same inversion on the true plant).
 
 Learned models: for the reference robot the shipped default model is used when it was trained
@@ -29,8 +29,8 @@ from slave_daemon.compensation.onnx import DEFAULT_MODEL, OnnxModel
 from slave_daemon.compensation.plant_model import plant_id
 from tools.evaluation.experiments import CompSpec, Experiment, compensators, experiments
 from tools.evaluation.floor import noise_floor
-from tools.evaluation.inprocess import RunTrace, run_strokes
 from tools.evaluation.metrics import summarize
+from tools.inprocess import RunTrace, run_strokes
 
 log = structlog.get_logger("evaluation")
 
@@ -193,7 +193,7 @@ def run_loopback_check(exp: Experiment, opts: Options, work: Path) -> dict[str, 
     the shipped default model, inverse + feedback, against the reference robot, at the link
     window `opts.window` (the only part of the evaluation the link can change)."""
     from protocol.steplog import read_steplog
-    from tools.evaluation.inprocess import RunTrace
+    from tools.inprocess import RunTrace
     from tools.loopback import LoopbackRun, run_loopback
 
     out: dict[str, Any] = {

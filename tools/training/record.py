@@ -3,7 +3,7 @@ of 120 mm from a fixed start, in uniform steps of 1–5 mm, until there are `per
 sequences for each step value (1500 each, 7500 in all, ~188 runs — the paper's numbers fall
 out of its 120 mm stroke). The master's speed is drawn per run (the paper does not give it;
 the evaluation moves at 5–16 mm/s, so the data covers 4–30 mm/s). Steps go through the slave's
-own executor with no compensation (tools/evaluation/inprocess.py).
+own executor with no compensation (tools/inprocess.py).
 
 Design "paper" is only that. Its windows always hold three equal steps, so a model trained on
 it has never seen a short step after long ones (the end of a stroke, an operator's varying
@@ -35,9 +35,8 @@ import numpy as np
 from tqdm import tqdm
 
 from firmware_shims.world.plant import PlantSpec
-from protocol.steplog import write_steplog
 from slave_daemon.compensation import IdentityCompensator
-from tools.evaluation.inprocess import Stroke, run_strokes, traces_to_steplog
+from tools.inprocess import Stroke, run_strokes, write_traces
 
 STROKE_START_MM = 15.0
 STROKE_MM = 120.0
@@ -171,6 +170,4 @@ def record(
         traces = run_strokes(
             plant, IdentityCompensator, strokes, seed=seed * 100_003, progress=bar.update
         )
-    cols = traces_to_steplog(traces)
-    write_steplog(path, cols)
-    return len(cols["run"])
+    return write_traces(path, traces)

@@ -1,13 +1,15 @@
 """Strokes through the slave's own code path, in one process: `StepExecutor` with the
 compensator under test and a `SimDrive` on the plant, on a simulated clock running far faster
-than real time. The same path records training data (compensation `none`) and runs the bulk
-of the evaluation; only the network and the master daemon are left out.
+than real time. The same path records training data (`rcs train --record`, compensation
+`none`), runs the bulk of the evaluation (`rcs evaluate`) and the calibration's noise floor;
+only the network and the master daemon are left out.
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -18,6 +20,7 @@ from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive.sim import SimDrive
 from firmware_shims.world.plant import PlantSpec
 from protocol.messages import AckStatus, Axis, Step, StepMode
+from protocol.steplog import REQUIRED_COLUMNS, write_steplog
 from slave_daemon.compensation import Compensator
 from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
 
@@ -130,36 +133,36 @@ def run_strokes(
     return asyncio.run(main())
 
 
+#: the step-log column (protocol/steplog.py) each `RunTrace` field fills, beside run and step
+TRACE_COLUMNS = {
+    "t_s": "t_s",
+    "master_mm": "target_mm",
+    "cmd_mm": "cmd_mm",
+    "master_v_mm_s": "v_mm_s",
+    "sent_mm": "sent_mm",
+    "slave_before_mm": "before_mm",
+    "slave_after_mm": "after_mm",
+    "target_mm": "target_mm",
+}
+
+
 def traces_to_steplog(traces: Sequence[RunTrace]) -> dict[str, np.ndarray]:
     """Columns for `protocol.steplog.write_steplog`, one run per trace."""
-    cols: dict[str, list[np.ndarray]] = {
-        k: []
-        for k in (
-            "run",
-            "step",
-            "t_s",
-            "master_mm",
-            "cmd_mm",
-            "master_v_mm_s",
-            "sent_mm",
-            "slave_before_mm",
-            "slave_after_mm",
-            "target_mm",
-        )
-    }
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in (*REQUIRED_COLUMNS, "target_mm")}
     for r, tr in enumerate(traces):
         n = len(tr.cmd_mm)
         cols["run"].append(np.full(n, r))
         cols["step"].append(np.arange(n))
-        cols["t_s"].append(tr.t_s)
-        cols["master_mm"].append(tr.target_mm)
-        cols["cmd_mm"].append(tr.cmd_mm)
-        cols["master_v_mm_s"].append(tr.v_mm_s)
-        cols["sent_mm"].append(tr.sent_mm)
-        cols["slave_before_mm"].append(tr.before_mm)
-        cols["slave_after_mm"].append(tr.after_mm)
-        cols["target_mm"].append(tr.target_mm)
+        for column, name in TRACE_COLUMNS.items():
+            cols[column].append(getattr(tr, name))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+
+
+def write_traces(path: str | os.PathLike[str], traces: Sequence[RunTrace]) -> int:
+    """The traces as a step log at `path` (one run each); returns the number of rows."""
+    cols = traces_to_steplog(traces)
+    write_steplog(path, cols)
+    return len(cols["run"])
 
 
 def uniform_stroke(start_mm: float, distance_mm: float, step_mm: float, v_mm_s: float) -> Stroke:
