@@ -318,3 +318,65 @@ def test_every_benchmark_module_is_named_by_its_file() -> None:
     assert len(benches) >= 10
     for name, module in benches.items():
         assert name == module.NAME, module.__name__
+
+
+#: the commands that print no JSON, and why (every other command takes --json and --json-out)
+NO_JSON = {
+    ("certs",): "writes certificate files, nothing to report",
+    ("config", "check"): "a verdict: exit code and one line",
+    ("drive", "sim"): "a server that runs until stopped",
+    ("watch",): "a live terminal view",
+}
+
+
+def test_every_command_follows_the_json_convention() -> None:
+    """`--json` prints JSON on stdout and `--json-out PATH` writes it, on every command that
+    reports anything, both from `add_json_options` (the old `--json PATH.json` is its
+    deprecated spelling; no command has a `--json` of its own)."""
+    without = set()
+    for path, parser in LEAVES:
+        options = {o: a for a in parser._actions for o in a.option_strings}
+        if "--json" not in options and "--json-out" not in options:
+            without.add(path)
+            continue
+        flag, out = options["--json"], options.get("--json-out")
+        assert out is not None and out.dest == "json_out" and out.metavar == "PATH", path
+        assert (flag.dest, flag.nargs, flag.const, flag.default) == ("json", "?", True, False), path
+        assert "JSON on stdout" in (flag.help or "") and "JSON" in (out.help or ""), path
+    assert without == set(NO_JSON)
+
+
+def test_json_targets_and_the_deprecated_spelling(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tools.commands import add_json_options, emit_json
+
+    parser = argparse.ArgumentParser()
+    add_json_options(parser, "it")
+    data = {"a": 1.5}
+    assert emit_json(parser.parse_args(["--json"]), data, "rcs x")
+    assert json.loads(capsys.readouterr().out) == data
+    out = tmp_path / "sub" / "o.json"
+    assert not emit_json(parser.parse_args(["--json-out", str(out)]), data, "rcs x")
+    assert json.loads(out.read_text()) == data and capsys.readouterr() == ("", "")
+    old = tmp_path / "old.json"
+    assert not emit_json(parser.parse_args(["--json", str(old)]), data, "rcs x")
+    assert json.loads(old.read_text()) == data
+    said = capsys.readouterr()
+    assert said.out == "" and said.err == (
+        "rcs x: note: --json PATH is deprecated, use --json-out PATH\n"
+    )
+    with pytest.raises(SystemExit) as exit_:
+        emit_json(parser.parse_args(["--json", "out.txt"]), data, "rcs x")
+    assert exit_.value.code == 2 and "--json takes no value" in capsys.readouterr().err
+
+
+def test_json_out_writes_what_json_prints_in_a_real_process(tmp_path: Path) -> None:
+    example = str(ROOT / "systemd" / "slave.example.toml")
+    printed = run("config", "show", "--config", example, "--json", timeout=60)
+    assert printed.returncode == 0 and printed.stderr == "", printed
+    target = tmp_path / "show.json"
+    written = run("config", "show", "--config", example, "--json-out", str(target), timeout=60)
+    assert written.returncode == 0, written.stderr
+    assert json.loads(target.read_text()) == json.loads(printed.stdout)
+    assert written.stdout.startswith("slave configuration from")  # the human text beside it

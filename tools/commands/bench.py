@@ -1,17 +1,17 @@
-"""`rcs bench NAME [--json]`: run one benchmark, print its table (or JSON figures).
+"""`rcs bench NAME [--json | --json-out PATH]`: run one benchmark, print its table (or its
+figures as JSON).
 
 Only the named benchmark's module is imported; `rcs bench --help` lists them all."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import sys
 from types import ModuleType
 
 from tools import commands
 from tools.bench import discover, load, names
+from tools.commands import add_json_options, emit_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def add_bench(bench_sub: argparse._SubParsersAction, name: str, module: ModuleType) -> None:
     p = bench_sub.add_parser(name, help=module.DESCRIPTION)
-    p.add_argument("--json", action="store_true", help="print machine-readable figures")
+    add_json_options(p, "the figures")
     module.add_arguments(p)
     p.set_defaults(func=_run, module=module)
 
@@ -36,10 +36,7 @@ def _run(args: argparse.Namespace) -> int:
     # benchmarks start their own simulated daemons: never on this machine's /etc/rcs files
     os.environ["RCS_CONFIG_DIR"] = ""
     result = args.module.run(args)
-    if args.json:
-        json.dump(result.to_json(), sys.stdout, indent=2)
-        sys.stdout.write("\n")
-    else:
+    if not emit_json(args, result.to_json(), f"rcs bench {result.name}"):
         print(f"# rcs bench {result.name}")
         print(result.table())
     return 0

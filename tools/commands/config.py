@@ -23,6 +23,7 @@ from firmware_shims.daemon.config import (
     load_config,
     parse_override,
 )
+from tools.commands import add_json_options, emit_json
 
 DAEMONS = ("slave", "master")
 #: sections only one daemon has: how `--daemon auto` tells the files apart
@@ -46,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--config", default=None, help="TOML file (default: /etc/rcs/<daemon>.toml when present)"
     )
     _common(p)
-    p.add_argument("--json", action="store_true", help="print JSON on stdout")
+    add_json_options(p, "the configuration")
     p.set_defaults(func=_show)
 
 
@@ -234,7 +235,7 @@ def _show(args: argparse.Namespace) -> int:
     set_keys = _field_keys(loaded.config, _nest(loaded.overrides))
     rows = [(k, v, _source(k, file_keys, set_keys)) for k, v in values.items()]
     bounds = boundaries(loaded.daemon, loaded.config)
-    if args.json:
+    if args.json or args.json_out:
         out = {
             "daemon": loaded.daemon,
             "file": str(path) if path else None,
@@ -243,9 +244,8 @@ def _show(args: argparse.Namespace) -> int:
             },
             "settings": {k: {"value": v, "source": src} for k, v, src in rows},
         }
-        json.dump(out, sys.stdout, indent=2)
-        sys.stdout.write("\n")
-        return 0
+        if emit_json(args, out, "rcs config show"):
+            return 0
     print(
         f"{loaded.daemon} configuration from {path or 'defaults only (no file)'}"
         + (f" with {len(set_keys)} --set override(s)" if set_keys else "")

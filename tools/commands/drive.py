@@ -1,7 +1,9 @@
 """`rcs drive ...`: talk Modbus directly to an AZD-KD (bring-up, wiring checks, setting the
 reference) when no slave daemon owns the bus, or run the simulated driver standalone on a pty so
 that mbpoll, a bench or a daemon can talk to it. (`rcs status` / `rcs reset` go through the
-slave daemon instead.)
+slave daemon instead.) It speaks the Oriental Motor AZD-KD's registers only (`[drive] backend =
+"azd_kd"`): a robot with another drive has no direct command here; `rcs jog`, `rcs home` and
+`rcs zero` reach any drive through the slave daemon.
 
 The bus, the axes (device ids, mechanics) and the soft limits come from the slave's
 configuration (`--config`, default /etc/rcs/slave.toml when present, plus `--set`); `--device`,
@@ -13,7 +15,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import json
 import logging
 import signal
 import sys
@@ -25,6 +26,7 @@ from firmware_shims.daemon.clock import make_clock
 from firmware_shims.daemon.config import ConfigError, default_config_path, load_config
 from firmware_shims.daemon.logs import configure_logging
 from protocol.messages import Axis
+from tools.commands import add_json_options, emit_json
 
 if TYPE_CHECKING:  # the drive stack (pymodbus) is imported when a drive command runs
     from firmware_shims.drive.azd_kd.drive import AzdKdAxisConfig, AzdKdDrive
@@ -92,7 +94,7 @@ def _connection_options(p: argparse.ArgumentParser, *, axis_option: bool = True)
         help="E for a real driver (8E1, the default), N on a pty",
     )
     p.add_argument("--timeout-s", type=float, default=0.2, help="per request")
-    p.add_argument("--json", action="store_true", help="print JSON on stdout")
+    add_json_options(p, "what was done and the driver's state")
 
 
 def _axis_name(args: argparse.Namespace) -> str:
@@ -106,7 +108,8 @@ def _axis_name(args: argparse.Namespace) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
         "drive",
-        help="AZD-KD over Modbus RTU: diagnostics, jog, home, zero, and its simulator",
+        help="the AZD-KD driver only, over Modbus RTU, with the slave stopped: diagnostics, "
+        "jog, home, zero, and its simulator",
         description=__doc__,
     )
     dsub = parser.add_subparsers(dest="drive_command", metavar="ACTION", required=True)
@@ -359,9 +362,7 @@ async def _with_drive(args: argparse.Namespace) -> int:
     finally:
         with contextlib.suppress(DriveFault, OSError):
             await t.drive.close()
-    if args.json:
-        print(json.dumps({"action": args.action, "done": done, **state}, indent=2))
-    else:
+    if not emit_json(args, {"action": args.action, "done": done, **state}, prog):
         if done:
             print(done)
         for key, value in state.items():

@@ -12,7 +12,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from firmware_shims.daemon.config import ConfigError
-from tools.commands import positive_float, positive_int
+from tools.commands import add_json_options, emit_json, positive_float, positive_int
 from tools.loopback import LoopbackError, LoopbackInterrupted, LoopbackRun, run_loopback
 
 PROFILES = ["uniform", "varying", "operator"]  # operator: firmware_shims/world/operator_model.py
@@ -101,7 +101,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="keep the daemons' JSON logs (OUT.logs/) after a successful run",
     )
-    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_json_options(p, "the summary")
     p.set_defaults(func=_run)
 
 
@@ -172,9 +172,7 @@ def _run(args: argparse.Namespace) -> int:
         return 1
     s["step_log"] = str(result.step_log)
     s["logs"] = str(result.logs_dir) if args.keep_logs else None
-    if args.json:
-        json.dump(s, sys.stdout, indent=2)
-        sys.stdout.write("\n")
+    if emit_json(args, s, "rcs loopback"):
         return 0
     print(f"loopback: {s['runs']} run(s), {s['steps']} steps, profile {args.profile}")
     print("  per-step error = slave displacement − command; final error = master − slave")
