@@ -60,7 +60,7 @@ def test_calibrate_deploys_without_restart_and_rollback_restores(tmp_path: Path)
         out = tmp_path / "result.json"
         args = f"calibrate --port {port} --socket {sock} --time-scale 50 --steps 400"
         args += " --epochs 40 --sim-steps 1500"
-        args += f" --runs 6 --work {tmp_path / 'work'} --json {out} --no-progress"
+        args += f" --runs 6 --work {tmp_path / 'work'} --json-out {out} --no-progress"
         proc = rcs(*args.split(), cwd=tmp_path)
         assert proc.returncode == 0, proc.stderr[-3000:]
         res = json.loads(out.read_text())
@@ -100,7 +100,7 @@ def test_loopback_refuses_a_bad_candidate(tmp_path: Path) -> None:
     out = tmp_path / "result.json"
     args = f"calibrate --loopback --plant {plant} --steps 60 --epochs 1 --sim-steps 0 --runs 4"
     args += " --candidate gru"
-    args += f" --work {tmp_path / 'work'} --json {out} --no-progress"
+    args += f" --work {tmp_path / 'work'} --json-out {out} --no-progress"
     proc = rcs(*args.split(), cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(out.read_text())
@@ -164,7 +164,7 @@ def test_plant_plus_learned_on_a_world_robot_deploys_and_rolls_back(tmp_path: Pa
         out = tmp_path / "result.json"
         args = f"calibrate --port {port} --socket {sock} --time-scale 50 --steps 400"
         args += " --epochs 40 --sim-steps 0 --candidate plant+gru --deploy"
-        args += f" --runs 4 --work {tmp_path / 'work'} --json {out} --no-progress"
+        args += f" --runs 4 --work {tmp_path / 'work'} --json-out {out} --no-progress"
         proc = rcs(*args.split(), cwd=tmp_path)
         assert proc.returncode == 0, proc.stderr[-3000:]
         res = json.loads(out.read_text())
