@@ -12,7 +12,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import pytest
 
 from firmware_shims.daemon.config import package_version
 from tools.cli import build_parser, main
+from tools.procs import start_slave, stopping
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "RCS_CONFIG_DIR": ""}
@@ -180,35 +180,10 @@ def test_a_port_that_is_not_a_slave_is_one_line(not_a_slave: int) -> None:
 
 @pytest.fixture
 def slave(tmp_path: Path) -> Iterator[int]:
-    ready = tmp_path / "port"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "slave_daemon",
-            "--ready-file",
-            str(ready),
-            "--set",
-            "link.port=0",
-            "--set",
-            "link.plaintext=true",
-            "--set",
-            'drive.backend="sim"',
-            "--set",
-            'force.backend="sim"',
-        ],
-        env=ENV,
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 60
-    while not ready.exists():
-        assert proc.poll() is None and time.monotonic() < deadline
-        time.sleep(0.05)
-    yield int(ready.read_text())
-    proc.terminate()
-    proc.wait(10)
+    sets = ["link.port=0", "link.plaintext=true", 'drive.backend="sim"', 'force.backend="sim"']
+    proc, port = start_slave("slave", sets, tmp_path / "slave.jsonl", tmp_path / "port", cwd=ROOT)
+    with stopping(proc):
+        yield port
 
 
 def test_status_is_human_text_and_survives_a_closed_stdout(slave: int) -> None:

@@ -24,6 +24,7 @@ from slave_daemon.compensation.watch import WatchedCompensator
 from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
 from slave_daemon.server import SlaveServer
 from tools.client import AdminLink, ClientError, ScriptedMaster, Target
+from tools.client.admin import upload_frames
 from tools.training.export import sign
 
 SHIPPED_ID = OnnxModel(DEFAULT_MODEL).model_id
@@ -49,34 +50,12 @@ def make_admin(store_dir: Path | str | None, **kw) -> tuple[ModelAdmin, AxisRunn
 
 
 def upload(admin: ModelAdmin, data: bytes, model_id: str) -> ModelUploadAck:
-    """Through the same chunking as `rcs model upload` (AdminLink.upload's frames)."""
-    import base64
-    import hashlib
-
-    from protocol.messages import UPLOAD_CHUNK_BYTES, ModelUpload
-
-    sha = hashlib.sha256(data).hexdigest()
-    ack = admin.upload(
-        ModelUpload(
-            offset=0,
-            total_bytes=len(data),
-            model_id=model_id,
-            sha256=sha,
-            chunk_b64="",
-            meta_json='{"label": "test"}',
-        )
-    )
-    for off in range(0, len(data), UPLOAD_CHUNK_BYTES):
-        ack = admin.upload(
-            ModelUpload(
-                offset=off,
-                total_bytes=len(data),
-                model_id=model_id,
-                sha256=sha,
-                chunk_b64=base64.b64encode(data[off : off + UPLOAD_CHUNK_BYTES]).decode(),
-            )
-        )
-        if off + UPLOAD_CHUNK_BYTES < len(data):  # the last one checks the whole file
+    """Through the same frames as `rcs model upload` (`upload_frames`)."""
+    header, *chunks = upload_frames(data, model_id, {"label": "test"})
+    ack = admin.upload(header)
+    for i, frame in enumerate(chunks):
+        ack = admin.upload(frame)
+        if i < len(chunks) - 1:  # the last one checks the whole file
             assert ack.ok and not ack.stored, ack.detail
     return ack
 

@@ -51,30 +51,8 @@ class AdminLink(Connection):
 
     async def upload(self, data: bytes, model_id: str, meta: dict[str, Any]) -> ModelUploadAck:
         """Send the artefact in chunks; returns the last ack (stored=True when it is in)."""
-        sha = hashlib.sha256(data).hexdigest()
-        frames = [
-            ModelUpload(
-                offset=0,
-                total_bytes=len(data),
-                model_id=model_id,
-                sha256=sha,
-                chunk_b64="",
-                meta_json=json.dumps(meta, separators=(",", ":"), default=str)[:1400],
-            )
-        ]
-        for off in range(0, len(data), UPLOAD_CHUNK_BYTES):
-            chunk = base64.b64encode(data[off : off + UPLOAD_CHUNK_BYTES]).decode()
-            frames.append(
-                ModelUpload(
-                    offset=off,
-                    total_bytes=len(data),
-                    model_id=model_id,
-                    sha256=sha,
-                    chunk_b64=chunk,
-                )
-            )
         ack: ModelUploadAck | None = None
-        for msg in frames:
+        for msg in upload_frames(data, model_id, meta):
             got = await self.request(msg, ModelUploadAck)
             assert isinstance(got, ModelUploadAck)
             ack = got
@@ -82,3 +60,26 @@ class AdminLink(Connection):
                 return ack
         assert ack is not None
         return ack
+
+
+def upload_frames(data: bytes, model_id: str, meta: dict[str, Any]) -> list[ModelUpload]:
+    """An artefact as the store takes it: a header (size, hash, metadata), then its chunks."""
+    sha = hashlib.sha256(data).hexdigest()
+    frames = [
+        ModelUpload(
+            offset=0,
+            total_bytes=len(data),
+            model_id=model_id,
+            sha256=sha,
+            chunk_b64="",
+            meta_json=json.dumps(meta, separators=(",", ":"), default=str)[:1400],
+        )
+    ]
+    for off in range(0, len(data), UPLOAD_CHUNK_BYTES):
+        chunk = base64.b64encode(data[off : off + UPLOAD_CHUNK_BYTES]).decode()
+        frames.append(
+            ModelUpload(
+                offset=off, total_bytes=len(data), model_id=model_id, sha256=sha, chunk_b64=chunk
+            )
+        )
+    return frames
