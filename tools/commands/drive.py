@@ -176,7 +176,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 @dataclass
-class _Target:
+class _DriveAxis:
+    """The driver of one axis and its soft limits, from the slave's configuration."""
+
     drive: AzdKdDrive
     axis: Axis
     lo: float  # soft limits, machine units
@@ -192,7 +194,7 @@ class _Target:
         return UNITS[self.axis]
 
 
-def _target(args: argparse.Namespace) -> _Target:
+def _drive_axis(args: argparse.Namespace) -> _DriveAxis:
     from firmware_shims.drive.azd_kd.bus import ModbusBus, PortLine
     from firmware_shims.drive.azd_kd.drive import AzdKdDrive
     from firmware_shims.drive.config import AzdKdConfig, AzdKdSimConfig
@@ -240,9 +242,9 @@ def _target(args: argparse.Namespace) -> _Target:
     drive = AzdKdDrive(axis, bus, axis_cfg, clock=make_clock(1.0), bits=bus_cfg.bits)
     if axis is Axis.TRANSLATION:
         t = cfg.translation
-        return _Target(drive, axis, t.min_mu, t.max_mu, t.max_speed_mu_s)
+        return _DriveAxis(drive, axis, t.min_mu, t.max_mu, t.max_speed_mu_s)
     r = cfg.rotation
-    return _Target(drive, axis, r.min_mu, r.max_mu, r.max_speed_mu_s)
+    return _DriveAxis(drive, axis, r.min_mu, r.max_mu, r.max_speed_mu_s)
 
 
 def _refuse_if_a_slave_runs(host: str, port: int) -> None:
@@ -266,7 +268,7 @@ def _yes(flag: object) -> str:
     return ("yes" if flag else "no") if isinstance(flag, bool) else str(flag)
 
 
-async def _act(args: argparse.Namespace, t: _Target) -> tuple[str, dict[str, Any]]:
+async def _act(args: argparse.Namespace, t: _DriveAxis) -> tuple[str, dict[str, Any]]:
     """Do the action; (what was done, in a sentence; the drive's state afterwards)."""
     d, u = t.drive, t.unit
     await d.open()
@@ -331,7 +333,7 @@ async def _act(args: argparse.Namespace, t: _Target) -> tuple[str, dict[str, Any
     ), await d.read_state()
 
 
-def _inside(t: _Target, position: float, what: str, hint: str = "") -> None:
+def _inside(t: _DriveAxis, position: float, what: str, hint: str = "") -> None:
     if not t.lo <= position <= t.hi:
         raise DriveCommandError(
             f"refused: {what}, outside the soft limits [{t.lo:g}, {t.hi:g}] {t.unit} of the "
@@ -346,7 +348,7 @@ async def _with_drive(args: argparse.Namespace) -> int:
     logging.getLogger().setLevel(logging.ERROR)  # pymodbus' connect warnings: we say it once
     prog = f"rcs drive {args.action}"
     try:
-        t = _target(args)
+        t = _drive_axis(args)
     except DriveCommandError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return exc.code
