@@ -19,7 +19,7 @@ from firmware_shims.clamp.sim import SimClamp
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive.sim import SimDrive
 from firmware_shims.world.plant import PlantSpec
-from protocol.messages import AckStatus, Axis, Step, StepMode
+from protocol.messages import AckStatus, Axis, Step, StepAck, StepMode
 from protocol.steplog import REQUIRED_COLUMNS, write_steplog
 from slave_daemon.compensation import Compensator
 from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
@@ -65,6 +65,35 @@ class RunTrace:
         return self.after_mm - self.target_mm
 
 
+class TraceRecorder:
+    """A run's steps as they execute (step `i` of `n`), then its `RunTrace`."""
+
+    def __init__(self, n: int) -> None:
+        self._rec = {k: np.zeros(n) for k in ("cmd", "v", "sent", "before", "after", "target", "t")}
+
+    def step(
+        self,
+        i: int,
+        *,
+        cmd_mm: float,
+        v_mm_s: float,
+        sent_mm: float,
+        before_mm: float,
+        after_mm: float,
+        target_mm: float,
+        t_s: float = 0.0,
+    ) -> None:
+        values = (cmd_mm, v_mm_s, sent_mm, before_mm, after_mm, target_mm, t_s)
+        for column, value in zip(self._rec.values(), values, strict=True):
+            column[i] = value
+
+    def trace(self, start_mm: float) -> RunTrace:
+        r = self._rec
+        return RunTrace(
+            r["cmd"], r["v"], r["sent"], r["before"], r["after"], r["target"], r["t"], start_mm
+        )
+
+
 async def run_stroke(
     plant: PlantSpec, compensator: Compensator, stroke: Stroke, seed: int
 ) -> RunTrace:
@@ -75,14 +104,13 @@ async def run_stroke(
         {Axis.TRANSLATION: AxisRunner(drive, EVAL_LIMITS, compensator)}, SimClamp(clock)
     )
     await executor.start()
-    n = len(stroke.steps_mm)
-    rec = {k: np.empty(n) for k in ("cmd", "v", "sent", "before", "after", "target", "t")}
+    rec = TraceRecorder(len(stroke.steps_mm))
     target = stroke.start_mm
     t0 = clock.now()
     try:
         for i, (cmd, v) in enumerate(zip(stroke.steps_mm, stroke.v_mm_s, strict=True)):
             target += cmd
-            rec["t"][i] = clock.now() - t0
+            t_s = clock.now() - t0
             ack = await executor.execute_step(
                 Step(
                     axis=Axis.TRANSLATION,
@@ -95,21 +123,22 @@ async def run_stroke(
             )
             if ack.status is not AckStatus.DONE:
                 raise RuntimeError(f"step {i} not done: {ack.reason.name} {ack.detail}")
-            rec["cmd"][i], rec["v"][i], rec["sent"][i] = cmd, v, ack.sent_delta_mu
-            rec["before"][i], rec["after"][i] = ack.slave_before_mu, ack.slave_after_mu
-            rec["target"][i] = target
+            rec.step(i, **ack_values(ack, cmd, v, target), t_s=t_s)
     finally:
         await executor.close()
-    return RunTrace(
-        rec["cmd"],
-        rec["v"],
-        rec["sent"],
-        rec["before"],
-        rec["after"],
-        rec["target"],
-        rec["t"],
-        stroke.start_mm,
-    )
+    return rec.trace(stroke.start_mm)
+
+
+def ack_values(ack: StepAck, cmd_mm: float, v_mm_s: float, target_mm: float) -> dict[str, float]:
+    """A step's row of a `TraceRecorder` from the slave's `StepAck`."""
+    return {
+        "cmd_mm": float(cmd_mm),
+        "v_mm_s": float(v_mm_s),
+        "sent_mm": ack.sent_delta_mu,
+        "before_mm": ack.slave_before_mu,
+        "after_mm": ack.slave_after_mu,
+        "target_mm": target_mm,
+    }
 
 
 def run_strokes(

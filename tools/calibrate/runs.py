@@ -22,7 +22,7 @@ from protocol.steplog import COLUMNS, StepLogWriter
 from tools.calibrate.design import TAKE_UP_MM, Design, Director
 from tools.client import ClientError, ScriptedMaster, Target
 from tools.evaluation.experiments import IN_RCS_V_MM_S
-from tools.inprocess import RunTrace, Stroke
+from tools.inprocess import RunTrace, Stroke, TraceRecorder, ack_values
 
 #: what the design asked for, recorded beside each step
 DESIGN_COLUMNS = ("block", "asked_mm", "asked_v_mm_s", "dwell_s")
@@ -203,32 +203,18 @@ async def run_validation(
         # a new master session, as an operator's stroke begins: the slave's window is fresh
         async with ScriptedMaster(target) as master:
             base = master.position_mm
-            n = len(st.steps_mm)
-            rec = {k: np.empty(n) for k in ("cmd", "v", "sent", "before", "after", "target", "t")}
+            rec = TraceRecorder(len(st.steps_mm))
             tgt, t0 = base, time.monotonic()
             for i, (cmd, v) in enumerate(zip(st.steps_mm, st.v_mm_s, strict=True)):
                 tgt += cmd
-                rec["t"][i] = time.monotonic() - t0
+                t_s = time.monotonic() - t0
                 ack = await master.step(float(cmd), float(v), tgt, st.mode)
                 if ack.status is not AckStatus.DONE:
                     raise ClientError(
                         f"validation step {i} {ack.status.name}: {ack.reason.name} {ack.detail}"
                     )
-                rec["cmd"][i], rec["v"][i], rec["sent"][i] = cmd, v, ack.sent_delta_mu
-                rec["before"][i], rec["after"][i] = ack.slave_before_mu, ack.slave_after_mu
-                rec["target"][i] = tgt
-        traces.append(
-            RunTrace(
-                rec["cmd"],
-                rec["v"],
-                rec["sent"],
-                rec["before"],
-                rec["after"],
-                rec["target"],
-                rec["t"],
-                base,
-            )
-        )
+                rec.step(i, **ack_values(ack, cmd, v, tgt), t_s=t_s)
+        traces.append(rec.trace(base))
         if progress:
             progress(1)
     return traces

@@ -2,7 +2,8 @@
 carriage by hand and find or set its reference, through the running slave daemon. A jog is a
 master's step (its soft limits, speed limits, deadman and clamp interlock apply); home and zero
 are admin requests (the local admin socket or an admin certificate) that the slave refuses while
-a master is in control. Home is a move too: refused with the tool clamp open, and when the home
+a master is in control (they wait up to 5 s for the session of a master that just left to
+lapse). Home is a move too: refused with the tool clamp open, and when the home
 lies outside the soft limits unless `--past-limits` (then it says it left them). With the slave
 stopped, `rcs drive jog|home|zero` talk to the drive directly (docs/slave-hardware.md: what the
 AZD-KD offers for homing and zeroing)."""
@@ -13,6 +14,7 @@ import argparse
 import asyncio
 import math
 import sys
+import time
 
 from tools.client import (
     AdminLink,
@@ -24,6 +26,10 @@ from tools.client import (
 from tools.commands import add_json_options, emit_json
 
 JOG_SPEED_MM_S = 5.0
+#: the slave refuses to re-reference a drive while a master's session may still resume (for a
+#: link timeout after that master left, e.g. right after `rcs jog`): home and zero wait it out
+SESSION_LIVE = "a master session is live"
+SESSION_WAIT_S = 5.0
 #: what frees a slave a master holds: ending that master (a Stop only halts and latches)
 MASTER_IN_CONTROL = (
     "a master is in control of the slave: end that master (on the operator's Pi: "
@@ -126,8 +132,13 @@ async def _reference(args: argparse.Namespace) -> tuple[bool, str, float, float]
     action = DriveAction.ZERO
     if args.command == "home":
         action = DriveAction.HOME_PAST_LIMITS if args.past_limits else DriveAction.HOME
+    deadline = time.monotonic() + SESSION_WAIT_S
     async with AdminLink(args_target(args)) as admin:
-        ack = await admin.drive(Axis[args.axis.upper()], action, getattr(args, "at", 0.0))
+        while True:
+            ack = await admin.drive(Axis[args.axis.upper()], action, getattr(args, "at", 0.0))
+            if ack.ok or SESSION_LIVE not in ack.detail or time.monotonic() > deadline:
+                break
+            await asyncio.sleep(0.1)  # a master that just left (`rcs jog`): its session lapses
     return ack.ok, ack.detail, ack.before_mu, ack.after_mu
 
 

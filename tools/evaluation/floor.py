@@ -25,7 +25,7 @@ import numpy as np
 from firmware_shims.world.plant import NOISE_EFFECTS, PlantSpec
 from protocol.messages import Axis
 from slave_daemon.compensation import Compensator, StepContext
-from tools.inprocess import EVAL_LIMITS, RunTrace, Stroke
+from tools.inprocess import EVAL_LIMITS, RunTrace, Stroke, TraceRecorder
 
 #: how many noise draws an expected floor is the median of
 FLOOR_DRAWS_N = 16
@@ -57,8 +57,7 @@ def simulate_session(
     out = []
     for st in strokes:
         compensator.reset()
-        n = len(st.steps_mm)
-        rec = {k: np.empty(n) for k in ("cmd", "v", "sent", "before", "after", "target")}
+        rec = TraceRecorder(len(st.steps_mm))
         target = base = read
         for i, (cmd, v) in enumerate(zip(st.steps_mm, st.v_mm_s, strict=True)):
             target += cmd
@@ -71,21 +70,17 @@ def simulate_session(
             drive_steps, command = goal, command + sent
             after = _grid(sim.position_mm, step_mm)
             compensator.observe(ctx, sent, after - read)
-            rec["cmd"][i], rec["v"][i], rec["sent"][i] = cmd, v, sent
-            rec["before"][i], rec["after"][i], rec["target"][i] = read, after, target
-            read = after
-        out.append(
-            RunTrace(
-                rec["cmd"],
-                rec["v"],
-                rec["sent"],
-                rec["before"],
-                rec["after"],
-                rec["target"],
-                np.zeros(n),
-                base,
+            rec.step(
+                i,
+                cmd_mm=cmd,
+                v_mm_s=v,
+                sent_mm=sent,
+                before_mm=read,
+                after_mm=after,
+                target_mm=target,
             )
-        )
+            read = after
+        out.append(rec.trace(base))
     return out
 
 
