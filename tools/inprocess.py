@@ -87,6 +87,10 @@ class TraceRecorder:
         for column, value in zip(self._rec.values(), values, strict=True):
             column[i] = value
 
+    def end(self, steps_n: int) -> None:
+        """The run ended after `steps_n` steps (the rest were not executed)."""
+        self._rec = {k: v[:steps_n] for k, v in self._rec.items()}
+
     def trace(self, start_mm: float) -> RunTrace:
         r = self._rec
         return RunTrace(

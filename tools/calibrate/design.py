@@ -153,19 +153,30 @@ class Director:
         self.sign = 1.0 if position_mm <= mid else -1.0
         self.run = 0
 
-    def direction(self, step: DesignedStep, position_mm: float) -> tuple[float, bool]:
+    def direction(
+        self, step: DesignedStep, position_mm: float, commanded_mm: float | None = None
+    ) -> tuple[float, bool]:
         """(signed size, whether a new run starts with this step)."""
         if step.reverse:
             self.sign = -self.sign
         new_run = False
-        end = position_mm + self.sign * step.size_mm
+        end = self._ahead(position_mm, commanded_mm) + self.sign * step.size_mm
         if (self.sign > 0 and end > self.hi) or (self.sign < 0 and end < self.lo):
             self.sign = -self.sign
             self.run += 1
             new_run = True
-        return self.fit(step.size_mm, position_mm), new_run
+        return self.fit(step.size_mm, position_mm, commanded_mm), new_run
 
-    def fit(self, size_mm: float, position_mm: float) -> float:
+    def fit(self, size_mm: float, position_mm: float, commanded_mm: float | None = None) -> float:
         """The signed step, shortened if it is longer than the room left that way."""
-        room = (self.hi - position_mm) if self.sign > 0 else (position_mm - self.lo)
+        ahead = self._ahead(position_mm, commanded_mm)
+        room = (self.hi - ahead) if self.sign > 0 else (ahead - self.lo)
         return self.sign * min(size_mm, max(0.0, math.floor(room * 100) / 100))
+
+    def _ahead(self, position_mm: float, commanded_mm: float | None) -> float:
+        """Of the measured and the slave's commanded position, the one nearer the limit this
+        run heads for: the slave refuses a step that takes either past its soft limit (on a
+        robot that loses motion they part by millimetres)."""
+        if commanded_mm is None:
+            return position_mm
+        return max(position_mm, commanded_mm) if self.sign > 0 else min(position_mm, commanded_mm)

@@ -71,15 +71,17 @@ async def record_excitation(
             run, run_t0, step_i = 0, time.monotonic(), 0
             try:
                 for i, asked in enumerate(design.steps):
-                    delta, new_run = director.direction(asked, master.position_mm)
+                    delta, new_run = director.direction(
+                        asked, master.position_mm, master.commanded_mm
+                    )
                     if new_run or i == 0:
-                        take_up = director.fit(TAKE_UP_MM, master.position_mm)
+                        take_up = director.fit(TAKE_UP_MM, master.position_mm, master.commanded_mm)
                         if take_up:
                             target_mm += take_up
                             await master.step(
                                 take_up, math.copysign(TAKE_UP_V_MM_S, take_up), target_mm
                             )
-                        delta = director.fit(asked.size_mm, master.position_mm)
+                        delta = director.fit(asked.size_mm, master.position_mm, master.commanded_mm)
                         run, run_t0, step_i = director.run, time.monotonic(), 0
                     if delta == 0.0:
                         continue
@@ -185,7 +187,9 @@ async def run_validation(
     The positioning takes a number of steps planned from the nominal path (where the last
     stroke was meant to end), never from how well the robot follows, so every validation of
     the same strokes makes the same number of moves: on twin simulated robots with one noise
-    seed, two compensators meet the same noise, step for step."""
+    seed, two compensators meet the same noise, step for step. A run whose next step would
+    take the slave's commanded position past a soft limit (a stroke that started off its start
+    by more than the clearance) ends there: it is measured as far as it went, not refused."""
     traces = []
     nominal_mm: float | None = None  # where the previous stroke was meant to end
     for st in strokes:
@@ -203,9 +207,13 @@ async def run_validation(
         # a new master session, as an operator's stroke begins: the slave's window is fresh
         async with ScriptedMaster(target) as master:
             base = master.position_mm
+            lo, hi = hello.translation_min_mm, hello.translation_max_mm
             rec = TraceRecorder(len(st.steps_mm))
             tgt, t0 = base, time.monotonic()
             for i, (cmd, v) in enumerate(zip(st.steps_mm, st.v_mm_s, strict=True)):
+                if not lo <= tgt + cmd <= hi:
+                    rec.end(i)
+                    break
                 tgt += cmd
                 t_s = time.monotonic() - t0
                 ack = await master.step(float(cmd), float(v), tgt, st.mode)

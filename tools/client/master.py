@@ -28,12 +28,15 @@ STUCK_MM = 0.5
 
 
 class ScriptedMaster(Connection):
-    """A master that plays given steps. `position_mm` is the last measured slave position."""
+    """A master that plays given steps. `position_mm` is the last measured slave position,
+    `commanded_mm` the slave's commanded one (its frame: where it started the session plus the
+    executed steps; on a robot that loses motion the two part)."""
 
     def __init__(self, target: Target, heartbeat_s: float = 0.1) -> None:
         super().__init__(target, Role.MASTER, software="rcs calibrate")
         self.heartbeat_s = heartbeat_s
         self.position_mm = math.nan
+        self.commanded_mm = math.nan
         self._beat: asyncio.Task[None] | None = None
 
     async def __aenter__(self) -> ScriptedMaster:
@@ -49,6 +52,7 @@ class ScriptedMaster(Connection):
                     raise
                 await asyncio.sleep(0.05)
         self.position_mm = hello.translation_mm
+        self.commanded_mm = hello.translation_target_mm
         self._beat = asyncio.create_task(self._heartbeats())
         return self
 
@@ -84,6 +88,8 @@ class ScriptedMaster(Connection):
             msg = await self.receive((StepAck, HeartbeatAck), timeout_s)
             if isinstance(msg, StepAck):
                 self.position_mm = msg.slave_after_mu
+                if msg.status is AckStatus.DONE:  # the slave's frame moves by what it executed
+                    self.commanded_mm += msg.cmd_delta_mu
                 return msg
 
     async def stop(self, reason: str) -> None:
@@ -92,6 +98,13 @@ class ScriptedMaster(Connection):
             await self.drain()
 
     async def _position_step(self, delta: float, v_mm_s: float) -> None:
+        """A step towards a position, shortened so that the slave's commanded position stays
+        inside its soft limits (it refuses a step that takes it past them)."""
+        if self.hello is not None and math.isfinite(self.commanded_mm):
+            lo, hi = self.hello.translation_min_mm, self.hello.translation_max_mm
+            delta = min(max(delta, lo - self.commanded_mm), hi - self.commanded_mm)
+            if delta == 0.0:
+                return
         ack = await self.step(delta, math.copysign(v_mm_s, delta), self.position_mm + delta)
         if ack.status is not AckStatus.DONE:
             raise ClientError(f"positioning step refused: {ack.reason.name} {ack.detail}")
