@@ -199,3 +199,17 @@ def test_positioning_ends_where_short_steps_no_longer_move() -> None:
     blocked = _FrictionMaster(120.0, loss_mm=20.0)
     with pytest.raises(ClientError, match=r"could not bring the carriage to 134\.500"):
         asyncio.run(blocked.master.move_to(134.5, 10.0, 10.0, tol_mm=0.05))
+
+
+def test_the_director_keeps_the_slaves_commanded_position_inside_the_limits() -> None:
+    """On a robot that loses motion the slave's commanded position runs ahead of the measured
+    one; the slave refuses a step that takes either past a soft limit, so a step is fitted to
+    whichever is nearer the limit it heads for."""
+    director = Director(Limits(15.0, 135.0, 10.0, 50.0), 120.0)
+    director.sign = 1.0
+    hi = 135.0 - MARGIN_MM
+    assert director.fit(30.0, 120.0) == pytest.approx(hi - 120.0)
+    assert director.fit(30.0, 120.0, commanded_mm=122.0) == pytest.approx(hi - 122.0)
+    assert director.fit(30.0, 122.0, commanded_mm=120.0) == pytest.approx(hi - 122.0)
+    director.sign = -1.0
+    assert director.fit(30.0, 20.0, commanded_mm=18.0) == pytest.approx(-(18.0 - 15.0 - MARGIN_MM))
