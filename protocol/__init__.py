@@ -1,6 +1,6 @@
 """The master–slave wire protocol, sans-IO: frames, messages, the link's state table, sessions,
 timers. No sockets and no asyncio here; the daemons own the I/O (`master_daemon.link`,
-`slave_daemon.server`, and `tools.monitor` for `rcs status/reset/stop`)."""
+`slave_daemon.server`, and `tools.client` for `rcs status/reset/stop`)."""
 
 from protocol.errors import LocalProtocolError, ProtocolError, Reason, RemoteProtocolError
 from protocol.frame import FLAG_REPLAY, MAX_FRAME, Frame, FrameDecoder, encode_frame

@@ -15,7 +15,7 @@ from slave_daemon.compensation.watch import HINT, WatchedCompensator
 from tools.calibrate.design import MARGIN_MM, Director, Limits, excitation
 from tools.calibrate.pipeline import paired_better
 from tools.calibrate.runs import validation_strokes
-from tools.evaluation.inprocess import run_strokes
+from tools.inprocess import run_strokes
 
 LIMITS = Limits(15.0, 135.0, 10.0, 50.0)
 #: the robot of the issue: step saturation knee 2 mm, slope 0.2, backlash 0.15 mm
@@ -167,7 +167,7 @@ class _FrictionMaster:
     (friction deep in the stroke): `move_to` itself, the link replaced by the plant."""
 
     def __init__(self, position_mm: float, loss_mm: float) -> None:
-        from tools.calibrate.link import ScriptedMaster, Target
+        from tools.client import ScriptedMaster, Target
 
         self.master = ScriptedMaster(Target("127.0.0.1", 1))
         self.master.position_mm = position_mm
@@ -191,11 +191,25 @@ def test_positioning_ends_where_short_steps_no_longer_move() -> None:
     a carriage that does not come near its goal at all is still an error, in one line."""
     import asyncio
 
-    from tools.calibrate.link import STUCK_MM, LinkError
+    from tools.client import STUCK_MM, ClientError
 
     fm = _FrictionMaster(120.0, loss_mm=0.096)
     asyncio.run(fm.master.move_to(134.5, 10.0, 10.0, tol_mm=0.05))
     assert 0.05 < 134.5 - fm.master.position_mm < STUCK_MM and fm.steps_n < 6
     blocked = _FrictionMaster(120.0, loss_mm=20.0)
-    with pytest.raises(LinkError, match=r"could not bring the carriage to 134\.500"):
+    with pytest.raises(ClientError, match=r"could not bring the carriage to 134\.500"):
         asyncio.run(blocked.master.move_to(134.5, 10.0, 10.0, tol_mm=0.05))
+
+
+def test_the_director_keeps_the_slaves_commanded_position_inside_the_limits() -> None:
+    """On a robot that loses motion the slave's commanded position runs ahead of the measured
+    one; the slave refuses a step that takes either past a soft limit, so a step is fitted to
+    whichever is nearer the limit it heads for."""
+    director = Director(Limits(15.0, 135.0, 10.0, 50.0), 120.0)
+    director.sign = 1.0
+    hi = 135.0 - MARGIN_MM
+    assert director.fit(30.0, 120.0) == pytest.approx(hi - 120.0)
+    assert director.fit(30.0, 120.0, commanded_mm=122.0) == pytest.approx(hi - 122.0)
+    assert director.fit(30.0, 122.0, commanded_mm=120.0) == pytest.approx(hi - 122.0)
+    director.sign = -1.0
+    assert director.fit(30.0, 20.0, commanded_mm=18.0) == pytest.approx(-(18.0 - 15.0 - MARGIN_MM))

@@ -10,8 +10,8 @@ import numpy as np
 
 from firmware_shims.world.plant import PlantSpec, StepSaturation
 from tools.evaluation.experiments import compensators, experiments
-from tools.evaluation.inprocess import run_strokes
 from tools.evaluation.metrics import summarize
+from tools.inprocess import run_strokes
 
 
 def _evaluate_argv(tmp_path: Path, experiments: str, report: str, json_path: Path) -> list[str]:

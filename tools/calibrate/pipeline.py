@@ -15,7 +15,7 @@
                    end-of-stroke error by more than run-to-run noise and not worse beyond it
                    on the other (or with --deploy); otherwise the slave rolls back to the
                    model it had
-    7 report       markdown with plots, and --json
+    7 report       markdown with plots (and the result, which `rcs calibrate --json` prints)
 
 Every stage's wall time is in the result. `loopback_slave` starts a slave process whose
 simulated robot is a given plant file (for `--loopback`, its twins, the benchmark and the
@@ -28,10 +28,7 @@ import asyncio
 import contextlib
 import json
 import math
-import os
 import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -48,11 +45,12 @@ from firmware_shims.drive.azd_kd.units import AxisUnits
 from firmware_shims.world.plant import PlantSpec, load_plant
 from protocol.messages import ModelAction
 from tools.calibrate.design import Limits, excitation
-from tools.calibrate.link import AdminLink, Target
 from tools.calibrate.runs import per_run, record_excitation, run_validation, validation_strokes
 from tools.calibrate.train import PLANT_GRU
-from tools.evaluation.inprocess import RunTrace, Stroke
+from tools.client import AdminLink, Target
 from tools.evaluation.metrics import summarize
+from tools.inprocess import RunTrace, Stroke
+from tools.procs import stopping
 
 log = structlog.get_logger("calibrate")
 
@@ -79,7 +77,6 @@ class Options:
     time_scale: float = 1.0  # the slave's simulated time scale (loopback); 1 on a real robot
     deploy: str = "auto"  # auto | force | never
     report_dir: Path | None = None
-    json_out: Path | None = None
     #: twin robots with one noise seed, one per compensator (loopback): the before / after /
     #: oracle comparison on the same noise (see `Twins`)
     twins: Twins | None = None
@@ -182,37 +179,26 @@ async def _upload(target: Target, path: Path, model_id: str, meta: dict[str, Any
 
 
 def analyse(steplog: Path, out_dir: Path, opts: Options) -> dict[str, Any]:
-    """`rcs analyze STEPLOG --json-out --out` (the command itself, parsed as the CLI parses it);
-    the extended plant."""
-    from tools.cli import build_parser
+    """Stage 3, `rcs analyze`'s analysis of the recording (OUT_DIR/analysis.json, the report in
+    OUT_DIR/analysis): the effects found and the extended plant."""
+    from tools.commands.analyze import analyze_steplog
 
-    argv = [
-        "analyze",
-        str(steplog),
-        "--json-out",
-        str(out_dir / "analysis.json"),
-        "--out",
-        str(out_dir / "analysis"),
-        "--bootstrap",
-        str(opts.analyze_bootstrap),
-        "--seed",
-        str(opts.seed),
-        *([] if opts.progress else ["--no-progress"]),
-    ]
-    args = build_parser().parse_args(argv)
-    with contextlib.redirect_stdout(sys.stderr):  # its summary is progress here
-        code = args.func(args)
-    if code != 0:
-        return {"error": f"rcs analyze exited with {code}", "effects": [], "plant": None}
-    out = json.loads((out_dir / "analysis.json").read_text(encoding="utf-8"))
+    try:
+        out = analyze_steplog(
+            steplog,
+            json_out=out_dir / "analysis.json",
+            report_dir=out_dir / "analysis",
+            bootstrap=opts.analyze_bootstrap,
+            seed=opts.seed,
+            progress=opts.progress,
+        )
+    except ValueError as exc:
+        return {"error": f"rcs analyze: {exc}", "effects": [], "plant": None}
+    found = out.model_dump(mode="json")
+    kept = ("effects", "noise", "baseline", "extended", "unexplained", "unexplained_by")
     return {
-        "effects": out["effects"],
-        "noise": out["noise"],
-        "baseline": out["baseline"],
-        "extended": out["extended"],
-        "unexplained": out["unexplained"],
-        "unexplained_by": out["unexplained_by"],
-        "plant": out["plant_file"],
+        **{k: found[k] for k in kept},
+        "plant": out.plant_file,
         "report": str(out_dir / "analysis" / "report.md"),
     }
 
@@ -257,7 +243,7 @@ def quiet_logs() -> None:
 
 
 def calibrate(target: Target, opts: Options) -> dict[str, Any]:
-    """Run stages 1–7; returns the result (also written as --json)."""
+    """Run stages 1–7; returns the result (`rcs calibrate --json`)."""
     from tools.calibrate.report import write_report
 
     work = opts.work
@@ -375,12 +361,11 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
             with contextlib.suppress(Exception):
                 asyncio.run(_admin(target, ModelAction.ROLLBACK))
             raise
-    from protocol.steplog import write_steplog
-    from tools.evaluation.inprocess import traces_to_steplog
+    from tools.inprocess import write_traces
 
     for name, tr in traces.items():
         result[name] = metrics_block(tr)
-        write_steplog(work / f"validation-{name}.csv", traces_to_steplog(tr))
+        write_traces(work / f"validation-{name}.csv", tr)
     result["oracle"] = None  # the true plant of a real robot is unknown
     cur, cand = per_run(traces["before"]), per_run(traces["after"])
     tests = {
@@ -419,11 +404,6 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
         if opts.report_dir is not None:
             result["report"] = str(write_report(result, traces, training, opts.report_dir))
     result["total_s"] = round(sum(opts.stages_s.values()), 2)
-    if opts.json_out is not None:
-        opts.json_out.parent.mkdir(parents=True, exist_ok=True)
-        opts.json_out.write_text(
-            json.dumps(result, indent=2, default=float) + "\n", encoding="utf-8"
-        )
     return result
 
 
@@ -453,7 +433,7 @@ def loopback_slave(
     name: str = "slave",
 ) -> Iterator[Target]:
     """A slave daemon process on 127.0.0.1 whose simulated robot is `plant_file`."""
-    from tools.loopback import LoopbackRun, set_args, slave_overrides, wait_ready
+    from tools.loopback import LoopbackError, LoopbackRun, start_loopback_slave
 
     with tempfile.TemporaryDirectory(prefix="rcs-calibrate-") as tmp:
         admin = Path(tmp) / "slave.sock"  # the admin connection's way in (its credential)
@@ -463,39 +443,15 @@ def loopback_slave(
             seed=seed,
             slave_set=[f'link.admin_socket="{admin}"', *(extra or [])],
         )
-        logs.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "RCS_CONFIG_DIR": ""}
-        ready = Path(tmp) / "port"
-        with (logs / f"{name}.jsonl").open("w") as out:
-            proc = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "slave_daemon",
-                    "--ready-file",
-                    str(ready),
-                    *set_args(slave_overrides(spec)),
-                ],
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                env=env,
+        log_path = logs / f"{name}.jsonl"
+        try:
+            slave, port = start_loopback_slave(
+                spec, log_path, Path(tmp) / "port", name=name, timeout_s=60.0
             )
-            try:
-                try:
-                    port = wait_ready(ready, proc, 60.0)
-                except Exception as exc:
-                    raise CalibrationError(
-                        f"{name} did not start: {exc}; see {logs / (name + '.jsonl')}"
-                    ) from exc
-                yield Target("127.0.0.1", port, unix_path=str(admin))
-            finally:
-                if proc.poll() is None:
-                    proc.send_signal(signal.SIGTERM)
-                    try:
-                        proc.wait(timeout=10)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
-                        proc.wait()
+        except LoopbackError as exc:
+            raise CalibrationError(f"{name} did not start: {exc}; see {log_path}") from exc
+        with stopping(slave):
+            yield Target("127.0.0.1", port, unix_path=str(admin))
 
 
 #: the twins' compensator "the inversion of the true plant"

@@ -20,9 +20,9 @@ from firmware_shims.world.profiles import VaryingProfile
 from protocol.messages import AckStatus, StepMode
 from protocol.steplog import COLUMNS, StepLogWriter
 from tools.calibrate.design import TAKE_UP_MM, Design, Director
-from tools.calibrate.link import LinkError, ScriptedMaster, Target
+from tools.client import ClientError, ScriptedMaster, Target
 from tools.evaluation.experiments import IN_RCS_V_MM_S
-from tools.evaluation.inprocess import RunTrace, Stroke
+from tools.inprocess import RunTrace, Stroke, TraceRecorder, ack_values
 
 #: what the design asked for, recorded beside each step
 DESIGN_COLUMNS = ("block", "asked_mm", "asked_v_mm_s", "dwell_s")
@@ -63,17 +63,19 @@ async def record_excitation(
             hello = master.hello
             assert hello is not None
             if not hello.clamp_closed:
-                raise LinkError("the tool clamp is open: close it before calibrating")
+                raise ClientError("the tool clamp is open: close it before calibrating")
             if hello.fault:
-                raise LinkError("the slave has a latched fault: check the robot, `rcs reset`")
+                raise ClientError("the slave has a latched fault: check the robot, `rcs reset`")
             director = Director(design.limits, master.position_mm)
             target_mm = hello.translation_target_mm
             run, run_t0, step_i = 0, time.monotonic(), 0
             try:
                 for i, asked in enumerate(design.steps):
-                    delta, new_run = director.direction(asked, master.position_mm)
+                    delta, new_run = director.direction(
+                        asked, master.position_mm, master.commanded_mm
+                    )
                     if new_run or i == 0:
-                        take_up = director.fit(TAKE_UP_MM, master.position_mm)
+                        take_up = director.fit(TAKE_UP_MM, master.position_mm, master.commanded_mm)
                         if take_up:
                             target_mm += take_up
                             took = await master.step(
@@ -81,7 +83,7 @@ async def record_excitation(
                             )
                             if took.status is not AckStatus.DONE:
                                 target_mm -= take_up
-                        delta = director.fit(asked.size_mm, master.position_mm)
+                        delta = director.fit(asked.size_mm, master.position_mm, master.commanded_mm)
                         run, run_t0, step_i = director.run, time.monotonic(), 0
                     if delta == 0.0:
                         continue
@@ -93,7 +95,7 @@ async def record_excitation(
                         rejected += 1
                         target_mm -= delta  # not executed: the slave's command stays
                         if ack.status is AckStatus.FAULT or rejected > 20:
-                            raise LinkError(f"step {ack.reason.name}: {ack.detail}")
+                            raise ClientError(f"step {ack.reason.name}: {ack.detail}")
                         continue
                     writer.write(
                         {
@@ -187,7 +189,9 @@ async def run_validation(
     The positioning takes a number of steps planned from the nominal path (where the last
     stroke was meant to end), never from how well the robot follows, so every validation of
     the same strokes makes the same number of moves: on twin simulated robots with one noise
-    seed, two compensators meet the same noise, step for step."""
+    seed, two compensators meet the same noise, step for step. A run whose next step would
+    take the slave's commanded position past a soft limit (a stroke that started off its start
+    by more than the clearance) ends there: it is measured as far as it went, not refused."""
     traces = []
     nominal_mm: float | None = None  # where the previous stroke was meant to end
     for st in strokes:
@@ -205,32 +209,22 @@ async def run_validation(
         # a new master session, as an operator's stroke begins: the slave's window is fresh
         async with ScriptedMaster(target) as master:
             base = master.position_mm
-            n = len(st.steps_mm)
-            rec = {k: np.empty(n) for k in ("cmd", "v", "sent", "before", "after", "target", "t")}
+            lo, hi = hello.translation_min_mm, hello.translation_max_mm
+            rec = TraceRecorder(len(st.steps_mm))
             tgt, t0 = base, time.monotonic()
             for i, (cmd, v) in enumerate(zip(st.steps_mm, st.v_mm_s, strict=True)):
+                if not lo <= tgt + cmd <= hi:
+                    rec.end(i)
+                    break
                 tgt += cmd
-                rec["t"][i] = time.monotonic() - t0
+                t_s = time.monotonic() - t0
                 ack = await master.step(float(cmd), float(v), tgt, st.mode)
                 if ack.status is not AckStatus.DONE:
-                    raise LinkError(
+                    raise ClientError(
                         f"validation step {i} {ack.status.name}: {ack.reason.name} {ack.detail}"
                     )
-                rec["cmd"][i], rec["v"][i], rec["sent"][i] = cmd, v, ack.sent_delta_mu
-                rec["before"][i], rec["after"][i] = ack.slave_before_mu, ack.slave_after_mu
-                rec["target"][i] = tgt
-        traces.append(
-            RunTrace(
-                rec["cmd"],
-                rec["v"],
-                rec["sent"],
-                rec["before"],
-                rec["after"],
-                rec["target"],
-                rec["t"],
-                base,
-            )
-        )
+                rec.step(i, **ack_values(ack, cmd, v, tgt), t_s=t_s)
+        traces.append(rec.trace(base))
         if progress:
             progress(1)
     return traces

@@ -1,7 +1,9 @@
 """`rcs drive ...`: talk Modbus directly to an AZD-KD (bring-up, wiring checks, setting the
 reference) when no slave daemon owns the bus, or run the simulated driver standalone on a pty so
 that mbpoll, a bench or a daemon can talk to it. (`rcs status` / `rcs reset` go through the
-slave daemon instead.)
+slave daemon instead.) It speaks the Oriental Motor AZD-KD's registers only (`[drive] backend =
+"azd_kd"`): a robot with another drive has no direct command here; `rcs jog`, `rcs home` and
+`rcs zero` reach any drive through the slave daemon.
 
 The bus, the axes (device ids, mechanics) and the soft limits come from the slave's
 configuration (`--config`, default /etc/rcs/slave.toml when present, plus `--set`); `--device`,
@@ -13,7 +15,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import json
 import logging
 import signal
 import sys
@@ -25,6 +26,7 @@ from firmware_shims.daemon.clock import make_clock
 from firmware_shims.daemon.config import ConfigError, default_config_path, load_config
 from firmware_shims.daemon.logs import configure_logging
 from protocol.messages import Axis
+from tools.commands import add_json_options, emit_json
 
 if TYPE_CHECKING:  # the drive stack (pymodbus) is imported when a drive command runs
     from firmware_shims.drive.azd_kd.drive import AzdKdAxisConfig, AzdKdDrive
@@ -92,7 +94,7 @@ def _connection_options(p: argparse.ArgumentParser, *, axis_option: bool = True)
         help="E for a real driver (8E1, the default), N on a pty",
     )
     p.add_argument("--timeout-s", type=float, default=0.2, help="per request")
-    p.add_argument("--json", action="store_true", help="print JSON on stdout")
+    add_json_options(p, "what was done and the driver's state")
 
 
 def _axis_name(args: argparse.Namespace) -> str:
@@ -106,7 +108,8 @@ def _axis_name(args: argparse.Namespace) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
         "drive",
-        help="AZD-KD over Modbus RTU: diagnostics, jog, home, zero, and its simulator",
+        help="the AZD-KD driver only, over Modbus RTU, with the slave stopped: diagnostics, "
+        "jog, home, zero, and its simulator",
         description=__doc__,
     )
     dsub = parser.add_subparsers(dest="drive_command", metavar="ACTION", required=True)
@@ -173,7 +176,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 @dataclass
-class _Target:
+class _DriveAxis:
+    """The driver of one axis and its soft limits, from the slave's configuration."""
+
     drive: AzdKdDrive
     axis: Axis
     lo: float  # soft limits, machine units
@@ -189,7 +194,7 @@ class _Target:
         return UNITS[self.axis]
 
 
-def _target(args: argparse.Namespace) -> _Target:
+def _drive_axis(args: argparse.Namespace) -> _DriveAxis:
     from firmware_shims.drive.azd_kd.bus import ModbusBus, PortLine
     from firmware_shims.drive.azd_kd.config import AzdKdConfig, AzdKdSimConfig
     from firmware_shims.drive.azd_kd.drive import AzdKdDrive
@@ -237,9 +242,9 @@ def _target(args: argparse.Namespace) -> _Target:
     drive = AzdKdDrive(axis, bus, axis_cfg, clock=make_clock(1.0), bits=bus_cfg.bits)
     if axis is Axis.TRANSLATION:
         t = cfg.translation
-        return _Target(drive, axis, t.min_mu, t.max_mu, t.max_speed_mu_s)
+        return _DriveAxis(drive, axis, t.min_mu, t.max_mu, t.max_speed_mu_s)
     r = cfg.rotation
-    return _Target(drive, axis, r.min_mu, r.max_mu, r.max_speed_mu_s)
+    return _DriveAxis(drive, axis, r.min_mu, r.max_mu, r.max_speed_mu_s)
 
 
 def _refuse_if_a_slave_runs(host: str, port: int) -> None:
@@ -263,7 +268,7 @@ def _yes(flag: object) -> str:
     return ("yes" if flag else "no") if isinstance(flag, bool) else str(flag)
 
 
-async def _act(args: argparse.Namespace, t: _Target) -> tuple[str, dict[str, Any]]:
+async def _act(args: argparse.Namespace, t: _DriveAxis) -> tuple[str, dict[str, Any]]:
     """Do the action; (what was done, in a sentence; the drive's state afterwards)."""
     d, u = t.drive, t.unit
     await d.open()
@@ -328,7 +333,7 @@ async def _act(args: argparse.Namespace, t: _Target) -> tuple[str, dict[str, Any
     ), await d.read_state()
 
 
-def _inside(t: _Target, position: float, what: str, hint: str = "") -> None:
+def _inside(t: _DriveAxis, position: float, what: str, hint: str = "") -> None:
     if not t.lo <= position <= t.hi:
         raise DriveCommandError(
             f"refused: {what}, outside the soft limits [{t.lo:g}, {t.hi:g}] {t.unit} of the "
@@ -343,7 +348,7 @@ async def _with_drive(args: argparse.Namespace) -> int:
     logging.getLogger().setLevel(logging.ERROR)  # pymodbus' connect warnings: we say it once
     prog = f"rcs drive {args.action}"
     try:
-        t = _target(args)
+        t = _drive_axis(args)
     except DriveCommandError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return exc.code
@@ -359,9 +364,7 @@ async def _with_drive(args: argparse.Namespace) -> int:
     finally:
         with contextlib.suppress(DriveFault, OSError):
             await t.drive.close()
-    if args.json:
-        print(json.dumps({"action": args.action, "done": done, **state}, indent=2))
-    else:
+    if not emit_json(args, {"action": args.action, "done": done, **state}, prog):
         if done:
             print(done)
         for key, value in state.items():

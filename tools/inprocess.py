@@ -1,13 +1,15 @@
 """Strokes through the slave's own code path, in one process: `StepExecutor` with the
 compensator under test and a `SimDrive` on the plant, on a simulated clock running far faster
-than real time. The same path records training data (compensation `none`) and runs the bulk
-of the evaluation; only the network and the master daemon are left out.
+than real time. The same path records training data (`rcs train --record`, compensation
+`none`), runs the bulk of the evaluation (`rcs evaluate`) and the calibration's noise floor;
+only the network and the master daemon are left out.
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -17,7 +19,8 @@ from firmware_shims.clamp.sim import SimClamp
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive.sim import SimDrive
 from firmware_shims.world.plant import PlantSpec
-from protocol.messages import AckStatus, Axis, Step, StepMode
+from protocol.messages import AckStatus, Axis, Step, StepAck, StepMode
+from protocol.steplog import REQUIRED_COLUMNS, write_steplog
 from slave_daemon.compensation import Compensator
 from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
 
@@ -62,6 +65,39 @@ class RunTrace:
         return self.after_mm - self.target_mm
 
 
+class TraceRecorder:
+    """A run's steps as they execute (step `i` of `n`), then its `RunTrace`."""
+
+    def __init__(self, n: int) -> None:
+        self._rec = {k: np.zeros(n) for k in ("cmd", "v", "sent", "before", "after", "target", "t")}
+
+    def step(
+        self,
+        i: int,
+        *,
+        cmd_mm: float,
+        v_mm_s: float,
+        sent_mm: float,
+        before_mm: float,
+        after_mm: float,
+        target_mm: float,
+        t_s: float = 0.0,
+    ) -> None:
+        values = (cmd_mm, v_mm_s, sent_mm, before_mm, after_mm, target_mm, t_s)
+        for column, value in zip(self._rec.values(), values, strict=True):
+            column[i] = value
+
+    def end(self, steps_n: int) -> None:
+        """The run ended after `steps_n` steps (the rest were not executed)."""
+        self._rec = {k: v[:steps_n] for k, v in self._rec.items()}
+
+    def trace(self, start_mm: float) -> RunTrace:
+        r = self._rec
+        return RunTrace(
+            r["cmd"], r["v"], r["sent"], r["before"], r["after"], r["target"], r["t"], start_mm
+        )
+
+
 async def run_stroke(
     plant: PlantSpec, compensator: Compensator, stroke: Stroke, seed: int
 ) -> RunTrace:
@@ -72,14 +108,13 @@ async def run_stroke(
         {Axis.TRANSLATION: AxisRunner(drive, EVAL_LIMITS, compensator)}, SimClamp(clock)
     )
     await executor.start()
-    n = len(stroke.steps_mm)
-    rec = {k: np.empty(n) for k in ("cmd", "v", "sent", "before", "after", "target", "t")}
+    rec = TraceRecorder(len(stroke.steps_mm))
     target = stroke.start_mm
     t0 = clock.now()
     try:
         for i, (cmd, v) in enumerate(zip(stroke.steps_mm, stroke.v_mm_s, strict=True)):
             target += cmd
-            rec["t"][i] = clock.now() - t0
+            t_s = clock.now() - t0
             ack = await executor.execute_step(
                 Step(
                     axis=Axis.TRANSLATION,
@@ -92,21 +127,22 @@ async def run_stroke(
             )
             if ack.status is not AckStatus.DONE:
                 raise RuntimeError(f"step {i} not done: {ack.reason.name} {ack.detail}")
-            rec["cmd"][i], rec["v"][i], rec["sent"][i] = cmd, v, ack.sent_delta_mu
-            rec["before"][i], rec["after"][i] = ack.slave_before_mu, ack.slave_after_mu
-            rec["target"][i] = target
+            rec.step(i, **ack_values(ack, cmd, v, target), t_s=t_s)
     finally:
         await executor.close()
-    return RunTrace(
-        rec["cmd"],
-        rec["v"],
-        rec["sent"],
-        rec["before"],
-        rec["after"],
-        rec["target"],
-        rec["t"],
-        stroke.start_mm,
-    )
+    return rec.trace(stroke.start_mm)
+
+
+def ack_values(ack: StepAck, cmd_mm: float, v_mm_s: float, target_mm: float) -> dict[str, float]:
+    """A step's row of a `TraceRecorder` from the slave's `StepAck`."""
+    return {
+        "cmd_mm": float(cmd_mm),
+        "v_mm_s": float(v_mm_s),
+        "sent_mm": ack.sent_delta_mu,
+        "before_mm": ack.slave_before_mu,
+        "after_mm": ack.slave_after_mu,
+        "target_mm": target_mm,
+    }
 
 
 def run_strokes(
@@ -130,36 +166,36 @@ def run_strokes(
     return asyncio.run(main())
 
 
+#: the step-log column (protocol/steplog.py) each `RunTrace` field fills, beside run and step
+TRACE_COLUMNS = {
+    "t_s": "t_s",
+    "master_mm": "target_mm",
+    "cmd_mm": "cmd_mm",
+    "master_v_mm_s": "v_mm_s",
+    "sent_mm": "sent_mm",
+    "slave_before_mm": "before_mm",
+    "slave_after_mm": "after_mm",
+    "target_mm": "target_mm",
+}
+
+
 def traces_to_steplog(traces: Sequence[RunTrace]) -> dict[str, np.ndarray]:
     """Columns for `protocol.steplog.write_steplog`, one run per trace."""
-    cols: dict[str, list[np.ndarray]] = {
-        k: []
-        for k in (
-            "run",
-            "step",
-            "t_s",
-            "master_mm",
-            "cmd_mm",
-            "master_v_mm_s",
-            "sent_mm",
-            "slave_before_mm",
-            "slave_after_mm",
-            "target_mm",
-        )
-    }
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in (*REQUIRED_COLUMNS, "target_mm")}
     for r, tr in enumerate(traces):
         n = len(tr.cmd_mm)
         cols["run"].append(np.full(n, r))
         cols["step"].append(np.arange(n))
-        cols["t_s"].append(tr.t_s)
-        cols["master_mm"].append(tr.target_mm)
-        cols["cmd_mm"].append(tr.cmd_mm)
-        cols["master_v_mm_s"].append(tr.v_mm_s)
-        cols["sent_mm"].append(tr.sent_mm)
-        cols["slave_before_mm"].append(tr.before_mm)
-        cols["slave_after_mm"].append(tr.after_mm)
-        cols["target_mm"].append(tr.target_mm)
+        for column, name in TRACE_COLUMNS.items():
+            cols[column].append(getattr(tr, name))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+
+
+def write_traces(path: str | os.PathLike[str], traces: Sequence[RunTrace]) -> int:
+    """The traces as a step log at `path` (one run each); returns the number of rows."""
+    cols = traces_to_steplog(traces)
+    write_steplog(path, cols)
+    return len(cols["run"])
 
 
 def uniform_stroke(start_mm: float, distance_mm: float, step_mm: float, v_mm_s: float) -> Stroke:
