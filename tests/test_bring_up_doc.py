@@ -107,8 +107,6 @@ def test_every_command_of_the_bring_up_guide_runs_against_the_simulators(
         for argv in daemon:
             code, out = rcs([*argv, "--config", str(cfg)], capsys)
             assert code == 0, (argv, out)
-            if argv[0] == "jog":  # as the guide says: its session may resume for the link
-                time.sleep(LinkConfig().link_timeout_s + 0.2)  # timeout, home waits it out
     finally:
         slave.terminate()
         slave.wait(10)

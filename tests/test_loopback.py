@@ -252,3 +252,14 @@ def test_a_faulted_step_names_the_run_and_the_reason(tmp_path: Path) -> None:
     why = run_failure(3, 0, part, mlog)
     assert why is not None and why.startswith("run 3: faulted, step 1 FAULT/DRIVE_TIMEOUT")
     assert run_failure(3, 0, tmp_path / "none.csv", mlog).startswith("run 3: missing")
+
+
+def test_a_link_timeout_set_for_the_slave_reaches_the_master_too(tmp_path: Path) -> None:
+    """Both ends must share the link timeout (the master refuses a slave that advertises
+    another): `rcs loopback --slave-set link.link_timeout_s=…` sets it on the master as well."""
+    from tools.loopback import LoopbackRun, master_overrides
+
+    spec = LoopbackRun(slave_set=["link.link_timeout_s=0.8"])
+    assert "link.link_timeout_s=0.8" in master_overrides(spec, 1234, 0, tmp_path / "log.csv")
+    plain = master_overrides(LoopbackRun(), 1, 0, tmp_path / "log.csv")
+    assert not any(s.startswith("link.link_timeout_s") for s in plain)

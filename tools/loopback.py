@@ -94,6 +94,12 @@ def slave_overrides(spec: LoopbackRun) -> list[str]:
     return sets + spec.slave_set
 
 
+def _link_timeout(spec: LoopbackRun) -> list[str]:
+    """The link timeout set on either side, for the master too: both ends must share it (the
+    master refuses a slave that advertises another), and the loopback pair is one robot."""
+    return [s for s in spec.slave_set if s.replace(" ", "").startswith("link.link_timeout_s=")]
+
+
 def master_overrides(spec: LoopbackRun, port: int, run: int, log_path: Path) -> list[str]:
     direction = 1.0 if run % 2 == 0 else -1.0  # odd runs retract back along the stroke
     mode = "uniform" if spec.profile == "uniform" else "varying"
@@ -110,6 +116,7 @@ def master_overrides(spec: LoopbackRun, port: int, run: int, log_path: Path) -> 
         f"translation.step_mm={spec.step_mm}",
         f"motion.seed={spec.seed * 1000 + run}",
     ]
+    sets += _link_timeout(spec)
     if spec.profile == "operator":  # the operator model: its own targets, there and back
         return [*sets, 'motion.backend="operator"', *spec.master_set]
     sets += [
