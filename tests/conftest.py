@@ -11,6 +11,9 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 # a configured Pi); tests that check the default path set RCS_CONFIG_DIR themselves
 os.environ["RCS_CONFIG_DIR"] = ""
 
+from collections.abc import Iterator  # noqa: E402
+
+import pytest  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
 
 from firmware_shims.daemon.clock import Clock  # noqa: E402
@@ -25,6 +28,15 @@ settings.register_profile(
 )
 settings.load_profile("ci")
 configure_logging("console", "warning")
+
+
+@pytest.fixture(autouse=True)
+def _logging_as_configured_here() -> Iterator[None]:
+    """A command run in-process (`rcs drive` logs at error only) reconfigures structlog for the
+    whole process: each test gets back the suite's configuration, so a later test's captured
+    warnings are not filtered away."""
+    yield
+    configure_logging("console", "warning")
 
 
 def require_tool(name: str, package: str) -> str:

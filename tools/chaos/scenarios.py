@@ -190,12 +190,14 @@ def kill_slave(
     *,
     kills: int = 10,
     seed: int = 0,
-    distance_mm: float = 100.0,
-    velocity_mm_s: float = 4.0,
+    distance_mm: float = 115.0,
+    velocity_mm_s: float = 3.0,
 ) -> dict[str, Any]:
     """`kill -9` of the slave mid-stroke, `kills` times, the simulated AZD-KD in its own process.
     The restarted slave takes its position from the drive; nothing executes twice; the master
-    resumes."""
+    resumes. The stroke is long and slow enough to hold every kill on a loaded machine: the
+    hand's travel while a slave restarts is given up, so each outage uses up stroke (at 4 mm/s
+    and 100 mm, slow restarts once ended the stroke after 9 kills)."""
     rng = random.Random(seed)
     with Harness(workdir) as h:
         drive, device, stats_path = h.drive(time_scale=1.0)
