@@ -1,6 +1,8 @@
 """`rcs calibrate`: the whole adaptation against a running slave, stage by stage.
 
-    1 excitation   the design (design.py) played as a scripted master, compensation off
+    1 excitation   the design (design.py) played as a scripted master, a master session a
+                   run (the slave's command starts again where the carriage is), each
+                   uncompensated
     2 record       the step log of it (plus what the design asked for)
     3 analyse      `rcs analyze` on it: the extended plant and its report
     4 train        the candidate GRU on the recorded runs (train.py), with simulated data from
@@ -278,14 +280,13 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
 
     # 1–2 excitation and record
     steplog = work / "excitation.csv"
-    with _stage(opts, "excitation"):
-        asyncio.run(_admin(target, ModelAction.COMPENSATION_OFF))
-        with _bar(opts, design.n, "excitation") as bar:
-            rec = asyncio.run(
-                record_excitation(
-                    target, design, steplog, time_scale=opts.time_scale, progress=bar.update
-                )
+    # (each run a master session of its own, uncompensated)
+    with _stage(opts, "excitation"), _bar(opts, design.n, "excitation") as bar:
+        rec = asyncio.run(
+            record_excitation(
+                target, design, steplog, time_scale=opts.time_scale, progress=bar.update
             )
+        )
     result.update(
         steps_recorded=rec.steps_n,
         runs_recorded=rec.runs_n,
@@ -416,8 +417,9 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
 LOOPBACK_SETS = (
     "drive.timeout_s=1.0",
     "drive.translation.timeout_margin_s=10.0",
-    # a robot not yet calibrated drifts from the command during excitation (19 mm was seen):
-    # a following error by design here (docs/slave-hardware.md, "Following error")
+    # a robot not yet calibrated drifts from the command during a run of the excitation (the
+    # reference robot open loop: 5.6 mm over a 120 mm stroke, 3.5 % on a robot whose lead
+    # differs by direction): a following error by design here (docs/compensation.md)
     "translation.following_error_mm=50",
 )
 

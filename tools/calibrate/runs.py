@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from firmware_shims.world.profiles import VaryingProfile
-from protocol.messages import AckStatus, StepMode
+from protocol.messages import AckStatus, ModelAction, StepMode
 from protocol.steplog import COLUMNS, StepLogWriter
 from tools.calibrate.design import TAKE_UP_MM, Design, Director
-from tools.client import ClientError, ScriptedMaster, Target
+from tools.client import AdminLink, ClientError, ScriptedMaster, Target
 from tools.evaluation.experiments import IN_RCS_V_MM_S
 from tools.inprocess import RunTrace, Stroke, TraceRecorder, ack_values
 
@@ -59,21 +59,23 @@ async def record_excitation(
     interrupted = False
     writer = StepLogWriter(out, COLUMNS + DESIGN_COLUMNS)
     try:
-        async with ScriptedMaster(target) as master:
-            hello = master.hello
-            assert hello is not None
-            if not hello.clamp_closed:
-                raise ClientError("the tool clamp is open: close it before calibrating")
-            if hello.fault:
-                raise ClientError("the slave has a latched fault: check the robot, `rcs reset`")
+        master = await _excitation_session(target)
+        try:
             director = Director(design.limits, master.position_mm)
-            target_mm = hello.translation_target_mm
+            target_mm = master.commanded_mm
             run, run_t0, step_i = 0, time.monotonic(), 0
             try:
                 for i, asked in enumerate(design.steps):
                     delta, new_run = director.direction(
                         asked, master.position_mm, master.commanded_mm
                     )
+                    if new_run:
+                        # every run a new master session: the slave's commanded position starts
+                        # again where the carriage is, so an uncalibrated robot's drift from the
+                        # command is one stroke's, never the whole excitation's
+                        await master.__aexit__(None, None, None)
+                        master = await _excitation_session(target)
+                        target_mm = master.commanded_mm
                     if new_run or i == 0:
                         take_up = director.fit(TAKE_UP_MM, master.position_mm, master.commanded_mm)
                         if take_up:
@@ -129,11 +131,52 @@ async def record_excitation(
                 interrupted = True
                 await master.stop("rcs calibrate interrupted")
                 raise
+        finally:
+            await master.__aexit__(None, None, None)
     finally:
         writer.close()
         runs = _runs_in(out)
         rec = Recording(out, writer.rows, runs, rejected, interrupted, time.monotonic() - t0)
     return rec
+
+
+#: how long the slave may take to see the previous excitation session's master leave
+SESSION_GONE_S = 5.0
+
+
+async def _compensation_off(target: Target) -> None:
+    """The slave runs the next master session uncompensated (the admin's COMPENSATION_OFF);
+    refused while the previous session's master is still connected, so asked again until the
+    slave has seen it leave."""
+    deadline = time.monotonic() + SESSION_GONE_S
+    while True:
+        async with AdminLink(target) as admin:
+            ack = await admin.command(ModelAction.COMPENSATION_OFF)
+        if ack.ok:
+            return
+        if time.monotonic() > deadline:
+            raise ClientError(f"compensation off refused: {ack.detail}")
+        await asyncio.sleep(0.05)
+
+
+async def _excitation_session(target: Target) -> ScriptedMaster:
+    """A master session for the excitation, uncompensated, refused in one line where the robot
+    cannot move."""
+    await _compensation_off(target)
+    master = await ScriptedMaster(target).__aenter__()
+    hello = master.hello
+    assert hello is not None
+    why = (
+        "the tool clamp is open: close it before calibrating"
+        if not hello.clamp_closed
+        else "the slave has a latched fault: check the robot, `rcs reset`"
+        if hello.fault
+        else ""
+    )
+    if why:
+        await master.__aexit__(None, None, None)
+        raise ClientError(why)
+    return master
 
 
 def _runs_in(path: Path) -> int:
