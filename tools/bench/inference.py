@@ -9,6 +9,10 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from tools.bench import BenchResult, percentiles
 
@@ -39,6 +43,11 @@ print(json.dumps(out))
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", help="ONNX artefact (default: the shipped default model)")
     parser.add_argument("--n", type=int, default=5000, help="inferences to time")
+    parser.add_argument(
+        "--combined",
+        help="a plant + learned residual artefact (rcs calibrate's plant+gru candidate); "
+        "default: the reference plant with the shipped model as its residual",
+    )
 
 
 def _time(fn, n: int) -> list[float]:
@@ -79,6 +88,18 @@ def run(args: argparse.Namespace) -> BenchResult:
                 **percentiles(_time(lambda c=comp: c.compensate(ctx), args.n)),
             }
         )
+    combined, combined_what = _combined(args.combined, path)
+    one = np.array([4.0])
+    rows += [
+        {
+            "what": f"plant + learned residual, 1 prediction ({combined_what})",
+            **percentiles(_time(lambda: combined.predictor.predict(ctx, one), args.n)),
+        },
+        {
+            "what": "compensate() plant + learned residual, inverse+feedback",
+            **percentiles(_time(lambda: combined.compensate(ctx), args.n)),
+        },
+    ]
     for r in rows:
         r.update({k: round(v, 2) for k, v in r.items() if isinstance(v, float)})
     rss = {}
@@ -97,6 +118,8 @@ def run(args: argparse.Namespace) -> BenchResult:
         "inference_p50_us": rows[0]["p50"],
         "inference_p99_us": p99,
         "compensate_inverse_p99_us": rows[2]["p99"],
+        "combined_prediction_p99_us": rows[3]["p99"],
+        "compensate_combined_p99_us": rows[4]["p99"],
         "target_p99_us": TARGET_P99_US,
         "meets_target": bool(p99 <= TARGET_P99_US),
         "rss_python_mib": round(rss["none"]["python_mib"], 1),
@@ -111,6 +134,34 @@ def run(args: argparse.Namespace) -> BenchResult:
         f"{figures['rss_slave_no_model_mib']} MiB, with the model loaded "
         f"{figures['rss_slave_with_model_mib']} MiB (torch loaded: {figures['torch_in_slave']})",
     ]
-    return BenchResult(NAME, rows, figures, notes).with_target(
-        "inference p99", p99, TARGET_P99_US, unit=" µs"
+    return (
+        BenchResult(NAME, rows, figures, notes)
+        .with_target("inference p99", p99, TARGET_P99_US, unit=" µs")
+        .with_target(
+            "plant + learned residual, one prediction p99",
+            float(rows[3]["p99"]),  # type: ignore[arg-type]
+            TARGET_P99_US,
+            unit=" µs",
+        )
     )
+
+
+def _combined(artefact: str | None, shipped: str) -> tuple[Any, str]:
+    """The combined compensator as the slave builds it: from a plant+gru artefact, or the
+    reference plant with the shipped model as its residual (the same graph size class)."""
+    from slave_daemon.compensation import CompensationConfig, build_compensator
+    from slave_daemon.compensation.compensators import (
+        OnnxPredictor,
+        PhysicsPredictor,
+        PredictiveCompensator,
+    )
+
+    if artefact:
+        config = CompensationConfig(kind="inverse", model_file=artefact, feedback=True)
+        comp = build_compensator(config)
+        return comp, Path(artefact).name
+    from firmware_shims.world.plant import default_plant
+
+    predictor = PhysicsPredictor(default_plant(), residual=OnnxPredictor(shipped))
+    comp = PredictiveCompensator(predictor, rule="inverse", feedback=True, max_correction_mm=1.0)
+    return comp, "reference plant + the shipped model as residual"
