@@ -46,6 +46,9 @@ CANDIDATES = (
     "spread",
 )
 Z_CRIT = 3.0  # paired z of the held-out gain over units needed to add (or keep) an effect
+# ar1 while the Ljung–Box test flags the model without it (at the family-wise level: that test
+# is the evidence of autocorrelation, the held-out gain shows the coefficient carries over)
+Z_CRIT_FLAGGED_AR1 = 2.0
 MIN_GAIN_NATS = 4.0  # and at least this much total held-out log-likelihood
 SCREEN_NATS = 2.0  # an effect that does not gain this much in-sample cannot gain held-out
 # an effect this far behind the best candidate in-sample (nats, or fraction of the best's gain)
@@ -56,7 +59,7 @@ QUICK_ITER = 30  # L-BFGS-B iterations of the screening fit of each candidate
 WORSE_Z = 2.0  # a held-out metric is worse when its paired increase has z above this ...
 WORSE_FRAC = 0.05  # ... and it grows by more than this fraction
 NOISE_RATIO = 3.0  # model noise scale / baseline robust residual spread in a bin: not explained
-SIM_REPEATS = 4  # simulations per held-out fold for the distribution distance
+SIM_REPEATS = 16  # simulations per held-out fold for the distribution distance
 PARTNERS = 3  # strongest other candidates a rejected one is refitted with
 TIE_Z = 1.0  # candidates whose held-out gains differ by less (paired z) are indistinguishable
 STAND_IN_SHARE = 0.5  # after a rejection, a candidate must gain this share of what it gained
@@ -298,8 +301,19 @@ def paired_gain(base: CVScore, new: CVScore) -> tuple[float, float]:
     return total, float(g.mean() / (sd / np.sqrt(g.size)))
 
 
-def significant(gain: float, z: float) -> bool:
-    return gain > MIN_GAIN_NATS and z > Z_CRIT
+def significant(gain: float, z: float, z_crit: float = Z_CRIT) -> bool:
+    return gain > MIN_GAIN_NATS and z > z_crit
+
+
+def autocorrelated(fit: Fit, data: StepData) -> bool:
+    """Whether the Ljung–Box test flags the fit's innovations at the family-wise level (the
+    diagnostics' own test, on standardised innovations when the model has a spread)."""
+    from tools.analysis.diagnostics import diagnose
+
+    m = fit.model
+    scale = m.terms(fit.x, data).sigma if "spread" in m.names else None
+    d = diagnose(m.innovations(fit.x, data), data, int("ar1" in m.names), scale)
+    return d.ljung_box_p < d.threshold
 
 
 @dataclass
@@ -513,12 +527,19 @@ def select(
         else None
     )
 
+    def z_crit(name: str) -> float:
+        return Z_CRIT_FLAGGED_AR1 if name == "ar1" else Z_CRIT
+
     while True:
-        # a short fit of every candidate screens; the contenders are then fitted to the end
+        # a short fit of every candidate screens; the contenders are then fitted to the end;
+        # ar1 only while the Ljung–Box test flags the current model (no autocorrelation seen,
+        # none to explain: a chance correlation of the noise is not an effect)
+        offered = [n for n in candidates if n not in current.model.names]
+        if "ar1" in offered and not autocorrelated(current, data):
+            offered.remove("ar1")
         cands = [
             fit_candidate((*current.model.names, n), n, current, maxiter=QUICK_ITER)
-            for n in candidates
-            if n not in current.model.names
+            for n in offered
         ]
 
         def contender(c: Candidate, top: float, slack: float = 1.0) -> bool:
@@ -553,7 +574,11 @@ def select(
             for c in pool:
                 if c.cv is None and contender(c, top):
                     score(c, cur_cv)
-            sig = [c for c in pool if c.cv is not None and significant(c.gain_nats, c.z)]
+            sig = [
+                c
+                for c in pool
+                if c.cv is not None and significant(c.gain_nats, c.z, z_crit(c.name))
+            ]
             if not sig:
                 break
             # a weak candidate does not stand in for a much stronger rejected one (it would be
@@ -591,7 +616,7 @@ def select(
         assert accepted.cv is not None
         trace[-1]["added"] = accepted.name
         for o in cands:  # what the log cannot tell from the chosen one
-            if o is accepted or o.cv is None or not significant(o.gain_nats, o.z):
+            if o is accepted or o.cv is None or not significant(o.gain_nats, o.z, z_crit(o.name)):
                 continue
             g, z = paired_gain(o.cv, accepted.cv)
             if abs(z) < TIE_Z:
@@ -629,7 +654,8 @@ def select(
                     "z": round(z, 2),
                 }
             )
-            if not significant(keep, z):
+            flagged = n == "ar1" and autocorrelated(c.fit, data)
+            if not significant(keep, z, Z_CRIT_FLAGGED_AR1 if flagged else Z_CRIT):
                 trace[-1]["dropped"] = True
                 current, cur_cv, changed = c.fit, c.cv, True
                 break
