@@ -311,6 +311,43 @@ def _mean_before_noise(
     return final, cross_validate(final, data, units, folds)
 
 
+def _tails_before_mean(
+    final: Fit,
+    final_cv: CVScore,
+    data: StepData,
+    units: Units,
+    folds: list[np.ndarray],
+    rejections: list[Rejection],
+    keep: tuple[str, ...] = (),
+) -> tuple[Fit, CVScore]:
+    """While the noise needs tails heavier than the Student-t allows (df pinned at its lower
+    bound) and they fall on one side (the tail-balance test), the likelihood pulls the typical
+    step towards them, and a small loss imitates that pull: the effects are named as the
+    closest of what is unexplained, not found, and the model is refitted without them (the
+    given baseline's effects `keep` stay)."""
+    drop = [n for n in final.model.names if n not in keep]
+    if not drop:
+        return final, final_cv
+    i_df = final.model.index("noise", "log_df")
+    if final.x[i_df] > final.model.lo[i_df] + 1e-4:
+        return final, final_cv
+    diag = _ext_diagnostics(final, data)
+    if diag.tails_p >= diag.threshold:
+        return final, final_cv
+    params = final.model.split(final.x)
+    df_lo = float(np.exp(final.model.lo[i_df]))
+    for n in drop:
+        why = (
+            f"the noise needs one-sided tails heavier than a Student-t with df {df_lo:g} "
+            f"(tail balance p {diag.tails_p:.2g}): an effect cannot be told from their pull on "
+            "the typical step: closest, not found"
+        )
+        rejections.append(Rejection(n, params[n], why, 0.0, 0.0))
+    model = Model.of(keep, final.model.ranges)
+    final = optimise(model, data, [model.join(params)])
+    return final, cross_validate(final, data, units, folds)
+
+
 def analyze(
     data: StepData,
     baseline: PlantSpec | None = None,
@@ -333,6 +370,7 @@ def analyze(
     rejections = list(sel.rejections)
     final, final_cv = sel.final, sel.final_cv
     final, final_cv = _mean_before_noise(final, final_cv, data, units, folds, rejections)
+    final, final_cv = _tails_before_mean(final, final_cv, data, units, folds, rejections, start)
     widen = float(stats.t.ppf(0.975, max(units.n_units - 1, 1)) / stats.norm.ppf(0.975))
     reps = bootstrap(final, data, units, n_boot, seed, progress) if n_boot > 0 else final.x[None, :]
     ci = _ci(final, reps, widen)
