@@ -45,7 +45,19 @@ def test_generator_matches_the_plant(effects: dict, consecutive: bool) -> None:
     np.testing.assert_allclose(mine, theirs, atol=1e-9)
 
 
-@pytest.mark.parametrize("name", FAST)
+#: wrong before too: a chance noise correlation found as ar1 and a real one missed at z < 3
+#: (Ljung–Box p 1e-11), an exact grid rejected by the W1 check's own simulation noise, a tip lag
+#: named as backlash, a loss peaked at one step size named as a tiny stiction
+ALSO_ONCE_WRONG = (
+    "floor-consecutive-ar1",
+    "backlash-0.03+periodic-0.012",
+    "grid-0.025-2.5sigma",
+    "outside-tip_lag",
+    "outside-step_resonance",
+)
+
+
+@pytest.mark.parametrize("name", FAST + ALSO_ONCE_WRONG)
 def test_hidden_case_once_wrong_is_right(name: str) -> None:
     """Each of these was wrong before: the effect set exact, its parameters within the set's
     tolerances and nothing unexplained; or, outside the library, unexplained and no effect

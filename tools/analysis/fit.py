@@ -379,7 +379,7 @@ def worse_metrics(
     ref: HeldOutPaths, new: HeldOutPaths, sigma_mm: float, check_w1: bool = True
 ) -> list[str]:
     """Held-out gain metrics the new model makes worse (beyond their noise: paired over units
-    for the end error; for W1, 5 % or σ/(2√n) — about 1.5 standard errors of the difference —
+    for the end error; for W1, 5 % or σ/(2√n) — about 2 standard errors of the difference —
     simulated `SIM_REPEATS` times against the same measured steps)."""
     out = []
     e0, e1 = ref.end_err**2, new.end_err**2
