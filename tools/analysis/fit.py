@@ -150,29 +150,54 @@ def excitation_hint(data: StepData, names: list[str]) -> str:
 def _grid_refine(model: Model, data: StepData, w: np.ndarray | None, x: np.ndarray) -> np.ndarray:
     """Coordinate search over the step grid's pitch and phase (the likelihood is piecewise
     constant in them: gradients are zero almost everywhere). A pitch change keeps the grid
-    point nearest the log's centre in place, so pitch and phase do not fight."""
+    point nearest the log's centre in place, so pitch and phase do not fight. Scans across
+    the pitch find the grid; a local search with halving steps then places it to 1/4096 of a
+    pitch (a grid off by a few thousandths of its pitch rounds the positions nearest its
+    thresholds the wrong way: whole-pitch errors that look like heavy tails)."""
     i_q, i_p = model.index("quantisation", "step_mm"), model.index("quantisation", "phase_mm")
     r = model.ranges
     centre = 0.5 * (r.x_lo + r.x_hi)
     best, best_v = x.copy(), model.nll(x, data, w)
+
+    def pitch_trial(q: float, ph: float, rel: float, at: float = centre) -> tuple[float, float]:
+        """Pitch changed by `rel`, the grid point nearest `at` held in place."""
+        qq = q * (1.0 + rel)
+        return qq, at - (at - ph) / q * qq
+
+    def keep_better(trials: list[tuple[float, float]]) -> bool:
+        nonlocal best, best_v
+        better = False
+        for qq, pp in trials:
+            y = best.copy()
+            y[i_q], y[i_p] = qq, pp
+            y = model.clip(y)
+            f = model.nll(y, data, w)
+            if f < best_v:
+                best, best_v, better = y, f, True
+        return better
+
     for fine in (1.0, 0.25):
         for which in ("q", "p", "q"):
             q, ph = best[i_q], best[i_p]
             if which == "q":
                 step = fine * 0.25 * q / r.x_span
-                k_c = (centre - ph) / q
-                trials = [(qq, centre - k_c * qq) for qq in q * (1.0 + step * np.arange(-4, 5))]
+                keep_better([pitch_trial(q, ph, step * k) for k in range(-4, 5)])
             else:
-                trials = [
-                    (q, ph + q * f * fine) for f in np.linspace(-0.5, 0.5, 12, endpoint=False)
-                ]
-            for qq, pp in trials:
-                y = best.copy()
-                y[i_q], y[i_p] = qq, pp
-                y = model.clip(y)
-                f = model.nll(y, data, w)
-                if f < best_v:
-                    best, best_v = y, f
+                keep_better(
+                    [(q, ph + q * f * fine) for f in np.linspace(-0.5, 0.5, 12, endpoint=False)]
+                )
+    # locally, each end of the span moves alone too (a pitch change about either end)
+    ph_frac = 1.0 / 96.0
+    for _ in range(60):
+        if ph_frac < 1.0 / 4096.0:
+            break
+        q, ph = best[i_q], best[i_p]
+        q_rel = 2.0 * ph_frac * q / r.x_span  # moves the far end by ph_frac of a pitch
+        local = [(q, ph - q * ph_frac), (q, ph + q * ph_frac)]
+        for at in (centre, r.x_lo, r.x_hi):
+            local += [pitch_trial(q, ph, -q_rel, at), pitch_trial(q, ph, q_rel, at)]
+        if not keep_better(local):
+            ph_frac *= 0.5
     return best
 
 
