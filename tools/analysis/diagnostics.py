@@ -216,6 +216,40 @@ def tail_balance(aligned: np.ndarray) -> float:
     return float(stats.binomtest(lo, lo + hi, 0.5).pvalue)
 
 
+def _tested(data: StepData) -> list[tuple[str, np.ndarray, bool, np.ndarray, bool]]:
+    """The variables the binned tests run on: (name, values, categorical, defined, with a fine
+    pattern test)."""
+    out = []
+    for k, (v, cat, ok) in variables(data).items():
+        if ok.sum() < 20 or np.unique(v[ok]).size < 2:
+            continue
+        out.append((k, v, cat, ok, k in PATTERN_VARIABLES or (k.startswith("log_") and not cat)))
+    return out
+
+
+def _standardised(resid: np.ndarray, data: StepData, scale: np.ndarray | None) -> np.ndarray:
+    if scale is None:
+        return resid
+    return resid / np.where(scale > 0, scale, 1.0) * float(np.median(scale[data.moving]))
+
+
+def _within_run_scores(resid: np.ndarray, data: StepData) -> np.ndarray:
+    zs = np.zeros(data.n_steps)
+    zs[data.moving] = normal_scores(resid[data.moving])
+    return zs
+
+
+def autocorrelation_flagged(
+    resid: np.ndarray, data: StepData, n_ar: int = 0, scale: np.ndarray | None = None
+) -> bool:
+    """Whether `diagnose` would find the Ljung–Box test significant at its family-wise level,
+    without running the other tests."""
+    tested = _tested(data)
+    n_tests = 2 * len(tested) + sum(t[4] for t in tested) + 4  # + Ljung–Box, bias, period, tails
+    zs = _within_run_scores(_standardised(resid, data, scale), data)
+    return ljung_box(zs, data, n_fitted=n_ar)[1] < ALPHA / n_tests
+
+
 def diagnose(
     resid: np.ndarray, data: StepData, n_ar: int = 0, scale: np.ndarray | None = None
 ) -> Diagnostics:
@@ -223,20 +257,16 @@ def diagnose(
     model's noise scale per step, when it has a spread model) the tests see standardised
     residuals, so a spread the model describes is not reported as structure."""
     m = data.moving
-    if scale is not None:
-        resid = resid / np.where(scale > 0, scale, 1.0) * float(np.median(scale[m]))
+    resid = _standardised(resid, data, scale)
     aligned = resid * np.sign(data.u_mm)
     binned = []
     pattern = {}
-    for k, (v, cat, ok) in variables(data).items():
-        if ok.sum() < 20 or np.unique(v[ok]).size < 2:
-            continue
+    for k, v, cat, ok, fine in _tested(data):
         binned.append(_bins(v[ok], aligned[ok], resid[ok], k, categorical=cat))
-        if k in PATTERN_VARIABLES or (k.startswith("log_") and not cat):
+        if fine:
             pattern[k] = neighbour_pattern(v[ok], aligned[ok])
     r = resid[m]
-    zs = np.zeros(data.n_steps)
-    zs[m] = normal_scores(r)
+    zs = _within_run_scores(resid, data)
     q, p, rho = ljung_box(zs, data, n_fitted=n_ar)
     bias_p = float(stats.wilcoxon(r).pvalue) if r.size > 10 and np.any(r != 0) else 1.0
     ranges = DataRanges.of(data)

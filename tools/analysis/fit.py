@@ -333,12 +333,12 @@ def significant(gain: float, z: float, z_crit: float = Z_CRIT) -> bool:
 def autocorrelated(fit: Fit, data: StepData) -> bool:
     """Whether the Ljung–Box test flags the fit's innovations at the family-wise level (the
     diagnostics' own test, on standardised innovations when the model has a spread)."""
-    from tools.analysis.diagnostics import diagnose
+    from tools.analysis.diagnostics import autocorrelation_flagged
 
     m = fit.model
-    scale = m.terms(fit.x, data).sigma if "spread" in m.names else None
-    d = diagnose(m.innovations(fit.x, data), data, int("ar1" in m.names), scale)
-    return d.ljung_box_p < d.threshold
+    t = m.terms(fit.x, data)
+    scale = t.sigma if "spread" in m.names else None
+    return autocorrelation_flagged(t.eta0, data, int("ar1" in m.names), scale)
 
 
 @dataclass
