@@ -47,11 +47,13 @@ def test_generator_matches_the_plant(effects: dict, consecutive: bool) -> None:
 
 #: wrong before too: a chance noise correlation found as ar1 and a real one missed at z < 3
 #: (Ljung–Box p 1e-11), an exact grid rejected by the W1 check's own simulation noise, a tip lag
-#: named as backlash, a loss peaked at one step size named as a tiny stiction
+#: named as backlash, a loss peaked at one step size named as a tiny stiction, a 0.2 mm grid
+#: placed 0.0006 mm off (found only while the W1 check was too noisy to see it)
 ALSO_ONCE_WRONG = (
     "floor-consecutive-ar1",
     "backlash-0.03+periodic-0.012",
     "grid-0.025-2.5sigma",
+    "grid+stiction+periodic",
     "outside-tip_lag",
     "outside-step_resonance",
 )
