@@ -29,7 +29,7 @@ from firmware_shims.world.plant import (
     simulate_runs,
 )
 from tools.analysis.data import StepData, Units
-from tools.analysis.model import DataRanges, Model, start_grid
+from tools.analysis.model import DRIVE_STEP_MM, DataRanges, Model, start_grid
 
 CANDIDATES = (
     "scale",
@@ -59,6 +59,9 @@ QUICK_ITER = 30  # L-BFGS-B iterations of the screening fit of each candidate
 WORSE_Z = 2.0  # a held-out metric is worse when its paired increase has z above this ...
 WORSE_FRAC = 0.05  # ... and it grows by more than this fraction
 NOISE_RATIO = 3.0  # model noise scale / baseline robust residual spread in a bin: not explained
+# a grid move gaining less only trades which positions sit next to a threshold: it is not a
+# better grid (a fold fit that takes it rounds held-out positions the wrong way)
+GRID_MOVE_NATS = 0.5
 SIM_REPEATS = 16  # simulations per held-out fold for the distribution distance
 PARTNERS = 3  # strongest other candidates a rejected one is refitted with
 TIE_Z = 1.0  # candidates whose held-out gains differ by less (paired z) are indistinguishable
@@ -172,7 +175,7 @@ def _grid_refine(model: Model, data: StepData, w: np.ndarray | None, x: np.ndarr
             y[i_q], y[i_p] = qq, pp
             y = model.clip(y)
             f = model.nll(y, data, w)
-            if f < best_v:
+            if f < best_v - GRID_MOVE_NATS:
                 best, best_v, better = y, f, True
         return better
 
@@ -552,6 +555,17 @@ def select(
         else None
     )
 
+    def drive_step(c: Candidate) -> bool:
+        """A grid at the drive's own step is the drive, not an effect (its physical zero):
+        its gain only says the log resolves the drive's steps. Noted in the trace."""
+        if c.name != "quantisation":
+            return False
+        q = c.fit.model.split(c.fit.x)["quantisation"]["step_mm"]
+        if q > DRIVE_STEP_MM * 1.01:
+            return False
+        c.rejected = f"the drive's own step ({q:.4g} mm): not an effect"
+        return True
+
     def z_crit(name: str) -> float:
         return Z_CRIT_FLAGGED_AR1 if name == "ar1" else Z_CRIT
 
@@ -602,7 +616,9 @@ def select(
             sig = [
                 c
                 for c in pool
-                if c.cv is not None and significant(c.gain_nats, c.z, z_crit(c.name))
+                if c.cv is not None
+                and significant(c.gain_nats, c.z, z_crit(c.name))
+                and not drive_step(c)
             ]
             if not sig:
                 break
