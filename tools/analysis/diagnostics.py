@@ -239,15 +239,33 @@ def _within_run_scores(resid: np.ndarray, data: StepData) -> np.ndarray:
     return zs
 
 
+def _level(data: StepData) -> float:
+    """The family-wise level of one of `diagnose`'s tests (Bonferroni over all of them)."""
+    tested = _tested(data)
+    n_tests = 2 * len(tested) + sum(t[4] for t in tested) + 4  # + Ljung–Box, bias, period, tails
+    return ALPHA / n_tests
+
+
+def _periodicity(resid: np.ndarray, data: StepData) -> tuple[float, float]:
+    """(p, period_mm) of the best whole-cycle period (Bonferroni over the periods tried)."""
+    _, per, _, f, n_freqs = periodogram_start(resid, data, DataRanges.of(data))
+    n_used = min(int(data.moving.sum()), 2000)
+    return float(min(1.0, n_freqs * stats.f.sf(f, 2, max(n_used - 2, 1)))), per
+
+
 def autocorrelation_flagged(
     resid: np.ndarray, data: StepData, n_ar: int = 0, scale: np.ndarray | None = None
 ) -> bool:
     """Whether `diagnose` would find the Ljung–Box test significant at its family-wise level,
     without running the other tests."""
-    tested = _tested(data)
-    n_tests = 2 * len(tested) + sum(t[4] for t in tested) + 4  # + Ljung–Box, bias, period, tails
     zs = _within_run_scores(_standardised(resid, data, scale), data)
-    return ljung_box(zs, data, n_fitted=n_ar)[1] < ALPHA / n_tests
+    return ljung_box(zs, data, n_fitted=n_ar)[1] < _level(data)
+
+
+def periodicity_flagged(resid: np.ndarray, data: StepData, scale: np.ndarray | None = None) -> bool:
+    """Whether `diagnose` would find the periodicity test significant at its family-wise
+    level, without running the other tests."""
+    return _periodicity(_standardised(resid, data, scale), data)[0] < _level(data)
 
 
 def diagnose(
@@ -269,10 +287,7 @@ def diagnose(
     zs = _within_run_scores(resid, data)
     q, p, rho = ljung_box(zs, data, n_fitted=n_ar)
     bias_p = float(stats.wilcoxon(r).pvalue) if r.size > 10 and np.any(r != 0) else 1.0
-    ranges = DataRanges.of(data)
-    _, per, _, f, n_freqs = periodogram_start(resid, data, ranges)
-    n_used = min(int(m.sum()), 2000)
-    periodic_p = float(min(1.0, n_freqs * stats.f.sf(f, 2, max(n_used - 2, 1))))
+    periodic_p, per = _periodicity(resid, data)
     sd = float(np.std(r, ddof=1)) if r.size > 1 else 0.0
     shape = {
         "mean_mm": float(np.mean(r)),

@@ -333,15 +333,28 @@ def significant(gain: float, z: float, z_crit: float = Z_CRIT) -> bool:
     return gain > MIN_GAIN_NATS and z > z_crit
 
 
+def _innovations(fit: Fit, data: StepData) -> tuple[np.ndarray, np.ndarray | None]:
+    """The fit's innovations and, when the model has a spread, its noise scale per step."""
+    t = fit.model.terms(fit.x, data)
+    return t.eta0, (t.sigma if "spread" in fit.model.names else None)
+
+
 def autocorrelated(fit: Fit, data: StepData) -> bool:
     """Whether the Ljung–Box test flags the fit's innovations at the family-wise level (the
     diagnostics' own test, on standardised innovations when the model has a spread)."""
     from tools.analysis.diagnostics import autocorrelation_flagged
 
-    m = fit.model
-    t = m.terms(fit.x, data)
-    scale = t.sigma if "spread" in m.names else None
-    return autocorrelation_flagged(t.eta0, data, int("ar1" in m.names), scale)
+    eta, scale = _innovations(fit, data)
+    return autocorrelation_flagged(eta, data, int("ar1" in fit.model.names), scale)
+
+
+def periodic_seen(fit: Fit, data: StepData) -> bool:
+    """Whether the periodicity test (whole cycles) flags the fit's innovations at the
+    family-wise level."""
+    from tools.analysis.diagnostics import periodicity_flagged
+
+    eta, scale = _innovations(fit, data)
+    return periodicity_flagged(eta, data, scale)
 
 
 @dataclass
@@ -566,6 +579,25 @@ def select(
         c.rejected = f"the drive's own step ({q:.4g} mm): not an effect"
         return True
 
+    seen: dict[tuple[str, ...], bool] = {}
+
+    def unseen_cycle(c: Candidate) -> bool:
+        """A cycle within the span of positions that the periodicity test (whole cycles) does
+        not see in the current model is a chance of the period search, not added (noted in the
+        trace); a partial cycle over the stroke has no such test."""
+        if c.name != "periodic":
+            return False
+        per = c.fit.model.split(c.fit.x)["periodic"]["period_mm"]
+        if per > ranges.x_span:
+            return False
+        key = current.model.names
+        if key not in seen:
+            seen[key] = periodic_seen(current, data)
+        if seen[key]:
+            return False
+        c.rejected = f"a {per:.3g} mm cycle the periodicity test does not see: not added"
+        return True
+
     def z_crit(name: str) -> float:
         return Z_CRIT_FLAGGED_AR1 if name == "ar1" else Z_CRIT
 
@@ -619,6 +651,7 @@ def select(
                 if c.cv is not None
                 and significant(c.gain_nats, c.z, z_crit(c.name))
                 and not drive_step(c)
+                and not unseen_cycle(c)
             ]
             if not sig:
                 break
