@@ -282,68 +282,54 @@ def _ext_diagnostics(fit: Fit, data: StepData) -> Diagnostics:
     return diagnose(resid, data, int("ar1" in fit.model.names), scale)
 
 
-def _mean_before_noise(
-    final: Fit,
-    final_cv: CVScore,
-    data: StepData,
-    units: Units,
-    folds: list[np.ndarray],
-    rejections: list[Rejection],
-) -> tuple[Fit, CVScore]:
+def _mean_before_noise(final: Fit, data: StepData, keep: tuple[str, ...]) -> tuple[list[str], str]:
     """Effects that only reshape the noise (ar1, spread) are found only once the mean is
     right: while a location diagnostic remains significant they are named as the closest
-    effects of what is unexplained, not found, and the model is refitted without them."""
+    effects of what is unexplained, not found. Returns (effects to drop, why)."""
     noise = [n for n in final.model.names if n in NOISE_EFFECTS]
-    if not noise:
-        return final, final_cv
-    loc = _ext_diagnostics(final, data).location()
+    loc = _ext_diagnostics(final, data).location() if noise else []
     if not loc:
-        return final, final_cv
-    params = final.model.split(final.x)
-    for n in noise:
-        why = (
-            f"only reshapes the noise while the mean model is wrong ({loc[0]} remains "
-            "significant): closest, not found"
-        )
-        rejections.append(Rejection(n, params[n], why, 0.0, 0.0))
-    model = Model.of([n for n in final.model.names if n not in noise], final.model.ranges)
-    final = optimise(model, data, [model.join(params)])
-    return final, cross_validate(final, data, units, folds)
+        return [], ""
+    why = (
+        f"only reshapes the noise while the mean model is wrong ({loc[0]} remains "
+        "significant): closest, not found"
+    )
+    return noise, why
 
 
-def _tails_before_mean(
+def _tails_before_mean(final: Fit, data: StepData, keep: tuple[str, ...]) -> tuple[list[str], str]:
+    """While the noise needs tails heavier than the Student-t allows (df pinned at its lower
+    bound) and they fall on one side (the tail-balance test), the likelihood pulls the typical
+    step towards them, and a small loss imitates that pull: the effects (but the given
+    baseline's, `keep`) are named as the closest of what is unexplained, not found."""
+    drop = [n for n in final.model.names if n not in keep]
+    i_df = final.model.index("noise", "log_df")
+    if not drop or final.x[i_df] > final.model.lo[i_df] + 1e-4:
+        return [], ""
+    diag = _ext_diagnostics(final, data)
+    if diag.tails_p >= diag.threshold:
+        return [], ""
+    why = (
+        f"the noise needs one-sided tails heavier than a Student-t with df "
+        f"{float(np.exp(final.model.lo[i_df])):g} (tail balance p {diag.tails_p:.2g}): an "
+        "effect cannot be told from their pull on the typical step: closest, not found"
+    )
+    return drop, why
+
+
+def _refit_without(
     final: Fit,
-    final_cv: CVScore,
+    drop: list[str],
+    why: str,
     data: StepData,
     units: Units,
     folds: list[np.ndarray],
     rejections: list[Rejection],
-    keep: tuple[str, ...] = (),
 ) -> tuple[Fit, CVScore]:
-    """While the noise needs tails heavier than the Student-t allows (df pinned at its lower
-    bound) and they fall on one side (the tail-balance test), the likelihood pulls the typical
-    step towards them, and a small loss imitates that pull: the effects are named as the
-    closest of what is unexplained, not found, and the model is refitted without them (the
-    given baseline's effects `keep` stay)."""
-    drop = [n for n in final.model.names if n not in keep]
-    if not drop:
-        return final, final_cv
-    i_df = final.model.index("noise", "log_df")
-    if final.x[i_df] > final.model.lo[i_df] + 1e-4:
-        return final, final_cv
-    diag = _ext_diagnostics(final, data)
-    if diag.tails_p >= diag.threshold:
-        return final, final_cv
+    """The model refitted without `drop`, each listed as rejected for `why`."""
     params = final.model.split(final.x)
-    df_lo = float(np.exp(final.model.lo[i_df]))
-    for n in drop:
-        why = (
-            f"the noise needs one-sided tails heavier than a Student-t with df {df_lo:g} "
-            f"(tail balance p {diag.tails_p:.2g}): an effect cannot be told from their pull on "
-            "the typical step: closest, not found"
-        )
-        rejections.append(Rejection(n, params[n], why, 0.0, 0.0))
-    model = Model.of(keep, final.model.ranges)
+    rejections.extend(Rejection(n, params[n], why, 0.0, 0.0) for n in drop)
+    model = Model.of([n for n in final.model.names if n not in drop], final.model.ranges)
     final = optimise(model, data, [model.join(params)])
     return final, cross_validate(final, data, units, folds)
 
@@ -369,28 +355,20 @@ def analyze(
     units, folds = sel.units, sel.folds
     rejections = list(sel.rejections)
     final, final_cv = sel.final, sel.final_cv
-    final, final_cv = _mean_before_noise(final, final_cv, data, units, folds, rejections)
-    final, final_cv = _tails_before_mean(final, final_cv, data, units, folds, rejections, start)
+    for rule in (_mean_before_noise, _tails_before_mean):
+        drop, why = rule(final, data, start)
+        if drop:
+            final, final_cv = _refit_without(final, drop, why, data, units, folds, rejections)
     widen = float(stats.t.ppf(0.975, max(units.n_units - 1, 1)) / stats.norm.ppf(0.975))
     reps = bootstrap(final, data, units, n_boot, seed, progress) if n_boot > 0 else final.x[None, :]
     ci = _ci(final, reps, widen)
     if n_boot > 0:
         degenerate = _degenerate(final, ci)
         while degenerate and final.model.names:
-            drop = degenerate[0].split(".")[0]
-            est = final.model.split(final.x)[drop]
-            rejections.append(
-                Rejection(
-                    drop,
-                    est,
-                    f"degenerate bootstrap interval ({degenerate[0]} never moved)",
-                    0.0,
-                    0.0,
-                )
+            why = f"degenerate bootstrap interval ({degenerate[0]} never moved)"
+            final, final_cv = _refit_without(
+                final, [degenerate[0].split(".")[0]], why, data, units, folds, rejections
             )
-            model = Model.of([n for n in final.model.names if n != drop], final.model.ranges)
-            final = optimise(model, data, [model.join(final.model.split(final.x))])
-            final_cv = cross_validate(final, data, units, folds)
             reps = bootstrap(final, data, units, n_boot, seed, progress)
             ci = _ci(final, reps, widen)
             degenerate = _degenerate(final, ci)
