@@ -216,6 +216,58 @@ def tail_balance(aligned: np.ndarray) -> float:
     return float(stats.binomtest(lo, lo + hi, 0.5).pvalue)
 
 
+def _tested(data: StepData) -> list[tuple[str, np.ndarray, bool, np.ndarray, bool]]:
+    """The variables the binned tests run on: (name, values, categorical, defined, with a fine
+    pattern test)."""
+    out = []
+    for k, (v, cat, ok) in variables(data).items():
+        if ok.sum() < 20 or np.unique(v[ok]).size < 2:
+            continue
+        out.append((k, v, cat, ok, k in PATTERN_VARIABLES or (k.startswith("log_") and not cat)))
+    return out
+
+
+def _standardised(resid: np.ndarray, data: StepData, scale: np.ndarray | None) -> np.ndarray:
+    if scale is None:
+        return resid
+    return resid / np.where(scale > 0, scale, 1.0) * float(np.median(scale[data.moving]))
+
+
+def _within_run_scores(resid: np.ndarray, data: StepData) -> np.ndarray:
+    zs = np.zeros(data.n_steps)
+    zs[data.moving] = normal_scores(resid[data.moving])
+    return zs
+
+
+def _level(data: StepData) -> float:
+    """The family-wise level of one of `diagnose`'s tests (Bonferroni over all of them)."""
+    tested = _tested(data)
+    n_tests = 2 * len(tested) + sum(t[4] for t in tested) + 4  # + Ljung–Box, bias, period, tails
+    return ALPHA / n_tests
+
+
+def _periodicity(resid: np.ndarray, data: StepData) -> tuple[float, float]:
+    """(p, period_mm) of the best whole-cycle period (Bonferroni over the periods tried)."""
+    _, per, _, f, n_freqs = periodogram_start(resid, data, DataRanges.of(data))
+    n_used = min(int(data.moving.sum()), 2000)
+    return float(min(1.0, n_freqs * stats.f.sf(f, 2, max(n_used - 2, 1)))), per
+
+
+def autocorrelation_flagged(
+    resid: np.ndarray, data: StepData, n_ar: int = 0, scale: np.ndarray | None = None
+) -> bool:
+    """Whether `diagnose` would find the Ljung–Box test significant at its family-wise level,
+    without running the other tests."""
+    zs = _within_run_scores(_standardised(resid, data, scale), data)
+    return ljung_box(zs, data, n_fitted=n_ar)[1] < _level(data)
+
+
+def periodicity_flagged(resid: np.ndarray, data: StepData, scale: np.ndarray | None = None) -> bool:
+    """Whether `diagnose` would find the periodicity test significant at its family-wise
+    level, without running the other tests."""
+    return _periodicity(_standardised(resid, data, scale), data)[0] < _level(data)
+
+
 def diagnose(
     resid: np.ndarray, data: StepData, n_ar: int = 0, scale: np.ndarray | None = None
 ) -> Diagnostics:
@@ -223,26 +275,19 @@ def diagnose(
     model's noise scale per step, when it has a spread model) the tests see standardised
     residuals, so a spread the model describes is not reported as structure."""
     m = data.moving
-    if scale is not None:
-        resid = resid / np.where(scale > 0, scale, 1.0) * float(np.median(scale[m]))
+    resid = _standardised(resid, data, scale)
     aligned = resid * np.sign(data.u_mm)
     binned = []
     pattern = {}
-    for k, (v, cat, ok) in variables(data).items():
-        if ok.sum() < 20 or np.unique(v[ok]).size < 2:
-            continue
+    for k, v, cat, ok, fine in _tested(data):
         binned.append(_bins(v[ok], aligned[ok], resid[ok], k, categorical=cat))
-        if k in PATTERN_VARIABLES or (k.startswith("log_") and not cat):
+        if fine:
             pattern[k] = neighbour_pattern(v[ok], aligned[ok])
     r = resid[m]
-    zs = np.zeros(data.n_steps)
-    zs[m] = normal_scores(r)
+    zs = _within_run_scores(resid, data)
     q, p, rho = ljung_box(zs, data, n_fitted=n_ar)
     bias_p = float(stats.wilcoxon(r).pvalue) if r.size > 10 and np.any(r != 0) else 1.0
-    ranges = DataRanges.of(data)
-    _, per, _, f, n_freqs = periodogram_start(resid, data, ranges)
-    n_used = min(int(m.sum()), 2000)
-    periodic_p = float(min(1.0, n_freqs * stats.f.sf(f, 2, max(n_used - 2, 1))))
+    periodic_p, per = _periodicity(resid, data)
     sd = float(np.std(r, ddof=1)) if r.size > 1 else 0.0
     shape = {
         "mean_mm": float(np.mean(r)),

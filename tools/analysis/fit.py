@@ -30,11 +30,14 @@ from firmware_shims.world.plant import (
     simulate_runs,
 )
 from tools.analysis.data import StepData, Units
-from tools.analysis.model import DataRanges, Model, start_grid
+from tools.analysis.model import DRIVE_STEP_MM, DataRanges, Model, start_grid
 
 #: the library's effects, in the order the plant defines them (its candidate order)
 CANDIDATES = LIBRARY_NAMES
 Z_CRIT = 3.0  # paired z of the held-out gain over units needed to add (or keep) an effect
+# ar1 while the Ljung–Box test flags the model without it (at the family-wise level: that test
+# is the evidence of autocorrelation, the held-out gain shows the coefficient carries over)
+Z_CRIT_FLAGGED_AR1 = 2.0
 MIN_GAIN_NATS = 4.0  # and at least this much total held-out log-likelihood
 SCREEN_NATS = 2.0  # an effect that does not gain this much in-sample cannot gain held-out
 # an effect this far behind the best candidate in-sample (nats, or fraction of the best's gain)
@@ -45,7 +48,10 @@ QUICK_ITER = 30  # L-BFGS-B iterations of the screening fit of each candidate
 WORSE_Z = 2.0  # a held-out metric is worse when its paired increase has z above this ...
 WORSE_FRAC = 0.05  # ... and it grows by more than this fraction
 NOISE_RATIO = 3.0  # model noise scale / baseline robust residual spread in a bin: not explained
-SIM_REPEATS = 4  # simulations per held-out fold for the distribution distance
+# a grid move gaining less only trades which positions sit next to a threshold: it is not a
+# better grid (a fold fit that takes it rounds held-out positions the wrong way)
+GRID_MOVE_NATS = 0.5
+SIM_REPEATS = 16  # simulations per held-out fold for the distribution distance
 PARTNERS = 3  # strongest other candidates a rejected one is refitted with
 TIE_Z = 1.0  # candidates whose held-out gains differ by less (paired z) are indistinguishable
 STAND_IN_SHARE = 0.5  # after a rejection, a candidate must gain this share of what it gained
@@ -136,29 +142,54 @@ def excitation_hint(data: StepData, names: list[str]) -> str:
 def _grid_refine(model: Model, data: StepData, w: np.ndarray | None, x: np.ndarray) -> np.ndarray:
     """Coordinate search over the step grid's pitch and phase (the likelihood is piecewise
     constant in them: gradients are zero almost everywhere). A pitch change keeps the grid
-    point nearest the log's centre in place, so pitch and phase do not fight."""
+    point nearest the log's centre in place, so pitch and phase do not fight. Scans across
+    the pitch find the grid; a local search with halving steps then places it to 1/4096 of a
+    pitch (a grid off by a few thousandths of its pitch rounds the positions nearest its
+    thresholds the wrong way: whole-pitch errors that look like heavy tails)."""
     i_q, i_p = model.index("quantisation", "step_mm"), model.index("quantisation", "phase_mm")
     r = model.ranges
     centre = 0.5 * (r.x_lo + r.x_hi)
     best, best_v = x.copy(), model.nll(x, data, w)
+
+    def pitch_trial(q: float, ph: float, rel: float, at: float = centre) -> tuple[float, float]:
+        """Pitch changed by `rel`, the grid point nearest `at` held in place."""
+        qq = q * (1.0 + rel)
+        return qq, at - (at - ph) / q * qq
+
+    def keep_better(trials: list[tuple[float, float]]) -> bool:
+        nonlocal best, best_v
+        better = False
+        for qq, pp in trials:
+            y = best.copy()
+            y[i_q], y[i_p] = qq, pp
+            y = model.clip(y)
+            f = model.nll(y, data, w)
+            if f < best_v - GRID_MOVE_NATS:
+                best, best_v, better = y, f, True
+        return better
+
     for fine in (1.0, 0.25):
         for which in ("q", "p", "q"):
             q, ph = best[i_q], best[i_p]
             if which == "q":
                 step = fine * 0.25 * q / r.x_span
-                k_c = (centre - ph) / q
-                trials = [(qq, centre - k_c * qq) for qq in q * (1.0 + step * np.arange(-4, 5))]
+                keep_better([pitch_trial(q, ph, step * k) for k in range(-4, 5)])
             else:
-                trials = [
-                    (q, ph + q * f * fine) for f in np.linspace(-0.5, 0.5, 12, endpoint=False)
-                ]
-            for qq, pp in trials:
-                y = best.copy()
-                y[i_q], y[i_p] = qq, pp
-                y = model.clip(y)
-                f = model.nll(y, data, w)
-                if f < best_v:
-                    best, best_v = y, f
+                keep_better(
+                    [(q, ph + q * f * fine) for f in np.linspace(-0.5, 0.5, 12, endpoint=False)]
+                )
+    # locally, each end of the span moves alone too (a pitch change about either end)
+    ph_frac = 1.0 / 96.0
+    for _ in range(60):
+        if ph_frac < 1.0 / 4096.0:
+            break
+        q, ph = best[i_q], best[i_p]
+        q_rel = 2.0 * ph_frac * q / r.x_span  # moves the far end by ph_frac of a pitch
+        local = [(q, ph - q * ph_frac), (q, ph + q * ph_frac)]
+        for at in (centre, r.x_lo, r.x_hi):
+            local += [pitch_trial(q, ph, -q_rel, at), pitch_trial(q, ph, q_rel, at)]
+        if not keep_better(local):
+            ph_frac *= 0.5
     return best
 
 
@@ -283,8 +314,32 @@ def paired_gain(base: CVScore, new: CVScore) -> tuple[float, float]:
     return total, float(g.mean() / (sd / np.sqrt(g.size)))
 
 
-def significant(gain: float, z: float) -> bool:
-    return gain > MIN_GAIN_NATS and z > Z_CRIT
+def significant(gain: float, z: float, z_crit: float = Z_CRIT) -> bool:
+    return gain > MIN_GAIN_NATS and z > z_crit
+
+
+def _innovations(fit: Fit, data: StepData) -> tuple[np.ndarray, np.ndarray | None]:
+    """The fit's innovations and, when the model has a spread, its noise scale per step."""
+    t = fit.model.terms(fit.x, data)
+    return t.eta0, (t.sigma if "spread" in fit.model.names else None)
+
+
+def autocorrelated(fit: Fit, data: StepData) -> bool:
+    """Whether the Ljung–Box test flags the fit's innovations at the family-wise level (the
+    diagnostics' own test, on standardised innovations when the model has a spread)."""
+    from tools.analysis.diagnostics import autocorrelation_flagged
+
+    eta, scale = _innovations(fit, data)
+    return autocorrelation_flagged(eta, data, int("ar1" in fit.model.names), scale)
+
+
+def periodic_seen(fit: Fit, data: StepData) -> bool:
+    """Whether the periodicity test (whole cycles) flags the fit's innovations at the
+    family-wise level."""
+    from tools.analysis.diagnostics import periodicity_flagged
+
+    eta, scale = _innovations(fit, data)
+    return periodicity_flagged(eta, data, scale)
 
 
 @dataclass
@@ -350,7 +405,7 @@ def worse_metrics(
     ref: HeldOutPaths, new: HeldOutPaths, sigma_mm: float, check_w1: bool = True
 ) -> list[str]:
     """Held-out gain metrics the new model makes worse (beyond their noise: paired over units
-    for the end error; for W1, 5 % or σ/(2√n) — about 1.5 standard errors of the difference —
+    for the end error; for W1, 5 % or σ/(2√n) — about 2 standard errors of the difference —
     simulated `SIM_REPEATS` times against the same measured steps)."""
     out = []
     e0, e1 = ref.end_err**2, new.end_err**2
@@ -498,12 +553,49 @@ def select(
         else None
     )
 
+    def drive_step(c: Candidate) -> bool:
+        """A grid at the drive's own step is the drive, not an effect (its physical zero):
+        its gain only says the log resolves the drive's steps. Noted in the trace."""
+        if c.name != "quantisation":
+            return False
+        q = c.fit.model.split(c.fit.x)["quantisation"]["step_mm"]
+        if q > DRIVE_STEP_MM * 1.01:
+            return False
+        c.rejected = f"the drive's own step ({q:.4g} mm): not an effect"
+        return True
+
+    seen: dict[tuple[str, ...], bool] = {}
+
+    def unseen_cycle(c: Candidate) -> bool:
+        """A cycle within the span of positions that the periodicity test (whole cycles) does
+        not see in the current model is a chance of the period search, not added (noted in the
+        trace); a partial cycle over the stroke has no such test."""
+        if c.name != "periodic":
+            return False
+        per = c.fit.model.split(c.fit.x)["periodic"]["period_mm"]
+        if per > ranges.x_span:
+            return False
+        key = current.model.names
+        if key not in seen:
+            seen[key] = periodic_seen(current, data)
+        if seen[key]:
+            return False
+        c.rejected = f"a {per:.3g} mm cycle the periodicity test does not see: not added"
+        return True
+
+    def z_crit(name: str) -> float:
+        return Z_CRIT_FLAGGED_AR1 if name == "ar1" else Z_CRIT
+
     while True:
-        # a short fit of every candidate screens; the contenders are then fitted to the end
+        # a short fit of every candidate screens; the contenders are then fitted to the end;
+        # ar1 only while the Ljung–Box test flags the current model (no autocorrelation seen,
+        # none to explain: a chance correlation of the noise is not an effect)
+        offered = [n for n in candidates if n not in current.model.names]
+        if "ar1" in offered and not autocorrelated(current, data):
+            offered.remove("ar1")
         cands = [
             fit_candidate((*current.model.names, n), n, current, maxiter=QUICK_ITER)
-            for n in candidates
-            if n not in current.model.names
+            for n in offered
         ]
 
         def contender(c: Candidate, top: float, slack: float = 1.0) -> bool:
@@ -538,7 +630,14 @@ def select(
             for c in pool:
                 if c.cv is None and contender(c, top):
                     score(c, cur_cv)
-            sig = [c for c in pool if c.cv is not None and significant(c.gain_nats, c.z)]
+            sig = [
+                c
+                for c in pool
+                if c.cv is not None
+                and significant(c.gain_nats, c.z, z_crit(c.name))
+                and not drive_step(c)
+                and not unseen_cycle(c)
+            ]
             if not sig:
                 break
             # a weak candidate does not stand in for a much stronger rejected one (it would be
@@ -576,7 +675,7 @@ def select(
         assert accepted.cv is not None
         trace[-1]["added"] = accepted.name
         for o in cands:  # what the log cannot tell from the chosen one
-            if o is accepted or o.cv is None or not significant(o.gain_nats, o.z):
+            if o is accepted or o.cv is None or not significant(o.gain_nats, o.z, z_crit(o.name)):
                 continue
             g, z = paired_gain(o.cv, accepted.cv)
             if abs(z) < TIE_Z:
@@ -614,7 +713,8 @@ def select(
                     "z": round(z, 2),
                 }
             )
-            if not significant(keep, z):
+            flagged = n == "ar1" and autocorrelated(c.fit, data)
+            if not significant(keep, z, Z_CRIT_FLAGGED_AR1 if flagged else Z_CRIT):
                 trace[-1]["dropped"] = True
                 current, cur_cv, changed = c.fit, c.cv, True
                 break
