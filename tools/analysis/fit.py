@@ -25,12 +25,13 @@ from firmware_shims.world.plant import (
     LIBRARY_NAMES,
     NOISE_EFFECTS,
     PlantSpec,
+    Quantisation,
     baseline_plant,
     deterministic_response,
     simulate_runs,
 )
 from tools.analysis.data import StepData, Units
-from tools.analysis.model import DRIVE_STEP_MM, DataRanges, Model, start_grid
+from tools.analysis.model import DataRanges, Model, start_grid
 
 #: the library's effects, in the order the plant defines them (its candidate order)
 CANDIDATES = LIBRARY_NAMES
@@ -559,7 +560,7 @@ def select(
         if c.name != "quantisation":
             return False
         q = c.fit.model.split(c.fit.x)["quantisation"]["step_mm"]
-        if q > DRIVE_STEP_MM * 1.01:
+        if q > Quantisation.DRIVE_STEP_MM * 1.01:
             return False
         c.rejected = f"the drive's own step ({q:.4g} mm): not an effect"
         return True
