@@ -18,7 +18,7 @@ DESCRIPTION = (
     "rcs analyze on a generated 20,000-step log with the whole effect library: wall "
     "time and peak memory"
 )
-TARGET_S = 15.0
+TARGET_S = 10.0  # with the physical search ranges (a 20,000-step log)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,9 +53,9 @@ def run(args: argparse.Namespace) -> BenchResult:
             "tools.cli",
             "analyze",
             str(log),
-            "--json",
+            "--json-out",
             str(out),
-            "--report",
+            "--out",
             str(Path(tmp) / "report"),
             "--bootstrap",
             str(args.bootstrap),
