@@ -304,17 +304,19 @@ async def test_zero_during_a_master_outage_is_refused_until_the_session_lapses()
         while server.master is not None:
             await asyncio.sleep(0.005)
         zero = DriveCommand(axis=Axis.TRANSLATION, action=DriveAction.ZERO, position_mu=0.0)
+        admin = await _admin(str(server.admin_socket), 0x600)
+        ack = await admin.request(zero, DriveCommandAck)
+        assert not ack.ok and "master session is live" in ack.detail, ack.detail
+        admin.close()
+        # `rcs zero` waits for the session to lapse, then asks again: only then does the
+        # request reach the drive (the simulated one cannot zero, and says so)
         code, text = await asyncio.to_thread(
             _rcs, "zero", "translation", "--socket", str(server.admin_socket)
         )
         (said,) = [ln for ln in text.splitlines() if ln.startswith("rcs zero:")]
-        assert code != 0 and "master session is live" in said, text
-        await asyncio.sleep(server.deadman.timeout_s)
-        admin = await _admin(str(server.admin_socket), 0x600)
-        ack = await admin.request(zero, DriveCommandAck)
-        # lapsed: the request reaches the drive (the simulated one cannot zero, and says so)
-        assert "refused" not in ack.detail and "cannot be zeroed" in ack.detail, ack.detail
-        admin.close()
+        assert code != 0 and "cannot be zeroed" in said, text
+        left = server._master_left_at
+        assert left is not None and time.monotonic() >= left + server.deadman.timeout_s
     finally:
         await server.close()
 
