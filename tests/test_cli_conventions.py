@@ -355,3 +355,15 @@ def test_json_out_writes_what_json_prints_in_a_real_process(tmp_path: Path) -> N
     assert written.returncode == 0, written.stderr
     assert json.loads(target.read_text()) == json.loads(printed.stdout)
     assert written.stdout.startswith("slave configuration from")  # the human text beside it
+
+
+def test_a_benchmark_file_that_is_missing_is_one_line_before_any_timing(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["bench", "inference", "--combined", "/nonexistent/plant+gru.onnx"])
+    assert (
+        str(info.value)
+        == "rcs bench inference: --combined /nonexistent/plant+gru.onnx: no such file"
+    )
+    assert "Traceback" not in capsys.readouterr().err

@@ -67,6 +67,9 @@ def run(args: argparse.Namespace) -> BenchResult:
     from slave_daemon.compensation.features import FeatureWindow
     from slave_daemon.compensation.onnx import DEFAULT_MODEL, OnnxModel
 
+    for option, given in (("--model", args.model), ("--combined", args.combined)):
+        if given and not Path(given).is_file():  # before any timing starts
+            raise SystemExit(f"rcs bench inference: {option} {given}: no such file")
     path = args.model or str(DEFAULT_MODEL)
     model = OnnxModel(path)
     win = FeatureWindow()
