@@ -4,36 +4,32 @@ and with the simulated plant's statistics."""
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import rcs_loopback, rcs_script
 from scipy import stats
 
 from firmware_shims.world.profiles import VaryingProfile
 from protocol.steplog import REQUIRED_COLUMNS, read_steplog
 
-RCS = str(Path(sys.executable).with_name("rcs"))
-
 
 def loopback(tmp_path: Path, *args: str) -> tuple[dict, dict]:
-    out = tmp_path / "steps.csv"
-    proc = subprocess.run(
-        [RCS, "loopback", "--json", "--out", str(out), *args],
-        capture_output=True,
-        text=True,
-        timeout=240,
-        cwd=tmp_path,
-    )
-    assert proc.returncode == 0, proc.stderr + proc.stdout
-    summary = json.loads(proc.stdout)
-    cols = read_steplog(out)
+    summary, cols = rcs_loopback(tmp_path, *args)
     assert list(cols)[: len(REQUIRED_COLUMNS)] == list(REQUIRED_COLUMNS)
     return summary, cols
+
+
+def _open_loop_on_stiction(tmp_path: Path) -> list[str]:
+    """The loopback options of an open-loop run (no compensator, no feedback) on a plant that
+    loses 0.3 mm on every step (its file written in `tmp_path`)."""
+    from firmware_shims.world.plant import PlantSpec, make_effect
+
+    plant = tmp_path / "stiction.json"
+    PlantSpec(sigma_mm=0.01, effects=[make_effect("stiction", loss_mm=0.3)]).dump(plant)
+    return ["--plant", str(plant), "--compensator", "none", "--no-feedback"]
 
 
 def test_uniform_profile_end_to_end(tmp_path: Path) -> None:
@@ -128,9 +124,7 @@ def test_errors_match_the_in_silico_model(tmp_path: Path) -> None:
 
 
 def test_plain_loopback_needs_no_options(tmp_path: Path) -> None:
-    proc = subprocess.run(
-        [RCS, "loopback"], capture_output=True, text=True, timeout=240, cwd=tmp_path
-    )
+    proc = rcs_script("loopback", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "step log:" in proc.stdout
     (log,) = tmp_path.glob("steplog-*.csv")
@@ -140,17 +134,9 @@ def test_plain_loopback_needs_no_options(tmp_path: Path) -> None:
 def test_loopback_runs_the_simulated_driver_with_a_plant_file(tmp_path: Path) -> None:
     """`--plant FILE` reaches the register-level simulated drive: 0.3 mm lost on every step
     (7 mm over the stroke, open loop: past the following-error limit, here lifted)."""
-    from firmware_shims.world.plant import PlantSpec, make_effect
-
-    plant = tmp_path / "stiction.json"
-    PlantSpec(sigma_mm=0.01, effects=[make_effect("stiction", loss_mm=0.3)]).dump(plant)
     summary, cols = loopback(
         tmp_path,
-        "--plant",
-        str(plant),
-        "--compensator",
-        "none",
-        "--no-feedback",
+        *_open_loop_on_stiction(tmp_path),
         "--slave-set",
         "translation.following_error_mm=20",
     )
@@ -162,13 +148,7 @@ def test_loopback_runs_the_simulated_driver_with_a_plant_file(tmp_path: Path) ->
 
 def _fail(tmp_path: Path, *args: str) -> tuple[str, Path]:
     out = tmp_path / "steps.csv"
-    proc = subprocess.run(
-        [RCS, "loopback", "--out", str(out), *args],
-        capture_output=True,
-        text=True,
-        timeout=240,
-        cwd=tmp_path,
-    )
+    proc = rcs_script("loopback", "--out", str(out), *args, cwd=tmp_path)
     assert proc.returncode == 1, proc.stdout + proc.stderr
     # one line for the person (a progress bar over several runs may stand beside it)
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("rcs loopback:")]
@@ -197,20 +177,7 @@ def test_a_carriage_that_drifts_from_its_command_latches_a_following_error(
     """Open loop on a plant that loses 0.3 mm a step the carriage drifts from the command; at
     the 3 mm following-error limit the slave halts and latches FOLLOWING_ERROR, and the master
     says so (its exit line, the step log's status and reason)."""
-    from firmware_shims.world.plant import PlantSpec, make_effect
-
-    plant = tmp_path / "stiction.json"
-    PlantSpec(sigma_mm=0.01, effects=[make_effect("stiction", loss_mm=0.3)]).dump(plant)
-    line, out = _fail(
-        tmp_path,
-        "--plant",
-        str(plant),
-        "--compensator",
-        "none",
-        "--no-feedback",
-        "--time-scale",
-        "50",
-    )
+    line, out = _fail(tmp_path, *_open_loop_on_stiction(tmp_path), "--time-scale", "50")
     assert "FAULT/FOLLOWING_ERROR" in line, line
     cols = read_steplog(out)
     assert cols["status"][-1] == "FAULT" and cols["reason"][-1] == "FOLLOWING_ERROR"
