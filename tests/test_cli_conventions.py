@@ -10,34 +10,22 @@ import json
 import os
 import socket
 import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from processes import ENV, ROOT, python
 
 from firmware_shims.daemon.config import package_version
 from tools.cli import build_parser, main
 from tools.procs import start_slave, stopping
 
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT), "RCS_CONFIG_DIR": ""}
-
 
 def run(
     *args: str, module: str = "tools", stdout: int | None = subprocess.PIPE, timeout: float = 120
 ) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", module, *args],
-        stdout=stdout,
-        stderr=subprocess.PIPE,
-        text=True,
-        timeout=timeout,
-        env=ENV,
-        cwd=ROOT,
-        check=False,
-    )
+    return python("-m", module, *args, stdout=stdout, timeout_s=timeout)
 
 
 def leaves(
@@ -210,14 +198,8 @@ def test_status_finds_the_slave_from_the_default_configuration(slave: int, tmp_p
     (tmp_path / "master.toml").write_text(
         f'[link]\nhost = "127.0.0.1"\nport = {slave}\nplaintext = true\n'
     )
-    out = subprocess.run(
-        [sys.executable, "-m", "tools", "status"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-        check=False,
-        env={**ENV, "RCS_CONFIG_DIR": str(tmp_path)},
+    out = python(
+        "-m", "tools", "status", timeout_s=60, env={**ENV, "RCS_CONFIG_DIR": str(tmp_path)}
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("state        ready")
@@ -273,15 +255,7 @@ def test_a_command_imports_only_its_own_module() -> None:
             ["tools.commands.bench", "tools.bench.protocol"],
         ),
     ):
-        out = subprocess.run(
-            [sys.executable, "-c", probe, *argv],
-            capture_output=True,
-            text=True,
-            timeout=120,
-            env=ENV,
-            cwd=ROOT,
-            check=False,
-        )
+        out = python("-c", probe, *argv, timeout_s=120)
         loaded = out.stdout.strip().splitlines()[-1]
         assert loaded == repr(sorted(expected)), (argv, out.stdout[-500:], out.stderr[-500:])
 

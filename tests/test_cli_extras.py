@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from processes import ROOT, python
+
 HEAVY = ("matplotlib", "onnx", "torch")
 
 
@@ -43,26 +43,12 @@ def _blocked(tmp_path: Path) -> dict[str, str]:
 
 
 def _rcs(env: dict[str, str], *args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "tools", *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env=env,
-        cwd=cwd,
-        check=False,
-    )
+    return python("-m", "tools", *args, env=env, cwd=cwd, timeout_s=120)
 
 
 def test_loopback_runs_without_plotting_onnx_or_torch(tmp_path: Path) -> None:
     env = _blocked(tmp_path)
-    probe = subprocess.run(
-        [sys.executable, "-c", "import matplotlib"],
-        env=env,
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    probe = python("-c", "import matplotlib", env=env)
     assert probe.returncode != 0  # the block works
     out = _rcs(
         env, "loopback", "--distance-mm", "20", "--out", str(tmp_path / "s.csv"), cwd=tmp_path

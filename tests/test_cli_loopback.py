@@ -11,22 +11,13 @@ import sys
 import time
 from pathlib import Path
 
-from protocol.steplog import read_steplog
+from processes import ENV, python
 
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT), "RCS_CONFIG_DIR": ""}
+from protocol.steplog import read_steplog
 
 
 def _rcs(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "tools", "loopback", *args],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        cwd=tmp_path,
-        env=ENV,
-        check=False,
-    )
+    return python("-m", "tools", "loopback", *args, cwd=tmp_path, timeout_s=180)
 
 
 def test_a_failed_run_prints_its_reason(tmp_path: Path) -> None:
