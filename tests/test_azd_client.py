@@ -10,6 +10,7 @@ from collections.abc import Awaitable, Callable
 from typing import Any
 
 import pytest
+from azd_helpers import move_block
 
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive import DriveFault, FaultReason
@@ -84,14 +85,7 @@ def test_an_emergency_stop_reaches_both_drives_in_one_broadcast_frame() -> None:
     async def body(t: AzdKdDrive, r: AzdKdDrive, server: SimAzdKdServer) -> None:
         for d in server.drivers.values():  # both moving (started behind the client's back)
             d._start_move(
-                R.direct_block(
-                    op_type=R.OP_INCREMENTAL_COMMAND,
-                    position_steps=50_000,
-                    speed_hz=2000,
-                    rate_hz_s=4000,
-                    stop_rate_hz_s=4000,
-                    current_permille=1000,
-                )
+                move_block(50_000, speed_hz=2000, rate=4000, op_type=R.OP_INCREMENTAL_COMMAND)
             )
         before = dict(server.requests)
         await t.stop()  # translation's own STOP: the broadcast stops rotation too

@@ -10,6 +10,7 @@ import asyncio
 import math
 
 import pytest
+from azd_helpers import move_block as block
 from conftest import ManualClock
 
 from firmware_shims.drive.azd_kd import registers as R
@@ -23,20 +24,6 @@ K = 1000 / 6.0  # steps per mm, the default axis
 def make(stroke_mm: tuple[float, float] = (-math.inf, math.inf)) -> tuple[SimAzdKd, ManualClock]:
     clock = ManualClock()
     return SimAzdKd(SimAxis(1, start_mu=0.0, stroke_mu=stroke_mm), clock), clock
-
-
-def block(
-    position_steps: int, *, speed_hz: int = 1000, rate: int = 10000, trigger: int = 1
-) -> list[int]:
-    return R.direct_block(
-        op_type=R.OP_ABSOLUTE,
-        position_steps=position_steps,
-        speed_hz=speed_hz,
-        rate_hz_s=rate,
-        stop_rate_hz_s=rate,
-        current_permille=1000,
-        trigger=trigger,
-    )
 
 
 def write_block(dev: SimAzdKd, words: list[int]) -> None:

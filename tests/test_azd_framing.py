@@ -16,6 +16,7 @@ import tty
 from collections.abc import Awaitable, Callable
 
 import pytest
+from azd_helpers import move_block
 
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive.azd_kd import registers as R
@@ -112,14 +113,7 @@ def test_broadcast_is_executed_by_every_driver_and_answered_by_none() -> None:
 
 
 def block() -> list[int]:
-    return R.direct_block(
-        op_type=R.OP_ABSOLUTE,
-        position_steps=100_000,
-        speed_hz=1000,
-        rate_hz_s=2000,
-        stop_rate_hz_s=2000,
-        current_permille=1000,
-    )
+    return move_block(100_000, rate=2000)
 
 
 def test_an_absent_id_gets_silence_and_the_next_request_is_answered() -> None:

@@ -26,6 +26,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import pytest
+from azd_helpers import move_block
 
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive.azd_kd import registers as R
@@ -124,14 +125,7 @@ def arduino_sequence(port: str, server: SimAzdKdServer) -> dict[str, Any]:
     inst.clear_buffers_before_each_transaction = True
     out: dict[str, Any] = {}
     try:
-        block = R.direct_block(
-            op_type=R.OP_ABSOLUTE,
-            position_steps=4000,
-            speed_hz=1000,
-            rate_hz_s=10000,
-            stop_rate_hz_s=10000,
-            current_permille=1000,
-        )
+        block = move_block(4000)
         inst.write_registers(R.DIRECT_BLOCK, block)
         out["moving"] = bool(inst.read_register(R.OUTPUT_STATUS_LOWER) >> 13 & 1)
         inst.write_long(R.DIRECT_SPEED, 4000, signed=True)  # the speed field, then trigger -4
