@@ -16,7 +16,6 @@ import argparse
 import asyncio
 import contextlib
 import logging
-import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 from firmware_shims.daemon.clock import make_clock
 from firmware_shims.daemon.config import ConfigError, default_config_path, load_config
 from firmware_shims.daemon.logs import configure_logging
+from firmware_shims.daemon.tasks import stop_on_signals
 from protocol.messages import Axis
 from tools.commands import add_json_options, emit_json
 
@@ -416,12 +416,7 @@ def _sim(args: argparse.Namespace) -> int:
             print(f"rcs drive sim: cannot open the pty at {args.link}: {exc}", file=sys.stderr)
             return 1
         print(f"simulated AZD-KD ids 1, 2 on {args.link} ({args.baudrate} 8N1)", flush=True)
-        stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            with contextlib.suppress(NotImplementedError):
-                loop.add_signal_handler(sig, stop.set)
-        await stop.wait()
+        await stop_on_signals().wait()
         await line.close()
         return 0
 
