@@ -1,8 +1,10 @@
 """The step log: the one data format every tool reads and writes, and the real robot records.
 
-A CSV file with a header, one row per executed step (translation axis). The first nine columns
-are the contract (names and meaning never change); more columns may follow and readers must
-ignore the ones they do not know:
+A CSV file with a header, one row per executed step of one axis. The first nine columns are the
+contract (names and meaning never change); more columns may follow and readers must ignore the
+ones they do not know. The value columns keep their `_mm` names on both axes but hold the row's
+*machine unit*: millimetres on a translation row, degrees on a rotation row (`cmd_mm` of a
+rotation row is a commanded rotation in degrees, `master_v_mm_s` in degrees per second):
 
     run              run id or label (e.g. 12, r00, trial-3); runs in order of first appearance
     step             step index within the run, from 0
@@ -18,6 +20,12 @@ Extra columns written by the master daemon: seq, status, reason, target_mm, move
 rtt_ms, force_n, and the tracking lag: lag_ms (from the hand reaching the step's target to the
 slave's ack of it, in the master's clock — see protocol/tracking.py) and trail_mm (hand minus
 slave position when the ack arrived, mm).
+
+The axis columns, after those: `axis` ("translation" | "rotation"), `unit` ("mm" | "deg", the
+axis's machine unit) and `combined` (1 when the step moved both axes: it is then two rows, one
+per axis, with the same `seq`; else 0). A log without an `axis` column, or a row with it empty,
+is translation. `read_steplog(..., axis=...)` returns one axis's rows (translation by default,
+so a reader that knows one axis reads a mixed log unchanged).
 
 Event rows: a row whose `status` is in `EVENT_STATUSES` records something that happened between
 steps, not a step. `LINK_DOWN`: a link outage; `t_s` when it began, `reason` how it ended
@@ -61,7 +69,12 @@ EXTRA_COLUMNS = (
     "lag_ms",
     "trail_mm",
 )
-COLUMNS = REQUIRED_COLUMNS + EXTRA_COLUMNS
+AXIS_COLUMNS = ("axis", "unit", "combined")
+COLUMNS = REQUIRED_COLUMNS + EXTRA_COLUMNS + AXIS_COLUMNS
+TRANSLATION = "translation"
+ROTATION = "rotation"
+#: each axis's machine unit: what its rows' value columns hold
+AXIS_UNITS = {TRANSLATION: "mm", ROTATION: "deg"}
 LINK_DOWN = "LINK_DOWN"
 EVENT_STATUSES = (LINK_DOWN,)
 
@@ -110,7 +123,12 @@ class StepLogWriter:
         self.rows = 0
 
     def write(self, row: dict[str, Any]) -> None:
+        """One row; a row that does not name its axis is translation (mm, not combined)."""
         StepRow.model_validate({k: row[k] for k in REQUIRED_COLUMNS})
+        given = {k: v for k, v in row.items() if v is not None and v != ""}
+        row = {**axis_fields(row.get("axis"), bool(row.get("combined"))), **given}
+        if row["unit"] != AXIS_UNITS.get(row["axis"]):
+            raise ValueError(f"step log row: axis {row['axis']!r} with unit {row['unit']!r}")
         self._csv.writerow([_fmt(row.get(c)) for c in self.columns])
         self._file.flush()
         self.rows += 1
@@ -124,6 +142,14 @@ class StepLogWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def axis_fields(axis: str | None, combined: bool = False) -> dict[str, Any]:
+    """The axis columns of a row of `axis` (None: translation)."""
+    name = axis or TRANSLATION
+    if name not in AXIS_UNITS:
+        raise ValueError(f"step log axis {name!r}: expected one of {sorted(AXIS_UNITS)}")
+    return {"axis": name, "unit": AXIS_UNITS[name], "combined": int(combined)}
 
 
 def write_steplog(path: str | os.PathLike[str], columns: dict[str, Any]) -> None:
@@ -177,6 +203,19 @@ def _check_row(row: dict[str, str], where: str) -> None:
                     bad = "is negative"
         if bad:
             raise StepLogError(f"{where}, column {col}: value {value!r} {bad}")
+    axis = (row.get("axis") or "").strip() or TRANSLATION
+    checks = (
+        ("axis", axis in AXIS_UNITS, f"is not one of {sorted(AXIS_UNITS)}"),
+        (
+            "unit",
+            (row.get("unit") or "").strip() in ("", AXIS_UNITS.get(axis)),
+            f"is not the {axis} axis's unit {AXIS_UNITS.get(axis)!r}",
+        ),
+        ("combined", (row.get("combined") or "").strip() in ("", "0", "1"), "is not 0 or 1"),
+    )
+    for col, ok, why in checks:
+        if not ok:
+            raise StepLogError(f"{where}, column {col}: value {row.get(col)!r} {why}")
 
 
 def _run_column(values: list[str]) -> np.ndarray:
@@ -187,13 +226,22 @@ def _run_column(values: list[str]) -> np.ndarray:
         return np.array([v.strip() for v in values], dtype=str)
 
 
+def _names(axis: str) -> tuple[str, ...]:
+    """How a row of `axis` may say so (translation: also by saying nothing)."""
+    return (axis, "") if axis == TRANSLATION else (axis,)
+
+
 def read_steplog(
-    source: str | os.PathLike[str] | io.TextIOBase, *, events: bool = False
+    source: str | os.PathLike[str] | io.TextIOBase,
+    *,
+    events: bool = False,
+    axis: str | None = TRANSLATION,
 ) -> dict[str, np.ndarray]:
     """Read a step log into columns: `run` int64 (or str when the file labels its runs, e.g.
     `r00`; runs keep their order of first appearance), int64 for step, float64 for the
     required numeric columns, float64 (NaN for empty) for numeric extras, str for the rest.
-    Event rows (see above) only with `events=True`.
+    Event rows (see above) only with `events=True`. The rows of `axis` only (a row that does
+    not name one is translation); `axis=None`: every axis's rows.
 
     Any problem is one `StepLogError` line naming the file, the row (data rows from 1, and the
     file's line), the column and the value."""
@@ -223,8 +271,16 @@ def read_steplog(
     finally:
         if close:
             handle.close()
-    if not events and "status" in raw:
-        keep = [i for i, v in enumerate(raw["status"]) if v not in EVENT_STATUSES]
+    if axis is not None and axis not in AXIS_UNITS:
+        raise ValueError(f"axis {axis!r}: expected one of {sorted(AXIS_UNITS)}")
+    n = len(raw.get("run", []))
+    keep = [
+        i
+        for i in range(n)
+        if (events or "status" not in raw or raw["status"][i] not in EVENT_STATUSES)
+        and (axis is None or (raw["axis"][i].strip() if "axis" in raw else "") in _names(axis))
+    ]
+    if len(keep) < n:
         raw = {k: [v[i] for i in keep] for k, v in raw.items()} if keep else {}
     out: dict[str, np.ndarray] = {}
     for key, values in raw.items():

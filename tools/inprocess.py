@@ -3,6 +3,10 @@ compensator under test and a `SimDrive` on the plant, on a simulated clock runni
 than real time. The same path records training data (`rcs train --record`, compensation
 `none`), runs the bulk of the evaluation (`rcs evaluate`) and the calibration's noise floor;
 only the network and the master daemon are left out.
+
+Either axis: `axis=Axis.ROTATION` runs the strokes on the plant's rotation section, in degrees
+(a `Stroke`'s and a `RunTrace`'s `_mm` fields then hold degrees: the axis's machine unit, as
+in the step log), and the step log's rows say so.
 """
 
 from __future__ import annotations
@@ -17,10 +21,10 @@ import numpy as np
 
 from firmware_shims.clamp.sim import SimClamp
 from firmware_shims.daemon.clock import ScaledClock
-from firmware_shims.drive.sim import SimDrive
+from firmware_shims.drive.sim import ROTATION_ACCEL_DEG_S2, SimDrive
 from firmware_shims.world.plant import PlantSpec
 from protocol.messages import AckStatus, Axis, Step, StepAck, StepMode
-from protocol.steplog import REQUIRED_COLUMNS, write_steplog
+from protocol.steplog import REQUIRED_COLUMNS, axis_fields, write_steplog
 from slave_daemon.compensation import Compensator
 from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
 
@@ -29,7 +33,16 @@ from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
 EVAL_LIMITS = AxisLimits(
     min_mu=-1000.0, max_mu=1000.0, max_step_mu=50.0, min_speed_mu_s=0.5, max_speed_mu_s=500.0
 )
+#: the rotation's: unbounded turns (it has no stroke), steps and speeds of a catheter's twist
+ROTATION_EVAL_LIMITS = AxisLimits(
+    min_mu=-1e5, max_mu=1e5, max_step_mu=180.0, min_speed_mu_s=0.5, max_speed_mu_s=3600.0
+)
 TIME_SCALE = 1e6
+
+
+def axis_name(axis: Axis) -> str:
+    """The step log's and the plant file's name of an axis."""
+    return axis.name.lower()
 
 
 @dataclass(frozen=True)
@@ -99,14 +112,25 @@ class TraceRecorder:
 
 
 async def run_stroke(
-    plant: PlantSpec, compensator: Compensator, stroke: Stroke, seed: int
+    plant: PlantSpec,
+    compensator: Compensator,
+    stroke: Stroke,
+    seed: int,
+    axis: Axis = Axis.TRANSLATION,
 ) -> RunTrace:
     clock = ScaledClock(TIME_SCALE)
-    drive = SimDrive(Axis.TRANSLATION, plant, clock=clock, seed=seed, start_mu=stroke.start_mm)
-    compensator.reset()
-    executor = StepExecutor(
-        {Axis.TRANSLATION: AxisRunner(drive, EVAL_LIMITS, compensator)}, SimClamp(clock)
+    rotation = axis is Axis.ROTATION
+    drive = SimDrive(
+        axis,
+        plant.axis(axis_name(axis)),
+        clock=clock,
+        seed=seed,
+        start_mu=stroke.start_mm,
+        accel_mu_s2=ROTATION_ACCEL_DEG_S2 if rotation else SimDrive.ACCEL_MU_S2,
     )
+    compensator.reset()
+    limits = ROTATION_EVAL_LIMITS if rotation else EVAL_LIMITS
+    executor = StepExecutor({axis: AxisRunner(drive, limits, compensator)}, SimClamp(clock))
     await executor.start()
     rec = TraceRecorder(len(stroke.steps_mm))
     target = stroke.start_mm
@@ -117,7 +141,7 @@ async def run_stroke(
             t_s = clock.now() - t0
             ack = await executor.execute_step(
                 Step(
-                    axis=Axis.TRANSLATION,
+                    axis=axis,
                     mode=stroke.mode,
                     delta_mu=float(cmd),
                     target_mu=target,
@@ -151,6 +175,7 @@ def run_strokes(
     strokes: Sequence[Stroke],
     seed: int,
     progress: Callable[[int], None] | None = None,
+    axis: Axis = Axis.TRANSLATION,
 ) -> list[RunTrace]:
     """Each stroke on a fresh drive (seed + index) with one compensator, reset per run."""
 
@@ -158,7 +183,7 @@ def run_strokes(
         comp = make_compensator()
         out = []
         for i, stroke in enumerate(strokes):
-            out.append(await run_stroke(plant, comp, stroke, seed + i))
+            out.append(await run_stroke(plant, comp, stroke, seed + i, axis))
             if progress:
                 progress(1)
         return out
@@ -179,8 +204,10 @@ TRACE_COLUMNS = {
 }
 
 
-def traces_to_steplog(traces: Sequence[RunTrace]) -> dict[str, np.ndarray]:
-    """Columns for `protocol.steplog.write_steplog`, one run per trace."""
+def traces_to_steplog(
+    traces: Sequence[RunTrace], axis: Axis = Axis.TRANSLATION
+) -> dict[str, np.ndarray]:
+    """Columns for `protocol.steplog.write_steplog`, one run per trace, each row of `axis`."""
     cols: dict[str, list[np.ndarray]] = {k: [] for k in (*REQUIRED_COLUMNS, "target_mm")}
     for r, tr in enumerate(traces):
         n = len(tr.cmd_mm)
@@ -188,12 +215,19 @@ def traces_to_steplog(traces: Sequence[RunTrace]) -> dict[str, np.ndarray]:
         cols["step"].append(np.arange(n))
         for column, name in TRACE_COLUMNS.items():
             cols[column].append(getattr(tr, name))
-    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+    out = {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+    n_rows = len(out["run"])
+    for column, value in axis_fields(axis_name(axis)).items():
+        out[column] = np.full(n_rows, value)
+    return out
 
 
-def write_traces(path: str | os.PathLike[str], traces: Sequence[RunTrace]) -> int:
-    """The traces as a step log at `path` (one run each); returns the number of rows."""
-    cols = traces_to_steplog(traces)
+def write_traces(
+    path: str | os.PathLike[str], traces: Sequence[RunTrace], axis: Axis = Axis.TRANSLATION
+) -> int:
+    """The traces as a step log at `path` (one run each, rows of `axis`); returns the number
+    of rows."""
+    cols = traces_to_steplog(traces, axis)
     write_steplog(path, cols)
     return len(cols["run"])
 

@@ -15,8 +15,10 @@ if TYPE_CHECKING:
 
 
 class PlantChoice(BaseModel):
-    """The simulated translation carriage: which plant model, where it starts (any simulated
-    drive backend)."""
+    """The simulated axes (any simulated drive backend): which plant model, where the translation
+    carriage starts. The plant file's top level is the translation, its `rotation` section (in
+    degrees) the rotation; a file without one, the reference robot and `sigma_mm` leave the
+    rotation ideal."""
 
     model_config = ConfigDict(extra="forbid")
     plant_file: str | None = None  # JSON plant file; None = the default reference robot

@@ -20,6 +20,10 @@ if TYPE_CHECKING:
     from firmware_shims.drive.config import SimDriveConfig
 
 
+#: the simulated rotation's acceleration (the AZD-KD simulator's comes from the rates written)
+ROTATION_ACCEL_DEG_S2 = 3600.0
+
+
 def move_time_s(distance_mu: float, speed_mu_s: float, accel_mu_s2: float) -> float:
     """Duration of a trapezoidal (or triangular) move from rest to rest."""
     d = abs(distance_mu)
@@ -31,6 +35,9 @@ def move_time_s(distance_mu: float, speed_mu_s: float, accel_mu_s2: float) -> fl
 
 
 class SimDrive(Drive):
+    #: the acceleration of a drive built without one (the translation's default)
+    ACCEL_MU_S2 = 200.0
+
     def __init__(
         self,
         axis: Axis,
@@ -39,7 +46,7 @@ class SimDrive(Drive):
         clock: Clock,
         seed: int | None = None,
         start_mu: float = 0.0,
-        accel_mu_s2: float = 200.0,
+        accel_mu_s2: float = ACCEL_MU_S2,
         stroke_mu: tuple[float, float] = (-math.inf, math.inf),
         feedback_sees: FeedbackSees = "carriage",
     ) -> None:
@@ -128,13 +135,13 @@ class SimDrive(Drive):
 
 
 def build_sim_drives(config: SimDriveConfig, clock: Clock) -> dict[Axis, Drive]:
-    """The "sim" backend: both axes in-process, no bus."""
-    from firmware_shims.world.plant import baseline_plant
-
+    """The "sim" backend: both axes in-process, no bus; each follows its axis of the plant
+    file (the rotation ideal unless the file has a rotation section)."""
+    plant = config.plant()
     return {
         Axis.TRANSLATION: SimDrive(
             Axis.TRANSLATION,
-            config.plant(),
+            plant.axis("translation"),
             clock=clock,
             seed=config.seed,
             start_mu=config.start_mm,
@@ -144,9 +151,10 @@ def build_sim_drives(config: SimDriveConfig, clock: Clock) -> dict[Axis, Drive]:
         ),
         Axis.ROTATION: SimDrive(
             Axis.ROTATION,
-            baseline_plant(0.0),
+            plant.axis("rotation"),
             clock=clock,
             seed=config.seed + 1,
-            accel_mu_s2=3600.0,
+            accel_mu_s2=ROTATION_ACCEL_DEG_S2,
+            feedback_sees=config.feedback_sees,
         ),
     }

@@ -1,24 +1,40 @@
-"""`rcs analyze STEPLOG.csv [--baseline PLANT.json] [--json | --json-out OUT.json] [--out DIR]`,
-and `rcs analyze --paper`: the discrepancy analysis of issue 5 (see docs/analysis.md)."""
+"""`rcs analyze STEPLOG.csv [--axis AXIS] [--baseline PLANT.json] [--json | --json-out OUT.json]
+[--out DIR]`, and `rcs analyze --paper`: the discrepancy analysis (see docs/analysis.md).
+
+`--axis rotation` analyses the log's rotation rows: the library is unit-generic, so the fit is
+the translation's, run in degrees; what this command reports says so (parameter names in
+degrees in OUT.json, `deg` in the summary and the report), and the plant file it writes holds
+the result as its `rotation` section."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import re
 import sys
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TextIO
 
 if TYPE_CHECKING:
+    from firmware_shims.world.plant import PlantSpec
     from tools.analysis.schema import AnalysisOut
 
 from tools.commands import add_json_options, add_out_option, json_targets, require
+
+AXES = ("translation", "rotation")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("analyze", help="find what the plant model gets wrong and extend it")
     p.add_argument("steplog", nargs="?", help="step log CSV (omit with --paper)")
+    p.add_argument(
+        "--axis",
+        choices=AXES,
+        default="translation",
+        help="which axis's rows to analyse (rotation: in degrees, against the plant file's "
+        "rotation section)",
+    )
     p.add_argument(
         "--baseline", help="plant file to analyse against (default: paper Eq. 5, sigma fitted)"
     )
@@ -69,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         out = analyze_steplog(
             Path(args.steplog),
+            axis=args.axis,
             baseline=args.baseline,
             json_out=Path(args.json_out) if args.json_out else None,
             report_dir=Path(args.report) if args.report else None,
@@ -85,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     if to_stdout:
         print(out.model_dump_json(indent=2))
         return 0
-    print_summary(out)
+    print_summary(out, unit=out.settings.get("unit", "mm"))
     return 0
 
 
@@ -101,21 +118,28 @@ def analyze_steplog(
     seed: int = 0,
     plots: bool = True,
     progress: bool = True,
+    axis: str = "translation",
 ) -> AnalysisOut:
-    """The analysis of one step log as a library call (`rcs analyze`, `rcs calibrate`): the
-    result, written as JSON to `json_out`, the report with its plots to `report_dir`, and the
-    extended plant to `plant_out` (default: REPORT_DIR/extended_plant.json). A step log or
-    baseline that cannot be read, or a log too small to analyse, raises `ValueError`."""
+    """The analysis of one axis of a step log as a library call (`rcs analyze`,
+    `rcs calibrate`): the result, written as JSON to `json_out`, the report with its plots to
+    `report_dir`, and the extended plant to `plant_out` (default:
+    REPORT_DIR/extended_plant.json). A step log or baseline that cannot be read, or a log too
+    small to analyse, raises `ValueError`."""
     from tqdm import tqdm
 
-    from firmware_shims.world.plant import load_plant
+    from firmware_shims.world.plant import AXIS_UNITS, load_plant
     from protocol.steplog import read_steplog
     from tools.analysis.core import analyze
     from tools.analysis.data import StepData
     from tools.analysis.report import to_out, write_report
 
-    data = StepData.from_columns(read_steplog(steplog))
-    base = load_plant(baseline) if baseline else None
+    unit = AXIS_UNITS[axis]
+    cols = read_steplog(steplog, axis=axis)
+    if cols["run"].size == 0:
+        raise ValueError(f"{steplog}: no {axis} steps in the log")
+    data = StepData.from_columns(cols)
+    base_file = load_plant(baseline) if baseline else None
+    base = base_file.axis(axis) if base_file else None
     bar = tqdm(
         total=None, desc="analyze", unit="fit", file=sys.stderr, disable=not progress, leave=False
     )
@@ -131,30 +155,105 @@ def analyze_steplog(
     plant_out = plant_out or (report_dir / "extended_plant.json" if report_dir else None)
     plant = res.extended_plant.model_copy(
         update={
-            "description": f"extended by rcs analyze from {steplog}",
+            "description": f"extended by rcs analyze from {steplog}"
+            + ("" if axis == "translation" else f" ({axis})"),
             "provenance": {
                 "steplog": str(steplog),
+                "axis": axis,
                 "n_runs": data.n_runs,
                 "n_steps": data.n_steps,
                 "effects": [e.name for e in res.effects],
             },
         }
     )
+    plant = _as_axis(plant, axis, base_file)
     if plant_out:
         plant_out.parent.mkdir(parents=True, exist_ok=True)
         plant.dump(plant_out)
     settings = {"folds": folds, "bootstrap": bootstrap, "seed": seed, "baseline": baseline}
+    if axis != "translation":
+        settings |= {"axis": axis, "unit": unit}
     out = to_out(res, str(steplog), str(plant_out) if plant_out else None, settings)
     if json_out:
         json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(out.model_dump_json(indent=2) + "\n", encoding="utf-8")
+        json_out.write_text(_named_in(out, unit).model_dump_json(indent=2) + "\n", "utf-8")
     if report_dir:
         write_report(res, out, report_dir, plots=plots)
-    return out
+        if unit != "mm":
+            md = report_dir / "report.md"
+            md.write_text(
+                f"Axis: {axis}; every value is in {unit} (the axis's machine unit).\n\n"
+                + in_unit(md.read_text(encoding="utf-8"), unit),
+                encoding="utf-8",
+            )
+    return _named_in(out, unit)
 
 
-def print_summary(out: AnalysisOut) -> None:
-    """The console summary: effects with units and 95 % intervals, held-out gain, what remains."""
+def _as_axis(found: PlantSpec, axis: str, base_file: PlantSpec | None) -> PlantSpec:
+    """The plant file `rcs analyze` writes: translation's result as it is; another axis's as
+    that axis's section of the baseline's file (of an ideal translation without one)."""
+    from firmware_shims.world.plant import PlantSpec
+
+    if axis == "translation":
+        return found
+    outer = base_file or PlantSpec(description=found.description)
+    return outer.model_copy(
+        update={"rotation": found, "description": found.description, "provenance": found.provenance}
+    )
+
+
+def _named_in(out: AnalysisOut, unit: str) -> AnalysisOut:
+    """OUT.json with the effects' parameter names in `unit` (`gap_mm` → `gap_deg`)."""
+    if unit == "mm":
+        return out
+    from firmware_shims.world.plant import unit_name
+
+    def names(d: dict) -> dict:
+        return {unit_name(k, unit): v for k, v in d.items()}
+
+    effects = [
+        e.model_copy(update={"params": names(e.params), "ci95": names(e.ci95)}) for e in out.effects
+    ]
+    rejected = [r.model_copy(update={"params": names(r.params)}) for r in out.rejected]
+    return out.model_copy(update={"effects": effects, "rejected": rejected})
+
+
+def in_unit(text: str, unit: str) -> str:
+    """Text written in mm, in `unit`: `mm` → `deg`, `/m` → `/kdeg`, `gap_mm` → `gap_deg`."""
+    if unit == "mm":
+        return text
+    from firmware_shims.world.plant import unit_name
+
+    text = re.sub(
+        r"\b[a-z0-9]+(?:_[a-z0-9]+)*_(?:mm|m)(?:_[a-z0-9]+)*\b",
+        lambda m: unit_name(m.group(0), unit),
+        text,
+    )
+    text = re.sub(r"(?<![A-Za-z])mm(?![A-Za-z])", unit, text)
+    return re.sub(r"/m\b", f"/k{unit}", text)
+
+
+def print_summary(out: AnalysisOut, unit: str = "mm") -> None:
+    """The console summary: effects with units and 95 % intervals, held-out gain, what remains
+    (in `unit`, the analysed axis's machine unit)."""
+    with contextlib.redirect_stdout(_Converted(sys.stdout, unit)):
+        _summary(out)
+
+
+class _Converted:
+    """A text stream that writes what it is given in `unit` (`in_unit`)."""
+
+    def __init__(self, inner: TextIO, unit: str) -> None:
+        self.inner, self.unit = inner, unit
+
+    def write(self, text: str) -> int:
+        return self.inner.write(in_unit(text, self.unit))
+
+    def flush(self) -> None:
+        self.inner.flush()
+
+
+def _summary(out: AnalysisOut) -> None:
     from tools.analysis.report import effect_line
 
     sch = out.scheme

@@ -6,7 +6,8 @@ Each device id is one `SimAzdKd`: the registers of `registers.SIM_BLOCKS`, serve
 never called in pymodbus 3.16). The carriage moves over simulated time
 (`firmware_shims.daemon.clock`): state is brought up to date lazily at each access, so no task
 ticks in the background. A direct-data trigger asks the plant model how far the carriage really
-goes (pluggable: the default robot for translation, ideal for rotation) and moves it along a
+goes (each axis's section of the plant file: the default robot for translation; the rotation
+ideal unless the file has a rotation section, docs/backends.md) and moves it along a
 trapezoidal profile at the written speed and rates. Travel beyond the stroke stops at the end and
 raises hardware overtravel (0x66). As the device: broadcast (id 0) is executed by every driver
 and answered by none, an absent id gets silence, RTU framing is kept on receive (`SimLine`'s
@@ -745,13 +746,14 @@ class SimLine:
 
 def sim_axes(config: AzdKdSimConfig) -> list[SimAxis]:
     """The simulated drivers behind an "azd_kd_sim" bus: translation with the configured plant
-    and stroke, rotation ideal and unbounded (it is never compensated)."""
+    and stroke, rotation with its section of the plant file (ideal without one), unbounded."""
     t, r = config.translation, config.rotation
+    plant = config.plant()
     return [
         SimAxis(
             t.device_id,
             units=t,
-            plant=config.plant(),
+            plant=plant.axis("translation"),
             seed=config.seed,
             start_mu=config.start_mm,
             stroke_mu=config.stroke_mm,
@@ -761,11 +763,12 @@ def sim_axes(config: AzdKdSimConfig) -> list[SimAxis]:
         SimAxis(
             r.device_id,
             units=r,
-            plant=baseline_plant(0.0),
+            plant=plant.axis("rotation"),
             seed=config.seed + 1,
             start_mu=0.0,
             stroke_mu=(-math.inf, math.inf),
             bits=config.bits,
+            feedback_sees=config.feedback_sees,
         ),
     ]
 

@@ -16,6 +16,12 @@ the error.
 Noise: `sigma_mm` is the scale of the innovation η (its standard deviation when Gaussian);
 `noise_df` set makes η Student-t with that many degrees of freedom (heavy tails); `spread`
 makes the scale grow with step size and speed.
+
+Axes: the file's top level is the translation axis (mm); its `rotation` section, when present,
+is the rotation axis's plant in the same shape, in degrees (`sigma_deg`, `gap_deg`, ...: the
+library's parameters in that axis's machine unit, effects.py), within the rotation's own
+bounds (`AXIS_BOUNDS`). Without it the rotation is ideal. `PlantSpec.axis(name)` is one axis's
+plant; every simulator and the analysis run on it unchanged (they are unit-generic).
 """
 
 from __future__ import annotations
@@ -27,10 +33,18 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_serializer,
+    field_validator,
+)
 
 from firmware_shims.world.plant.effects import (
     AR1,
+    AXIS_UNITS,
     EFFECT_ORDER,
     EFFECT_TYPES,
     LIBRARY_NAMES,
@@ -51,9 +65,12 @@ from firmware_shims.world.plant.effects import (
     Stiction,
     VelocityLag,
     at_stage,
+    check_axis_bounds,
     in_slot,
+    library_name,
     make_effect,
     sort_effects,
+    unit_name,
 )
 from firmware_shims.world.plant.vector import (
     Chains,
@@ -67,6 +84,7 @@ E = TypeVar("E", bound=PlantEffect)
 
 __all__ = [
     "AR1",
+    "AXIS_UNITS",
     "EFFECT_ORDER",
     "EFFECT_TYPES",
     "LIBRARY_NAMES",
@@ -100,6 +118,7 @@ __all__ = [
     "reference_robot_path",
     "sample_innovations",
     "simulate_runs",
+    "unit_name",
 ]
 
 
@@ -116,6 +135,9 @@ class PlantSpec(BaseModel):
     world: list[dict[str, Any]] = Field(default_factory=list)
     description: str = ""
     provenance: dict[str, Any] = Field(default_factory=dict)
+    #: the rotation axis's plant (degrees; the file spells its names in degrees); None: ideal,
+    #: and left out of the file (a translation-only plant's file and content id are unchanged)
+    rotation: PlantSpec | None = Field(default=None, exclude_if=lambda v: v is None)
 
     @field_validator("effects")
     @classmethod
@@ -130,6 +152,35 @@ class PlantSpec(BaseModel):
 
             parse(v)
         return v
+
+    @field_validator("rotation", mode="before")
+    @classmethod
+    def _rotation_names(cls, v: Any) -> Any:
+        return _renamed(v, "deg", library_name) if isinstance(v, dict) else v
+
+    @field_validator("rotation")
+    @classmethod
+    def _rotation(cls, v: PlantSpec | None) -> PlantSpec | None:
+        if v is not None:
+            if v.rotation is not None:
+                raise ValueError("the rotation section has no rotation section of its own")
+            from firmware_shims.world.reality import parse
+
+            check_axis_bounds([*v.effects, *parse(v.world)], "rotation")
+        return v
+
+    @field_serializer("rotation")
+    def _rotation_out(self, v: PlantSpec | None) -> dict[str, Any] | None:
+        return None if v is None else _renamed(v.model_dump(mode="json"), "deg", unit_name)
+
+    def axis(self, name: str) -> PlantSpec:
+        """One axis's plant in its machine unit: "translation" (this file without its rotation
+        section) or "rotation" (that section; ideal when the file has none)."""
+        if name not in AXIS_UNITS:
+            raise ValueError(f"axis {name!r}: expected one of {sorted(AXIS_UNITS)}")
+        if name == "translation":
+            return self.model_copy(update={"rotation": None}) if self.rotation else self
+        return self.rotation or PlantSpec(description="ideal rotation")
 
     def effect(self, name: str) -> Any | None:
         return next((e for e in self.effects if e.name == name), None)
@@ -154,6 +205,23 @@ class PlantSpec(BaseModel):
 
     def dump(self, path: str | os.PathLike[str]) -> None:
         Path(path).write_text(self.model_dump_json(indent=2) + "\n", encoding="utf-8")
+
+
+def _renamed(section: dict[str, Any], unit: str, rename: Any) -> dict[str, Any]:
+    """An axis section with its parameter names (its own and its effects') passed through
+    `rename(name, unit)`; descriptions and provenance are left as they are."""
+    free = ("version", "noise_df", "effects", "world", "description", "provenance", "rotation")
+
+    def params(d: Any) -> Any:
+        if not isinstance(d, dict):
+            return d
+        return {k if k in ("name", "kind") else rename(k, unit): x for k, x in d.items()}
+
+    out = {k if k in free else rename(k, unit): x for k, x in section.items()}
+    for key in ("effects", "world"):
+        if isinstance(out.get(key), list):
+            out[key] = [params(d) for d in out[key]]
+    return out
 
 
 def noise_scale(spec: PlantSpec, u_mm: Any, v_mm_s: Any) -> Any:

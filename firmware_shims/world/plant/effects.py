@@ -20,6 +20,13 @@ share the `PhysicalEffect` shape but no hints, so the analysis has nothing to fi
 
 Names and parameter names are a contract shared by the plant file, `rcs analyze` and its
 OUT.json; renaming one is a file-format change.
+
+Machine units: every effect is generic in its axis's machine unit (protocol/messages.py):
+millimetres on translation, degrees on rotation. The parameter names say `mm` (the translation
+axis's unit, and the library's); on the rotation axis the same parameter holds degrees, and the
+plant file's `rotation` section and the analysis's report spell it in degrees (`unit_name`:
+`gap_mm` → `gap_deg`, `knee_mm_s` → `knee_deg_s`, `ratio_per_m` → `ratio_per_kdeg`). Where an
+axis's physics bounds a parameter tighter than the class does, `AXIS_BOUNDS` says so, once.
 """
 
 from __future__ import annotations
@@ -144,6 +151,58 @@ class StepInputs:
 def quantise(y_mm: np.ndarray | float, step_mm: float, phase_mm: float) -> np.ndarray:
     """The motor's step grid: the nearest grid point `phase_mm + k·step_mm`."""
     return phase_mm + step_mm * np.round((np.asarray(y_mm) - phase_mm) / step_mm)
+
+
+#: each axis's machine unit, and the unit of its session travel (drift: ratio per metre, per
+#: thousand degrees)
+AXIS_UNITS: dict[str, str] = {"translation": "mm", "rotation": "deg"}
+_TRAVEL_UNITS = {"mm": "m", "deg": "kdeg"}
+#: physical bounds (machine units) an axis puts on a parameter beyond its class's own: the
+#: rotation runs through a belt and pulleys, whose play is a few degrees at most and whose cyclic
+#: error repeats once per pulley revolution (the output pulley's 360° at the longest)
+AXIS_BOUNDS: dict[str, dict[tuple[str, str], tuple[float, float]]] = {
+    "translation": {},
+    "rotation": {
+        ("backlash", "gap_mm"): (0.0, 5.0),
+        ("periodic", "period_mm"): (1.0, 360.0),
+        ("periodic", "amplitude_mm"): (0.0, 5.0),
+        ("stiction", "loss_mm"): (0.0, 5.0),
+    },
+}
+
+
+def unit_name(param: str, unit: str) -> str:
+    """A parameter's name in `unit` (the library's names are in mm): `gap_mm` → `gap_deg`."""
+    if unit == "mm":
+        return param
+    travel = _TRAVEL_UNITS[unit]
+    return "_".join(unit if t == "mm" else travel if t == "m" else t for t in param.split("_"))
+
+
+def library_name(param: str, unit: str) -> str:
+    """The inverse of `unit_name`: `gap_deg` → `gap_mm`; a name in another unit raises."""
+    if unit == "mm":
+        return param
+    tokens = param.split("_")
+    travel = _TRAVEL_UNITS[unit]
+    if "mm" in tokens or "m" in tokens:
+        raise ValueError(f"{param}: this section is in {unit}: {unit_name(param, unit)}")
+    return "_".join("mm" if t == unit else "m" if t == travel else t for t in tokens)
+
+
+def check_axis_bounds(effects: Sequence[PhysicalEffect], axis: str) -> None:
+    """Each parameter within its axis's bounds (`AXIS_BOUNDS`); one `ValueError` line if not."""
+    bounds = AXIS_BOUNDS[axis]
+    unit = AXIS_UNITS[axis]
+    for e in effects:
+        name = str(getattr(e, "name", getattr(e, "kind", "")))
+        for param, value in e.params().items():
+            lo_hi = bounds.get((name, param))
+            if lo_hi is not None and not lo_hi[0] <= abs(value) <= lo_hi[1]:
+                raise ValueError(
+                    f"{axis}: {name}.{unit_name(param, unit)} = {value:g} is outside the "
+                    f"{axis} axis's [{lo_hi[0]:g}, {lo_hi[1]:g}] {unit}"
+                )
 
 
 _LIBRARY: dict[str, type[PlantEffect]] = {}
