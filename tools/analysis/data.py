@@ -5,6 +5,10 @@ first measured position is where the previous run stopped is *carried*: the robo
 in between, so the plant's state (play, pending motion) carries over, as loopback's drive does.
 Cross-validation holds out whole runs when there are enough of them, else contiguous blocks
 of steps within runs (`Units`).
+
+One axis at a time: the columns are one axis's rows (`read_steplog(..., axis=...)`), in its
+machine unit (the `_mm` names hold degrees on rotation); the axis columns themselves are not
+variables the diagnostics look at (a combined step is the other axis's business).
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import numpy as np
 
 from firmware_shims.world.plant import RunLayout
 from firmware_shims.world.plant.vector import Chains, prev_moving, session_travel
-from protocol.steplog import REQUIRED_COLUMNS
+from protocol.steplog import AXIS_COLUMNS, REQUIRED_COLUMNS
 
 #: a run whose start is within this of the previous run's end continues it (encoder counts)
 CARRY_TOL_MM = 1e-3
@@ -62,7 +66,7 @@ class StepData:
         u = np.asarray(cols["sent_mm"], dtype=float)[order]
         extras: dict[str, np.ndarray] = {}
         for k, v in cols.items():
-            known = k in REQUIRED_COLUMNS and k != "cmd_mm"
+            known = (k in REQUIRED_COLUMNS and k != "cmd_mm") or k in AXIS_COLUMNS
             arr = np.asarray(v)
             if known or arr.dtype.kind not in "fiu":
                 continue

@@ -202,14 +202,17 @@ def _as_axis(found: PlantSpec, axis: str, base_file: PlantSpec | None) -> PlantS
     )
 
 
-def _named_in(out: AnalysisOut, unit: str) -> AnalysisOut:
-    """OUT.json with the effects' parameter names in `unit` (`gap_mm` → `gap_deg`)."""
+def _named_in(out: AnalysisOut, unit: str, back: bool = False) -> AnalysisOut:
+    """OUT.json with the effects' parameter names in `unit` (`gap_mm` → `gap_deg`; `back`:
+    the library's names again)."""
     if unit == "mm":
         return out
-    from firmware_shims.world.plant import unit_name
+    from firmware_shims.world.plant.effects import library_name, unit_name
+
+    rename = library_name if back else unit_name
 
     def names(d: dict) -> dict:
-        return {unit_name(k, unit): v for k, v in d.items()}
+        return {rename(k, unit): v for k, v in d.items()}
 
     effects = [
         e.model_copy(update={"params": names(e.params), "ci95": names(e.ci95)}) for e in out.effects
@@ -237,7 +240,7 @@ def print_summary(out: AnalysisOut, unit: str = "mm") -> None:
     """The console summary: effects with units and 95 % intervals, held-out gain, what remains
     (in `unit`, the analysed axis's machine unit)."""
     with contextlib.redirect_stdout(_Converted(sys.stdout, unit)):
-        _summary(out)
+        _summary(_named_in(out, unit, back=True))  # rendered in mm, converted as written
 
 
 class _Converted:

@@ -109,6 +109,7 @@ __all__ = [
     "Stiction",
     "VelocityLag",
     "baseline_plant",
+    "belt_rotation_path",
     "default_plant",
     "deterministic_response",
     "deterministic_responses",
@@ -410,6 +411,12 @@ def load_plant(path: str | os.PathLike[str]) -> PlantSpec:
 
 def reference_robot_path() -> Path:
     return Path(str(resources.files(__name__).joinpath("reference_robot.json")))
+
+
+def belt_rotation_path() -> Path:
+    """The shipped example of a rotation section: the reference robot's translation beside a
+    belt-and-pulley rotation (the default robot's rotation is ideal: docs/backends.md)."""
+    return Path(str(resources.files(__name__).joinpath("belt_rotation.json")))
 
 
 def default_plant() -> PlantSpec:

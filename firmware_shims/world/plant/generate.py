@@ -4,6 +4,10 @@ Step sizes and speeds are drawn independently (so that step saturation and veloc
 separable, as they must be on a well-designed calibration log), runs mostly advance with
 occasional retractions (so that backlash shows), and start at random places along the stroke
 (so that a periodic lead error is sampled at all phases).
+
+Either axis: the profile and the plant are in the axis's machine unit (`ROTATION_MOTION`: a
+catheter's twist in degrees, over four turns, so a cyclic error per pulley revolution is seen
+at every phase), and `axis` names the rows' axis in the log.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_shims.world.plant import Chains, PlantSpec, RunLayout, simulate_runs
+from protocol.steplog import axis_fields
 
 
 @dataclass(frozen=True)
@@ -22,6 +27,12 @@ class MotionProfile:
     reversal_prob: float = 0.15  # chance that a step retracts (changes direction)
     stroke_mm: tuple[float, float] = (0.0, 120.0)  # the active stroke (carriage stays inside)
     overhead_s: float = 0.02  # per-step ack/processing time
+
+
+#: the rotation's motion in degrees: 2–30° twists at 20–200 °/s over ±2 turns
+ROTATION_MOTION = MotionProfile(
+    step_mm=(2.0, 30.0), speed_mm_s=(20.0, 200.0), stroke_mm=(-720.0, 720.0)
+)
 
 
 def generate_motion(
@@ -64,8 +75,11 @@ def generate_steplog(
     seed: int,
     motion: MotionProfile = MotionProfile(),
     consecutive: bool = False,
+    axis: str | None = None,
 ) -> dict[str, np.ndarray]:
-    """Columns of a step log (for `protocol.steplog.write_steplog`) recorded on plant `spec`.
+    """Columns of a step log (for `protocol.steplog.write_steplog`) recorded on plant `spec`
+    (`axis`: rows of that axis, with the axis columns; None: the nine required columns, which
+    read as translation).
 
     `consecutive`: each run starts where the previous one stopped, with the plant's state
     carried over (as loopback records runs: one drive, never reset); otherwise every run
@@ -91,6 +105,7 @@ def generate_steplog(
     master = master_all
     dt = np.abs(m["u_mm"]) / np.maximum(np.abs(m["v_mm_s"]), 1e-9) + motion.overhead_s
     t_after = layout.cumsum(dt)
+    tagged = {} if axis is None else {k: np.full(d.size, v) for k, v in axis_fields(axis).items()}
     return {
         "run": m["run"],
         "step": m["step"],
@@ -101,4 +116,5 @@ def generate_steplog(
         "sent_mm": m["u_mm"],
         "slave_before_mm": slave_before,
         "slave_after_mm": slave_after,
+        **tagged,
     }
