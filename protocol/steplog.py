@@ -211,11 +211,19 @@ def _check_row(row: dict[str, str], where: str) -> None:
             (row.get("unit") or "").strip() in ("", AXIS_UNITS.get(axis)),
             f"is not the {axis} axis's unit {AXIS_UNITS.get(axis)!r}",
         ),
-        ("combined", (row.get("combined") or "").strip() in ("", "0", "1"), "is not 0 or 1"),
+        ("combined", _flag((row.get("combined") or "").strip()), "is not 0 or 1"),
     )
     for col, ok, why in checks:
         if not ok:
             raise StepLogError(f"{where}, column {col}: value {row.get(col)!r} {why}")
+
+
+def _flag(value: str) -> bool:
+    """An empty cell, or 0 or 1 (also as a float, as a merged log may write it)."""
+    try:
+        return value == "" or float(value) in (0.0, 1.0)
+    except ValueError:
+        return False
 
 
 def _run_column(values: list[str]) -> np.ndarray:
@@ -286,6 +294,9 @@ def read_steplog(
     for key, values in raw.items():
         if key == "run":
             out[key] = _run_column(values)
+            continue
+        if key == "combined":  # checked 0 or 1 (or empty: not combined)
+            out[key] = np.array([int(float(v)) if v else 0 for v in values], dtype=np.int64)
             continue
         if key in ("step", "seq"):
             try:

@@ -72,11 +72,16 @@ def test_every_row_names_its_axis_and_a_reader_gets_one_axis(tmp_path: Path) -> 
     assert header[-3:] == ["axis", "unit", "combined"]
     t = read_steplog(path)
     assert t["cmd_mm"].tolist() == [2.0, 3.0]
-    assert t["unit"].tolist() == ["mm", "mm"] and t["combined"].tolist() == [0.0, 1.0]
+    assert t["unit"].tolist() == ["mm", "mm"] and t["combined"].tolist() == [0, 1]
     r = read_steplog(path, axis="rotation")
     assert r["cmd_mm"].tolist() == [15.0, -5.0] and r["unit"].tolist() == ["deg", "deg"]
     assert r["seq"][0] == t["seq"][1]  # one combined step, two rows
-    assert read_steplog(path, axis=None)["run"].size == 4
+    every = read_steplog(path, axis=None)
+    assert every["run"].size == 4 and every["combined"].tolist() == [0, 1, 1, 0]
+    write_steplog(tmp_path / "again.csv", every)  # a merge (loopback's) keeps every row as it was
+    again = read_steplog(tmp_path / "again.csv", axis=None)
+    for k in ("run", "seq", "cmd_mm", "axis", "unit", "combined"):
+        assert again[k].tolist() == every[k].tolist()
 
 
 def test_a_log_without_axis_columns_is_translation(tmp_path: Path) -> None:

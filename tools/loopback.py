@@ -259,13 +259,15 @@ def _merge(parts: list[Path], out: Path) -> tuple[dict[str, np.ndarray], dict[st
     and the event rows."""
     merged: dict[str, list] = {}
     for part in parts:
-        cols = read_steplog(part, events=True)
+        cols = read_steplog(part, events=True, axis=None)  # every axis: the merge loses no row
         for key, values in cols.items():
             merged.setdefault(key, []).extend(values.tolist())
     columns = {k: np.asarray(v) for k, v in merged.items()}
     if not columns:  # no run wrote a row: an empty step log (its header) all the same
         columns = {c: np.array([]) for c in REQUIRED_COLUMNS}
     write_steplog(out, columns)
+    if "axis" in columns:  # the summary is the translation's
+        columns = {k: v[columns["axis"] != "rotation"] for k, v in columns.items()}
     if "status" not in columns:
         return columns, {}
     is_event = np.isin(columns["status"], EVENT_STATUSES)
