@@ -319,3 +319,25 @@ def test_a_translation_analysis_of_a_mixed_log_is_unchanged(tmp_path: Path) -> N
         outs.append(out.model_dump(exclude={"steplog"}))
     assert outs[0] == outs[1]
     assert [e["name"] for e in outs[0]["effects"]] == ["backlash"]
+
+
+def test_analyze_axis_on_a_log_without_that_axis_is_one_line(tmp_path: Path, capsys) -> None:
+    from tools.cli import main
+
+    log = tmp_path / "t.csv"
+    mixed_log(log, None, seed=1)
+    assert main(["analyze", str(log), "--axis", "rotation", "--json", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == f"rcs analyze: {log}: no rotation steps in the log"
+
+
+def test_a_rotation_fit_beyond_the_rotation_s_bounds_is_one_line() -> None:
+    from tools.commands.analyze import _as_axis
+
+    fit = PlantSpec(effects=[make_effect("periodic", amplitude_mm=0.3, period_mm=700.0)])
+    with pytest.raises(ValueError) as err:
+        _as_axis(fit, "rotation", None)
+    assert str(err.value) == (
+        "the rotation fit is no rotation plant: rotation: periodic.period_deg = 700 is outside "
+        "the rotation axis's [1, 360] deg"
+    )

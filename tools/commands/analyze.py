@@ -191,15 +191,23 @@ def analyze_steplog(
 
 def _as_axis(found: PlantSpec, axis: str, base_file: PlantSpec | None) -> PlantSpec:
     """The plant file `rcs analyze` writes: translation's result as it is; another axis's as
-    that axis's section of the baseline's file (of an ideal translation without one)."""
+    that axis's section of the baseline's file (of an ideal translation without one), checked
+    against that axis's bounds (a fit beyond them is one `ValueError` line)."""
+    from pydantic import ValidationError
+
     from firmware_shims.world.plant import PlantSpec
 
     if axis == "translation":
         return found
     outer = base_file or PlantSpec(description=found.description)
-    return outer.model_copy(
+    plant = outer.model_copy(
         update={"rotation": found, "description": found.description, "provenance": found.provenance}
     )
+    try:
+        return PlantSpec.model_validate_json(plant.model_dump_json())
+    except ValidationError as exc:
+        why = str(exc.errors()[0]["msg"]).removeprefix("Value error, ")
+        raise ValueError(f"the {axis} fit is no {axis} plant: {why}") from None
 
 
 def _named_in(out: AnalysisOut, unit: str, back: bool = False) -> AnalysisOut:

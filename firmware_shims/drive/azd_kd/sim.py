@@ -7,7 +7,7 @@ never called in pymodbus 3.16). The carriage moves over simulated time
 (`firmware_shims.daemon.clock`): state is brought up to date lazily at each access, so no task
 ticks in the background. A direct-data trigger asks the plant model how far the carriage really
 goes (each axis's section of the plant file: the default robot for translation; the rotation
-ideal unless the file has a rotation section, docs/backends.md) and moves it along a
+ideal unless the file has a rotation section, docs/analysis.md) and moves it along a
 trapezoidal profile at the written speed and rates. Travel beyond the stroke stops at the end and
 raises hardware overtravel (0x66). As the device: broadcast (id 0) is executed by every driver
 and answered by none, an absent id gets silence, RTU framing is kept on receive (`SimLine`'s

@@ -415,7 +415,7 @@ def reference_robot_path() -> Path:
 
 def belt_rotation_path() -> Path:
     """The shipped example of a rotation section: the reference robot's translation beside a
-    belt-and-pulley rotation (the default robot's rotation is ideal: docs/backends.md)."""
+    belt-and-pulley rotation (the default robot's rotation is ideal: docs/analysis.md)."""
     return Path(str(resources.files(__name__).joinpath("belt_rotation.json")))
 
 
