@@ -132,6 +132,13 @@ def test_the_rotation_section_is_in_degrees_and_round_trips(tmp_path: Path) -> N
     assert default_plant().axis("rotation").effects == []
     assert "rotation" not in default_plant().model_dump_json()
     assert load_plant(belt_rotation_path()).axis("rotation").effect("backlash") is not None
+    # world-only physics in the section too, its names in degrees as well
+    world = {"kind": "accel_slip", "knee_deg_s2": 500.0, "loss_deg_per_deg_s2": 0.001}
+    spun = PlantSpec.model_validate({"rotation": {"world": [world]}})
+    assert spun.axis("rotation").world == [
+        {"kind": "accel_slip", "knee_mm_s2": 500.0, "loss_mm_per_mm_s2": 0.001}
+    ]
+    assert json.loads(spun.model_dump_json())["rotation"]["world"] == [world]
 
 
 @pytest.mark.parametrize(
@@ -329,6 +336,8 @@ def test_analyze_axis_on_a_log_without_that_axis_is_one_line(tmp_path: Path, cap
     assert main(["analyze", str(log), "--axis", "rotation", "--json", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err.strip() == f"rcs analyze: {log}: no rotation steps in the log"
+    assert main(["analyze", "--paper", "--axis", "rotation", "--json"]) == 2
+    assert "no rotation" in capsys.readouterr().err
 
 
 def test_a_rotation_fit_beyond_the_rotation_s_bounds_is_one_line() -> None:

@@ -65,6 +65,9 @@ def run(args: argparse.Namespace) -> int:
     args.json_out, args.report = json_out, args.out  # the names tools/analysis reads
     if args.out and not args.no_plots:
         require("matplotlib")
+    if args.paper and args.axis != "translation":
+        print("rcs analyze: --paper is the paper's translation, no rotation", file=sys.stderr)
+        return 2
     if args.paper:
         from tools.analysis.paper import run_paper
 
