@@ -73,8 +73,9 @@ AXIS_COLUMNS = ("axis", "unit", "combined")
 COLUMNS = REQUIRED_COLUMNS + EXTRA_COLUMNS + AXIS_COLUMNS
 TRANSLATION = "translation"
 ROTATION = "rotation"
-#: each axis's machine unit: what its rows' value columns hold
-AXIS_UNITS = {TRANSLATION: "mm", ROTATION: "deg"}
+#: each axis's machine unit (protocol/messages.py): what its rows' value columns hold, and what
+#: its plant's parameters do (firmware_shims/world/plant)
+AXIS_UNITS: dict[str, str] = {TRANSLATION: "mm", ROTATION: "deg"}
 LINK_DOWN = "LINK_DOWN"
 EVENT_STATUSES = (LINK_DOWN,)
 
@@ -253,6 +254,8 @@ def read_steplog(
 
     Any problem is one `StepLogError` line naming the file, the row (data rows from 1, and the
     file's line), the column and the value."""
+    if axis is not None and axis not in AXIS_UNITS:
+        raise ValueError(f"axis {axis!r}: expected one of {sorted(AXIS_UNITS)}")
     if isinstance(source, io.TextIOBase):
         name, handle, close = "<stream>", source, False
     else:
@@ -279,8 +282,6 @@ def read_steplog(
     finally:
         if close:
             handle.close()
-    if axis is not None and axis not in AXIS_UNITS:
-        raise ValueError(f"axis {axis!r}: expected one of {sorted(AXIS_UNITS)}")
     n = len(raw.get("run", []))
     keep = [
         i

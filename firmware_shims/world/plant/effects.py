@@ -40,6 +40,8 @@ from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Protocol, U
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from protocol.steplog import AXIS_UNITS
+
 Params = dict[str, float]
 #: a parameter's search range for the observed data and its typical magnitude (the optimiser
 #: works in parameter / typical, so one finite-difference step suits all)
@@ -153,9 +155,7 @@ def quantise(y_mm: np.ndarray | float, step_mm: float, phase_mm: float) -> np.nd
     return phase_mm + step_mm * np.round((np.asarray(y_mm) - phase_mm) / step_mm)
 
 
-#: each axis's machine unit, and the unit of its session travel (drift: ratio per metre, per
-#: thousand degrees)
-AXIS_UNITS: dict[str, str] = {"translation": "mm", "rotation": "deg"}
+#: the unit of an axis's session travel (drift: ratio per metre, per thousand degrees)
 _TRAVEL_UNITS = {"mm": "m", "deg": "kdeg"}
 #: physical bounds (machine units) an axis puts on a parameter beyond its class's own: the
 #: rotation runs through a belt and pulleys, whose play is a few degrees at most and whose cyclic
