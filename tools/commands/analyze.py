@@ -162,7 +162,7 @@ def analyze_steplog(
             + ("" if axis == "translation" else f" ({axis})"),
             "provenance": {
                 "steplog": str(steplog),
-                "axis": axis,
+                **({} if axis == "translation" else {"axis": axis}),
                 "n_runs": data.n_runs,
                 "n_steps": data.n_steps,
                 "effects": [e.name for e in res.effects],
