@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from drive_twins import expected_positions
 
 from firmware_shims.world.plant import (
     PlantSpec,
@@ -171,9 +172,10 @@ def test_a_rotation_section_out_of_its_axis_is_one_line(
 
 
 def test_both_simulated_drives_move_the_rotation_by_its_section() -> None:
-    """SimDrive and the register-level AZD-KD simulator (id 2 beside id 1 on one simulated
-    line) follow the plant file's rotation section: the same motion as its simulator fed the
-    same steps (the AZD-KD's to its 0.36° motor steps), far from the ideal rotation."""
+    """SimDrive and the register-level AZD-KD simulator (id 2 beside id 1 on one emulated
+    line, the line's turnaround between them) follow the plant file's rotation section: the
+    same motion as its simulator fed the same steps (the AZD-KD's to its 0.36° motor steps),
+    far from the ideal rotation."""
     from firmware_shims.clamp.sim import SimClamp
     from firmware_shims.daemon.clock import ScaledClock
     from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
@@ -213,21 +215,11 @@ def test_both_simulated_drives_move_the_rotation_by_its_section() -> None:
 
     cfg = {"plant_file": str(belt_rotation_path()), "seed": 4, "start_mm": 15.0}
     sim_after, sim_t = asyncio.run(drive(SimDriveConfig(**cfg)))
-    azd_after, azd_t = asyncio.run(drive(AzdKdSimConfig(**cfg)))
+    # on the emulated 115200-baud line: character times and t3.5 before each answer
+    azd_after, azd_t = asyncio.run(drive(AzdKdSimConfig(**cfg, byte_timing=True)))
     rot = load_plant(belt_rotation_path()).axis("rotation")
     q = 0.36  # one motor step of the rotation's AZD-KD (1000 steps a 360° turn)
-    ref, grid = rot.simulator(5), rot.simulator(5)  # the drives' rotation seed: seed + 1
-    ref.reset(0.0)
-    grid.reset(0.0)
-    target, steps, carriage = 0.0, 0, 0.0
-    expect, expect_grid = [], []
-    for d, v in moves:
-        target += d
-        expect.append(ref.position_mm + ref.step(d, v))
-        new = round(target / q)
-        carriage += grid.step((new - steps) * q, v)
-        steps = new
-        expect_grid.append(round(carriage / q) * q)
+    expect, expect_grid = expected_positions(rot, 5, 0.0, moves, q)  # the rotation's seed + 1
     assert sim_after == pytest.approx(expect, abs=1e-9)
     assert azd_after == pytest.approx(expect_grid, abs=q + 1e-9)
     assert max(abs(a - b) for a, b in zip(sim_after, azd_after, strict=True)) <= q + 1e-9

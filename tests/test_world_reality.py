@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from drive_twins import expected_positions
 
 from firmware_shims.world.plant import PlantSpec, load_plant
 from firmware_shims.world.reality import KINDS, WorldSimulator
@@ -210,21 +211,8 @@ def test_both_simulated_drives_run_the_one_world_simulator(tmp_path: Path) -> No
     azd_after, azd_held = asyncio.run(drive(AzdKdSimConfig(plant_file=str(tmp), **with_plant)))
     assert isinstance(sim_held, WorldSimulator) and isinstance(azd_held, WorldSimulator)
     q = 0.006  # the AZD-KD simulator moves and reads back whole steps of the motor
-    ref, grid = spec.simulator(4), spec.simulator(4)
-    ref.reset(50.0)
-    grid.reset(50.0)
-    lib = spec.model_copy(update={"world": []}).simulator(4)
-    lib.reset(50.0)
-    target, steps, carriage = 50.0, round(50.0 / q), 50.0
-    expect, expect_grid, library = [], [], []
-    for d, v in moves:
-        target += d
-        expect.append(ref.position_mm + ref.step(d, v))
-        new = round(target / q)
-        carriage += grid.step((new - steps) * q, v)
-        steps = new
-        expect_grid.append(round(carriage / q) * q)
-        library.append(lib.position_mm + lib.step(d, v))
+    expect, expect_grid = expected_positions(spec, 4, 50.0, moves, q)
+    library, _ = expected_positions(spec.model_copy(update={"world": []}), 4, 50.0, moves, q)
     assert sim_after == pytest.approx(expect, abs=1e-9)
     assert azd_after == pytest.approx(expect_grid, abs=q + 1e-9)
     assert max(abs(a - b) for a, b in zip(library, expect, strict=True)) > 5 * q
