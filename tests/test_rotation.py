@@ -342,3 +342,45 @@ def test_a_rotation_fit_beyond_the_rotation_s_bounds_is_one_line() -> None:
         "the rotation fit is no rotation plant: rotation: periodic.period_deg = 700 is outside "
         "the rotation axis's [1, 360] deg"
     )
+
+
+def test_loopback_s_merge_keeps_every_axis_s_rows(tmp_path: Path) -> None:
+    """The merged step log keeps the rotation's rows; the summary is the translation's."""
+    from tools.loopback import _merge
+
+    part = tmp_path / "part.csv"
+    with StepLogWriter(part) as w:
+        w.write(row(0, 0, 2.0, seq=1))
+        w.write(row(0, 0, 15.0, seq=1, axis="rotation", combined=1))
+        w.write(row(0, 1, 3.0, seq=2))
+    steps, events = _merge([part], tmp_path / "merged.csv")
+    assert steps["cmd_mm"].tolist() == [2.0, 3.0] and not events["run"].size
+    assert read_steplog(tmp_path / "merged.csv", axis="rotation")["cmd_mm"].tolist() == [15.0]
+
+
+def test_a_refused_rotation_fit_is_still_reported(tmp_path: Path, monkeypatch) -> None:
+    """A fit that is no plant of its axis: OUT.json says what was found and why no plant file
+    was written, and the call fails with one line naming both."""
+    import tools.commands.analyze as cmd
+
+    def refuse(*_: object) -> PlantSpec:
+        raise ValueError("the rotation fit is no rotation plant: (as refused)")
+
+    monkeypatch.setattr(cmd, "_as_axis", refuse)
+    log = tmp_path / "r.csv"
+    plain = PlantSpec.model_validate({"rotation": {"sigma_deg": 0.05}}).axis("rotation")
+    write_steplog(
+        log, generate_steplog(plain, 8, 20, seed=2, motion=ROTATION_MOTION, axis="rotation")
+    )
+    out_json, plant = tmp_path / "out.json", tmp_path / "plant.json"
+    with pytest.raises(ValueError) as err:
+        cmd.analyze_steplog(
+            log, axis="rotation", json_out=out_json, plant_out=plant, bootstrap=0, progress=False
+        )
+    assert str(err.value) == (
+        "the rotation fit is no rotation plant: (as refused) (no plant file written; what was "
+        f"found: {out_json})"
+    )
+    found = json.loads(out_json.read_text())
+    assert found["plant_file"] is None and "as refused" in found["settings"]["plant_refused"]
+    assert not plant.exists()

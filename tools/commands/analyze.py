@@ -126,8 +126,9 @@ def analyze_steplog(
     """The analysis of one axis of a step log as a library call (`rcs analyze`,
     `rcs calibrate`): the result, written as JSON to `json_out`, the report with its plots to
     `report_dir`, and the extended plant to `plant_out` (default:
-    REPORT_DIR/extended_plant.json). A step log or baseline that cannot be read, or a log too
-    small to analyse, raises `ValueError`."""
+    REPORT_DIR/extended_plant.json). A step log or baseline that cannot be read, a log too
+    small to analyse, or a fit that is no plant of its axis (written to OUT.json and the report
+    all the same), raises `ValueError`."""
     from tqdm import tqdm
 
     from firmware_shims.world.plant import AXIS_UNITS, load_plant
@@ -169,13 +170,18 @@ def analyze_steplog(
             },
         }
     )
-    plant = _as_axis(plant, axis, base_file)
-    if plant_out:
-        plant_out.parent.mkdir(parents=True, exist_ok=True)
-        plant.dump(plant_out)
     settings = {"folds": folds, "bootstrap": bootstrap, "seed": seed, "baseline": baseline}
     if axis != "translation":
         settings |= {"axis": axis, "unit": unit}
+    refused = ""
+    try:
+        plant = _as_axis(plant, axis, base_file)
+    except ValueError as exc:  # reported beside what was found, then raised
+        refused = settings["plant_refused"] = str(exc)
+        plant_out = None
+    if plant_out:
+        plant_out.parent.mkdir(parents=True, exist_ok=True)
+        plant.dump(plant_out)
     out = to_out(res, str(steplog), str(plant_out) if plant_out else None, settings)
     if json_out:
         json_out.parent.mkdir(parents=True, exist_ok=True)
@@ -189,6 +195,9 @@ def analyze_steplog(
                 + in_unit(md.read_text(encoding="utf-8"), unit),
                 encoding="utf-8",
             )
+    if refused:
+        found = f"; what was found: {json_out}" if json_out else ""
+        raise ValueError(f"{refused} (no plant file written{found})")
     return _named_in(out, unit)
 
 
