@@ -357,20 +357,22 @@ class ResetAck(Message):
 
 class ModelAction(enum.IntEnum):
     QUERY = 0  # the active model, the previous one, the compensation mode, the store's listing
-    ACTIVATE = 1  # make a stored model (named by its content id) the translation compensator
-    ROLLBACK = 2  # go back to the model active before the last activation
+    ACTIVATE = 1  # make a stored model (named by its content id) the axis's compensator
+    ROLLBACK = 2  # go back to the axis's model active before its last activation
     SHOW = 3  # one stored model's metadata
     COMPENSATION_OFF = 4  # the next master session runs uncompensated (calibration excitation)
     COMPENSATION_ON = 5  # cancel COMPENSATION_OFF
 
 
 class ModelCommand(Message):
-    """Admin → slave: act on the slave's model store. `model_id` for ACTIVATE and SHOW."""
+    """Admin → slave: act on the slave's model store. `model_id` for ACTIVATE and SHOW; `axis`
+    is the compensator acted on (a tail field: a translation command is the bytes it was)."""
 
     TYPE: ClassVar[int] = 15
-    WIRE = (("action", "B"), ("model_id", "s"))
+    WIRE = (("action", "B"), ("model_id", "s"), ("axis", "+B"))
     action: ModelAction
     model_id: Text = ""
+    axis: Axis = Axis.TRANSLATION
 
 
 class ModelCommandAck(Message):
@@ -385,6 +387,7 @@ class ModelCommandAck(Message):
         ("previous_model_id", "s"),
         ("detail", "s"),
         ("detail_json", "s"),
+        ("axis", "+B"),
     )
     action: ModelAction
     ok: bool
@@ -393,6 +396,7 @@ class ModelCommandAck(Message):
     previous_model_id: Text = ""
     detail: Text = ""
     detail_json: Annotated[str, Field(max_length=1400)] = "{}"
+    axis: Axis = Axis.TRANSLATION  # the axis the active and previous models are of
 
 
 #: raw bytes per upload chunk: base64 makes 4/3 of it, within MAX_STRING_BYTES of a string field

@@ -15,7 +15,7 @@ from firmware_shims.daemon.tls import require_tls_off_loopback, server_ssl_conte
 from firmware_shims.drive import DriveFault
 from firmware_shims.registry import CLAMP, DRIVE, FORCE, POSITION_SENSOR, Kind, backends_of
 from protocol.messages import Axis
-from slave_daemon.compensation import IdentityCompensator, build_compensator
+from slave_daemon.compensation import build_compensator
 from slave_daemon.compensation.admin import ModelAdmin
 from slave_daemon.config import SlaveConfig
 from slave_daemon.executor import AxisRunner, StepExecutor
@@ -48,7 +48,7 @@ class SlaveApp:
             Axis.ROTATION: AxisRunner(
                 drives[Axis.ROTATION],
                 r.limits(),
-                IdentityCompensator(),  # rotation is never compensated
+                build_compensator(config.compensation, Axis.ROTATION),  # identity by default
                 sensors[Axis.ROTATION],
             ),
         }
@@ -56,7 +56,7 @@ class SlaveApp:
         self.force = FORCE.build(config.force, self.clock)
         self.executor = StepExecutor(axes, self.clamp, force=self.force.reading)
         # the model store, activation without a restart, and the compensation watch
-        self.models = ModelAdmin(config.compensation, axes[Axis.TRANSLATION])
+        self.models = ModelAdmin(config.compensation, axes)
         link = config.link
         require_tls_off_loopback(link.host, link.tls, link.plaintext)
         self.server = SlaveServer(

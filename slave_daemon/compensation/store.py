@@ -6,12 +6,16 @@ Layout under the store directory (`compensation.store_dir`)::
     models/<model_id>.onnx   a learned model exactly as uploaded (its id is its content hash)
     models/<model_id>.plant  a physics model: a plant file (JSON) whose id is `plant_id` of it
                              (`rcs calibrate`'s extended plant, inverted by kind "model")
-    models/<model_id>.json   metadata: sha256 and size of the file, when it was stored, what it
+    models/<model_id>.json   metadata: sha256 and size of the file, when it was stored, the
+                             axis it was made for (`axis`: "translation" when absent), what it
                              was trained on and its metrics (the artefact's own `training`
                              metadata, plus what the uploader adds, e.g. the validation)
-    state.json               {"active": id or "", "history": [ids, oldest first]}
+    state.json               {"active": id or "", "history": [ids, oldest first],
+                              "rotation": {"active": ..., "history": [...]}}
 
-"" (no stored model) means the compensator of the slave's configuration. Every write is atomic
+The top level of state.json is the translation axis's (a store written before the rotation
+had one reads unchanged); each other axis has its own section. "" (no stored model) means the
+axis's compensator from the slave's configuration. Every write is atomic
 (a temporary file in the same directory, fsync, rename), so a power cut leaves the old or the
 new version, never half a file. A store that cannot be read or written raises `StoreError` with
 one line naming the directory and the problem; the caller keeps the running model.
@@ -30,6 +34,8 @@ from pathlib import Path
 from typing import Any
 
 HISTORY_MAX = 64
+TRANSLATION = "translation"
+AXES = (TRANSLATION, "rotation")
 _ID_RE = re.compile(r"^(gru|lstm|plant)-[0-9a-f]{12}$")
 ARTEFACT_GLOBS = ("*.onnx", "*.plant")
 
@@ -96,50 +102,71 @@ class ModelStore:
             raise self._error(f"cannot create it: {_reason(exc)}") from exc
         self.state()
 
-    # -- state ---------------------------------------------------------------------------------
-    def state(self) -> dict[str, Any]:
+    # -- state (per axis) -----------------------------------------------------------------------
+    def _read_state(self) -> dict[str, Any]:
         if not self.state_path.exists():
-            return {"active": "", "history": []}
+            return {}
         try:
             state = json.loads(self.state_path.read_text(encoding="utf-8"))
         except OSError as exc:
             raise self._error(f"cannot read state.json: {_reason(exc)}") from exc
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise self._error(f"state.json is corrupt ({exc})") from exc
-        hist = state.get("history") if isinstance(state, dict) else None
-        if (
-            not isinstance(hist, list)
-            or not all(isinstance(h, str) for h in hist)
-            or not isinstance(state.get("active"), str)
-        ):
+        if not isinstance(state, dict):
             raise self._error("state.json is corrupt (no active/history)")
-        return {"active": state["active"], "history": hist}
+        for axis in AXES:
+            section: Any = state if axis == TRANSLATION else state.get(axis)
+            if section is None and axis != TRANSLATION:
+                continue
+            if (
+                not isinstance(section, dict)
+                or not isinstance(section.get("history"), list)
+                or not all(isinstance(h, str) for h in section["history"])
+                or not isinstance(section.get("active"), str)
+            ):
+                where = "" if axis == TRANSLATION else f" of {axis}"
+                raise self._error(f"state.json is corrupt (no active/history{where})")
+        return state
 
-    def _write_state(self, active: str, history: list[str]) -> None:
-        body = json.dumps({"active": active, "history": history[-HISTORY_MAX:]}, indent=1)
+    def state(self, axis: str = TRANSLATION) -> dict[str, Any]:
+        """`axis`'s active model and activation history."""
+        state = self._read_state()
+        section = state if axis == TRANSLATION else state.get(axis, {})
+        return {"active": section.get("active", ""), "history": list(section.get("history", []))}
+
+    def _write_state(self, axis: str, active: str, history: list[str]) -> None:
+        state = self._read_state()
+        section = {"active": active, "history": history[-HISTORY_MAX:]}
+        if axis == TRANSLATION:
+            state.update(section)
+        else:
+            state.setdefault("active", "")
+            state.setdefault("history", [])
+            state[axis] = section
+        body = json.dumps(state, indent=1)
         try:
             atomic_write(self.state_path, body.encode())
         except OSError as exc:
             raise self._error(f"cannot write state.json: {_reason(exc)}") from exc
 
-    def record_activation(self, model_id: str) -> None:
-        state = self.state()
-        self._write_state(model_id, [*state["history"], model_id])
+    def record_activation(self, model_id: str, axis: str = TRANSLATION) -> None:
+        state = self.state(axis)
+        self._write_state(axis, model_id, [*state["history"], model_id])
 
-    def record_rollback(self) -> str:
-        """Forget the last activation; returns what is active now ("" = the configured one)."""
-        state = self.state()
-        hist = list(state["history"])
+    def record_rollback(self, axis: str = TRANSLATION) -> str:
+        """Forget `axis`'s last activation; returns what is active now ("" = the configured
+        one)."""
+        hist = self.state(axis)["history"]
         if not hist:
-            raise self._error("nothing to roll back to (no model was activated)")
+            raise self._error(f"nothing to roll back to on {axis} (no model was activated)")
         hist.pop()
         active = hist[-1] if hist else ""
-        self._write_state(active, hist)
+        self._write_state(axis, active, hist)
         return active
 
-    def previous(self) -> str:
-        """What a rollback would activate ("" = the configured compensator)."""
-        hist = self.state()["history"]
+    def previous(self, axis: str = TRANSLATION) -> str:
+        """What a rollback on `axis` would activate ("" = the configured compensator)."""
+        hist = self.state(axis)["history"]
         return hist[-2] if len(hist) >= 2 else ""
 
     # -- models --------------------------------------------------------------------------------
@@ -167,6 +194,11 @@ class ModelStore:
             raise self._error(f"cannot read {p.name}: {_reason(exc)}") from exc
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise self._error(f"{p.name} is corrupt ({exc})") from exc
+
+    def axis_of(self, model_id: str) -> str:
+        """The axis the model was made for (a model stored before axes were recorded:
+        translation)."""
+        return str(self.meta(model_id).get("axis", TRANSLATION))
 
     def verified_path(self, model_id: str) -> Path:
         """The model's file, after checking it still has the bytes it was stored with."""

@@ -8,8 +8,10 @@ over the recent steps, means the model does not fit this robot: the watch says s
 warning log line with the hint to run `rcs calibrate`) and in the status, and says when it fits
 again. It never changes what is sent.
 
-`WatchedCompensator` wraps the translation axis's compensator (the model store's activation
-swaps the whole wrapper), so the executor and the compensators need not know about it.
+`WatchedCompensator` wraps each axis's compensator (the model store's activation swaps the
+whole wrapper), so the executor and the compensators need not know about it. Each axis is
+judged in its own unit: its log lines and status say which axis, and their figures are named
+in its unit (`mean_residual_mm`, `mean_residual_deg`).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from protocol.messages import Axis
 from slave_daemon.compensation import Compensator, StepContext
 
 log = structlog.get_logger("slave.compensation.watch")
@@ -31,11 +34,21 @@ RESIDUAL_FACTOR = 3.0  # mean |measured − predicted| above factor × floor + m
 RESIDUAL_MARGIN_MM = 0.02  # the actuator's own accuracy (±0.02 mm)
 BOUNDED_FRACTION = 0.25  # this share of recent steps held at the correction bound: no fit
 DEFAULT_FLOOR_MM = 0.01  # when the model records no test error (none, physics)
+#: the rotation's margin and default floor (degrees): half the AZD-KD's 0.36° motor step, whose
+#: grid a plant without quantisation does not predict, and the example belt's noise (σ 0.03°)
+RESIDUAL_MARGIN_DEG = 0.1
+DEFAULT_FLOOR_DEG = 0.03
+#: per axis: its unit, residual margin and default floor
+AXIS_WATCH = {
+    Axis.TRANSLATION: ("mm", RESIDUAL_MARGIN_MM, DEFAULT_FLOOR_MM),
+    Axis.ROTATION: ("deg", RESIDUAL_MARGIN_DEG, DEFAULT_FLOOR_DEG),
+}
 HINT = "the compensation model does not fit this robot: run `rcs calibrate`"
 
 
-def noise_floor_mm(inner: Compensator) -> float:
-    """The model's own error on held-out data, from the artefact's training metadata."""
+def noise_floor_mm(inner: Compensator, default: float = DEFAULT_FLOOR_MM) -> float:
+    """The model's own error on held-out data, from the artefact's training metadata (in the
+    axis's unit: the artefact's `_mm` figures hold degrees on a rotation model)."""
     model = getattr(getattr(inner, "predictor", None), "model", None)
     training = getattr(model, "training", None) or {}
     metrics = training.get("metrics", {})
@@ -43,16 +56,18 @@ def noise_floor_mm(inner: Compensator) -> float:
         mae = metrics.get(key, {}).get("mae_mm")
         if isinstance(mae, int | float) and math.isfinite(mae) and mae > 0:
             return float(mae)
-    return DEFAULT_FLOOR_MM
+    return default
 
 
 class CompensationWatch:
-    """Rolling residuals and bound hits of one compensator; `verdict()` is "fits", "no_fit"
-    or "warming_up"."""
+    """Rolling residuals and bound hits of one axis's compensator (in the axis's unit, the
+    `_mm` attributes hold degrees on rotation); `state` is "fits", "no_fit" or "warming_up"."""
 
-    def __init__(self, model_id: str, floor_mm: float) -> None:
+    def __init__(self, model_id: str, floor_mm: float, axis: Axis = Axis.TRANSLATION) -> None:
         self.model_id = model_id
         self.floor_mm = floor_mm
+        self.axis = axis
+        self.unit, self.margin_mm, _ = AXIS_WATCH[axis]
         self.residual_mm: deque[float] = deque(maxlen=WINDOW_N)
         self.bounded: deque[bool] = deque(maxlen=WINDOW_N)
         self.steps_n = 0
@@ -61,7 +76,7 @@ class CompensationWatch:
 
     @property
     def threshold_mm(self) -> float:
-        return RESIDUAL_FACTOR * self.floor_mm + RESIDUAL_MARGIN_MM
+        return RESIDUAL_FACTOR * self.floor_mm + self.margin_mm
 
     def record(self, residual_mm: float, bounded: bool) -> None:
         self.residual_mm.append(abs(residual_mm))
@@ -82,14 +97,18 @@ class CompensationWatch:
         new = "no_fit" if no_fit else "fits"
         if new == self.state:
             return
+        u = self.unit
         if new == "no_fit":
             self.warnings_n += 1
             log.warning(
                 "compensation_model_does_not_fit",
+                axis=self.axis.name.lower(),
                 model_id=self.model_id,
-                mean_residual_mm=round(mean_mm, 4),
-                threshold_mm=round(self.threshold_mm, 4),
-                noise_floor_mm=round(self.floor_mm, 4),
+                **{
+                    f"mean_residual_{u}": round(mean_mm, 4),
+                    f"threshold_{u}": round(self.threshold_mm, 4),
+                    f"noise_floor_{u}": round(self.floor_mm, 4),
+                },
                 bounded_fraction=round(bounded, 3),
                 steps_n=len(self.residual_mm),
                 hint=HINT,
@@ -97,17 +116,19 @@ class CompensationWatch:
         elif self.state == "no_fit":
             log.info(
                 "compensation_model_fits_again",
+                axis=self.axis.name.lower(),
                 model_id=self.model_id,
-                mean_residual_mm=round(mean_mm, 4),
+                **{f"mean_residual_{u}": round(mean_mm, 4)},
             )
         self.state = new
 
     def status(self) -> dict[str, Any]:
         mean_mm, bounded = self.figures()
         out: dict[str, Any] = {
+            "axis": self.axis.name.lower(),
             "state": self.state,
-            "mean_residual_mm": round(mean_mm, 4),
-            "threshold_mm": round(self.threshold_mm, 4),
+            f"mean_residual_{self.unit}": round(mean_mm, 4),
+            f"threshold_{self.unit}": round(self.threshold_mm, 4),
             "bounded_fraction": round(bounded, 3),
             "steps_n": self.steps_n,
         }
@@ -120,10 +141,11 @@ class WatchedCompensator(Compensator):
     """Delegates to `inner` and records, per executed step, measured minus predicted and
     whether the correction was held at the bound. Costs one more model inference a step."""
 
-    def __init__(self, inner: Compensator) -> None:
+    def __init__(self, inner: Compensator, axis: Axis = Axis.TRANSLATION) -> None:
         self.inner = inner
         self.model_id = inner.model_id
-        self.watch = CompensationWatch(inner.model_id, noise_floor_mm(inner))
+        floor = noise_floor_mm(inner, AXIS_WATCH[axis][2])
+        self.watch = CompensationWatch(inner.model_id, floor, axis)
         self._pending: tuple[float, bool] | None = None
 
     def _predicted(self, ctx: StepContext, sent_mm: float) -> float:
