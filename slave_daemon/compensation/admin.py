@@ -26,6 +26,7 @@ import json
 import math
 import tempfile
 import time
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,7 +52,7 @@ from slave_daemon.compensation import (
     build_with_plant,
 )
 from slave_daemon.compensation.store import AXES, TRANSLATION, ModelStore, StoreError, is_plant_id
-from slave_daemon.compensation.watch import WatchedCompensator
+from slave_daemon.compensation.watch import RECENT_N, Executed, WatchedCompensator, replay
 
 log = structlog.get_logger("slave.models")
 
@@ -206,18 +207,18 @@ class AxisSlot:
         self.runner = runner
         self.active_stored = ""
         self.saved: Compensator | None = None
+        self.recent: deque[Executed] = deque(maxlen=RECENT_N)  # the axis's last steps
 
     @property
     def active_id(self) -> str:
         return str(self.runner.compensator.model_id)
 
     def install(self, comp: Compensator) -> None:
-        wrapped = (
-            comp
-            if isinstance(comp, WatchedCompensator | OffCompensator)
-            else WatchedCompensator(comp, self.axis)
-        )
-        self.runner.swap_compensator(wrapped)
+        """Swap `comp` in, watched, after it has been told the axis's last steps."""
+        if not isinstance(comp, WatchedCompensator | OffCompensator):
+            replay(comp, self.recent)
+            comp = WatchedCompensator(comp, self.axis, self.recent)
+        self.runner.swap_compensator(comp)
 
 
 class ModelAdmin:

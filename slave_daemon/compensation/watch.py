@@ -43,7 +43,18 @@ AXIS_WATCH = {
     Axis.TRANSLATION: ("mm", RESIDUAL_MARGIN_MM, DEFAULT_FLOOR_MM),
     Axis.ROTATION: ("deg", RESIDUAL_MARGIN_DEG, DEFAULT_FLOOR_DEG),
 }
-HINT = "the compensation model does not fit this robot: run `rcs calibrate`"
+
+
+def calibrate_hint(axis: Axis) -> str:
+    """The command that calibrates `axis`."""
+    return f"run `rcs calibrate{'' if axis is Axis.TRANSLATION else ' --axis rotation'}`"
+
+
+def no_fit_hint(axis: Axis) -> str:
+    return f"the compensation model does not fit this robot: {calibrate_hint(axis)}"
+
+
+HINT = no_fit_hint(Axis.TRANSLATION)
 
 
 def noise_floor_mm(inner: Compensator, default: float = DEFAULT_FLOOR_MM) -> float:
@@ -111,7 +122,7 @@ class CompensationWatch:
                 },
                 bounded_fraction=round(bounded, 3),
                 steps_n=len(self.residual_mm),
-                hint=HINT,
+                hint=no_fit_hint(self.axis),
             )
         elif self.state == "no_fit":
             log.info(
@@ -133,16 +144,40 @@ class CompensationWatch:
             "steps_n": self.steps_n,
         }
         if self.state == "no_fit":
-            out["hint"] = "run `rcs calibrate`"
+            out["hint"] = calibrate_hint(self.axis)
         return out
+
+
+#: executed steps kept per axis for the next activated model (`replay`)
+RECENT_N = 8
+#: an executed step as `observe` saw it: (context, sent, measured displacement)
+Executed = tuple[StepContext, float, float]
+
+
+def replay(comp: Compensator, recent: deque[Executed]) -> None:
+    """Tell a compensator about to be swapped in the axis's last executed steps, so that a
+    physics model's copy of the drive knows the play's side and the carriage's phase before
+    its first step (a model activated between sessions, not only after a restart)."""
+    try:
+        for ctx, sent_mu, measured_mu in list(recent):
+            comp.observe(ctx, sent_mu, measured_mu)
+    except Exception as exc:  # the model then starts from its own anchor, as after a restart
+        log.warning("compensation_replay_failed", model_id=comp.model_id, error=str(exc))
 
 
 class WatchedCompensator(Compensator):
     """Delegates to `inner` and records, per executed step, measured minus predicted and
-    whether the correction was held at the bound. Costs one more model inference a step."""
+    whether the correction was held at the bound (costs one more model inference a step), and
+    the step itself in `recent` (shared by the axis's successive wrappers)."""
 
-    def __init__(self, inner: Compensator, axis: Axis = Axis.TRANSLATION) -> None:
+    def __init__(
+        self,
+        inner: Compensator,
+        axis: Axis = Axis.TRANSLATION,
+        recent: deque[Executed] | None = None,
+    ) -> None:
         self.inner = inner
+        self.recent: deque[Executed] = deque(maxlen=RECENT_N) if recent is None else recent
         self.model_id = inner.model_id
         floor = noise_floor_mm(inner, AXIS_WATCH[axis][2])
         self.watch = CompensationWatch(inner.model_id, floor, axis)
@@ -170,6 +205,7 @@ class WatchedCompensator(Compensator):
 
     def observe(self, ctx: StepContext, sent_mu: float, measured_delta_mu: float) -> None:
         self.inner.observe(ctx, sent_mu, measured_delta_mu)
+        self.recent.append((ctx, sent_mu, measured_delta_mu))
         if self._pending is not None and sent_mu:
             predicted, bounded = self._pending
             self.watch.record(measured_delta_mu - predicted, bounded)
