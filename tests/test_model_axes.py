@@ -23,6 +23,7 @@ from protocol.messages import (
     HeartbeatAck,
     ModelAction,
     ModelCommand,
+    ModelCommandAck,
     Step,
     StepAck,
     StepMode,
@@ -158,6 +159,31 @@ def test_a_model_is_refused_on_the_axis_it_was_not_made_for(tmp_path: Path) -> N
     )
     with pytest.raises(ValueError, match=r"ref\.json has no rotation section"):
         build_compensator(bad, R)
+
+
+def test_the_axis_is_a_tail_field_a_translation_command_is_the_bytes_it_was() -> None:
+    query = ModelCommand(action=ModelAction.QUERY)
+    assert query.encode_payload() == b"\x00\x00\x00"  # action, empty model_id
+    rotation = ModelCommand(action=ModelAction.ROLLBACK, axis=R)
+    assert rotation.encode_payload() == b"\x02\x00\x00\x01"
+    assert ModelCommand.decode_payload(rotation.encode_payload()) == rotation
+    ack = ModelCommandAck(action=ModelAction.QUERY, ok=True, axis=R)
+    assert ModelCommandAck.decode_payload(ack.encode_payload()).axis is R
+
+
+def test_a_bad_rotation_model_at_start_up_leaves_the_translation_s(tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    admin, _ = make_admin(store)
+    data, rid = _artefact(BELT, "rotation")
+    assert upload_for(admin, data, rid, "rotation").stored
+    assert on(admin, ModelAction.ACTIVATE, rid).ok
+    tdata, tid = variant(tmp_path, "kept")
+    assert upload(admin, tdata, tid).stored and cmd(admin, ModelAction.ACTIVATE, tid).ok
+    (store / "models" / f"{rid}.plant").write_bytes(data[:-5] + b"    }")  # damaged
+    admin2, runners2 = make_admin(store)
+    assert runners2[T].compensator.model_id == f"{tid}+fb"
+    assert runners2[R].compensator.model_id == ""  # the configured identity
+    one_line(admin2.store_error, rid, "corrupt")
 
 
 def test_a_store_from_before_the_rotation_reads_as_translation_only(tmp_path: Path) -> None:

@@ -247,10 +247,14 @@ class ModelAdmin:
             self.store = ModelStore(config.store_dir, int(config.store_max_mb * 2**20))
             try:
                 self.store.open()
-                for slot in self.slots.values():
-                    self._restore_active(slot)
             except StoreError as exc:
-                self._store_failed(exc, action="running the configured model")
+                self._store_failed(exc, action="running the configured models")
+            else:
+                for slot in self.slots.values():  # one axis's bad model leaves the other's
+                    try:
+                        self._restore_active(slot)
+                    except StoreError as exc:
+                        self._store_failed(exc, action=f"running the configured {slot.name} model")
 
     # -- installing compensators --------------------------------------------------------------
     @property
