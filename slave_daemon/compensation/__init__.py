@@ -76,47 +76,50 @@ class IdentityCompensator(Compensator):
 CompensatorKind = Literal["none", "paper", "inverse", "model"]
 
 
-class RotationCompensationConfig(BaseModel):
-    """`[compensation.rotation]`: the rotation axis's compensator, in degrees. The default is
-    identity: a rotation model is a plant file's `rotation` section (kind "model", e.g. `rcs
-    analyze --axis rotation`'s) or a learned model trained on rotation rows (paper/inverse)."""
+class ModelChoice(BaseModel):
+    """What each axis's section says about its model: the kind, the file it needs, the
+    solver's iterations."""
 
     model_config = ConfigDict(extra="forbid")
     kind: CompensatorKind = "none"
-    #: paper/inverse: the ONNX artefact (required: the shipped model is translation's)
-    model_file: str | None = None
-    #: model: the plant file whose `rotation` section is inverted
-    plant_file: str | None = None
-    feedback: bool = False
-    max_correction_deg: float = Field(default=3.0, ge=0.0, le=10.0)
-    iterations_n: int = Field(default=4, ge=1, le=20)
-
-    @model_validator(mode="after")
-    def _needs(self) -> RotationCompensationConfig:
-        if self.kind == "model" and not self.plant_file:
-            raise ValueError(
-                "kind = 'model' needs plant_file (a plant file with a rotation section)"
-            )
-        if self.kind in ("paper", "inverse") and not self.model_file:
-            raise ValueError(f"kind = {self.kind!r} needs model_file (no rotation model ships)")
-        if self.model_file and self.kind not in ("paper", "inverse"):
-            raise ValueError(f"model_file is used by kinds paper/inverse, not {self.kind!r}")
-        return self
-
-
-class CompensationConfig(BaseModel):
-    """Defaults: the shipped GRU, inverted, with the feedback trim — the configuration that
-    meets the in-RCS targets on the reference robot (docs/compensation.md)."""
-
-    model_config = ConfigDict(extra="forbid")
-    kind: CompensatorKind = "inverse"
-    #: paper/inverse: the ONNX artefact (None = the shipped models/default.onnx)
+    #: paper/inverse: the ONNX artefact
     model_file: str | None = None
     #: model: the plant file whose physics is inverted (required for kind = "model")
     plant_file: str | None = None
+    iterations_n: int = Field(default=4, ge=1, le=20)  # inverse/model: solver iterations
+
+    def _check_files(self, plant_file_is: str) -> None:
+        if self.kind == "model" and not self.plant_file:
+            raise ValueError(f"kind = 'model' needs plant_file ({plant_file_is})")
+        if self.model_file and self.kind not in ("paper", "inverse"):
+            raise ValueError(f"model_file is used by kinds paper/inverse, not {self.kind!r}")
+
+
+class RotationCompensationConfig(ModelChoice):
+    """`[compensation.rotation]`: the rotation axis's compensator, in degrees. The default is
+    identity: a rotation model is a plant file's `rotation` section (kind "model", e.g. `rcs
+    analyze --axis rotation`'s) or a learned model trained on rotation rows (paper/inverse:
+    `model_file` required, the shipped model is translation's)."""
+
+    feedback: bool = False
+    max_correction_deg: float = Field(default=3.0, ge=0.0, le=10.0)
+
+    @model_validator(mode="after")
+    def _needs(self) -> RotationCompensationConfig:
+        self._check_files("a plant file with a rotation section")
+        if self.kind in ("paper", "inverse") and not self.model_file:
+            raise ValueError(f"kind = {self.kind!r} needs model_file (no rotation model ships)")
+        return self
+
+
+class CompensationConfig(ModelChoice):
+    """Defaults: the shipped GRU, inverted, with the feedback trim — the configuration that
+    meets the in-RCS targets on the reference robot (docs/compensation.md). `model_file`
+    None = the shipped models/default.onnx."""
+
+    kind: CompensatorKind = "inverse"
     feedback: bool = True
     max_correction_mm: float = Field(default=1.0, ge=0.0, le=10.0)
-    iterations_n: int = Field(default=4, ge=1, le=20)  # inverse/model: solver iterations
     #: the model store (store.py): uploaded models, activation without a restart, rollback;
     #: None = no store (`rcs model activate` and `rcs calibrate`'s deployment are refused)
     store_dir: str | None = None
@@ -126,10 +129,7 @@ class CompensationConfig(BaseModel):
 
     @model_validator(mode="after")
     def _needs(self) -> CompensationConfig:
-        if self.kind == "model" and not self.plant_file:
-            raise ValueError("kind = 'model' needs plant_file (the plant model to invert)")
-        if self.model_file and self.kind not in ("paper", "inverse"):
-            raise ValueError(f"model_file is used by kinds paper/inverse, not {self.kind!r}")
+        self._check_files("the plant model to invert")
         return self
 
     def for_axis(self, axis: Axis) -> CompensationConfig:
