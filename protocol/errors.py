@@ -42,3 +42,17 @@ class LocalProtocolError(ProtocolError):
 
 class RemoteProtocolError(ProtocolError):
     """The peer sent something malformed or not allowed in the current state."""
+
+
+class VersionMismatch(RemoteProtocolError):
+    """The peer's frames carry another protocol version: `peer_version` is theirs. The refusal
+    names both versions, and goes back in the peer's own version when its `Error` layout is
+    ours (`protocol.frame.ERROR_COMPATIBLE_VERSIONS`), so that an older peer can read why."""
+
+    def __init__(self, peer_version: int, own_version: int) -> None:
+        self.peer_version = peer_version
+        self.own_version = own_version
+        super().__init__(
+            Reason.BAD_VERSION,
+            f"the peer speaks protocol version {peer_version}, this end speaks {own_version}",
+        )

@@ -2,7 +2,7 @@
 
     offset size field
     0      2    magic  b"\\xCA\\x7E"
-    2      1    protocol version (2)
+    2      1    protocol version (3)
     3      1    message type
     4      1    flags (bit 0: REPLAY, this ack comes from the slave's ledger)
     5      1    reserved, must be 0
@@ -22,11 +22,16 @@ import struct
 import zlib
 from typing import NamedTuple
 
-from protocol.errors import Reason, RemoteProtocolError
+from protocol.errors import Reason, RemoteProtocolError, VersionMismatch
 from protocol.messages import MESSAGE_TYPES, Message
 
 MAGIC = b"\xca\x7e"
-VERSION = 2  # 2: HelloAck carries the session nonce, later frames are bound to it
+#: 2: HelloAck carries the session nonce, later frames are bound to it; 3: the combined step
+#: (`Move`/`MoveAck`) that moves both axes at once
+VERSION = 3
+#: versions whose `Error` frame is byte for byte ours: a refusal for a peer of one of them is
+#: sent in its own version, so that it can read the reason
+ERROR_COMPATIBLE_VERSIONS = frozenset({2, 3})
 HEADER = struct.Struct(">2sBBBBIQI")
 CRC = struct.Struct(">I")
 HEADER_SIZE = HEADER.size
@@ -52,13 +57,16 @@ class Frame(NamedTuple):
         return bool(self.flags & FLAG_REPLAY)
 
 
-def encode_frame(message: Message, *, session_id: int, seq: int = 0, flags: int = 0) -> bytes:
+def encode_frame(
+    message: Message, *, session_id: int, seq: int = 0, flags: int = 0, version: int = VERSION
+) -> bytes:
+    """`version` other than ours only for an `Error` to a peer of another version."""
     payload = message.encode_payload()
     if len(payload) > MAX_PAYLOAD:
         raise ValueError(f"{type(message).__name__} payload {len(payload)} B > {MAX_PAYLOAD}")
     if not (0 <= session_id <= U32_MAX and 0 <= seq <= U64_MAX and 0 <= flags <= 0xFF):
         raise ValueError("header field out of range")
-    head = HEADER.pack(MAGIC, VERSION, message.TYPE, flags, 0, session_id, seq, len(payload))
+    head = HEADER.pack(MAGIC, version, message.TYPE, flags, 0, session_id, seq, len(payload))
     body = head + payload
     return body + CRC.pack(zlib.crc32(body))
 
@@ -86,6 +94,10 @@ class FrameDecoder:
         self._poisoned = RemoteProtocolError(reason, detail)
         return self._poisoned
 
+    def _version(self, peer_version: int) -> VersionMismatch:
+        self._poisoned = VersionMismatch(peer_version, VERSION)
+        return self._poisoned
+
     def next_frame(self) -> Frame | None:
         if self._poisoned is not None:
             raise self._poisoned
@@ -96,13 +108,13 @@ class FrameDecoder:
             if have >= 2 and buf[:2] != MAGIC:
                 raise self._fail(Reason.BAD_MAGIC, f"magic {bytes(buf[:2]).hex()}")
             if have >= 3 and buf[2] != VERSION:
-                raise self._fail(Reason.BAD_VERSION, f"version {buf[2]} (speak {VERSION})")
+                raise self._version(buf[2])
             return None
         magic, version, mtype, flags, reserved, session_id, seq, length = HEADER.unpack_from(buf)
         if magic != MAGIC:
             raise self._fail(Reason.BAD_MAGIC, f"magic {magic.hex()}")
         if version != VERSION:
-            raise self._fail(Reason.BAD_VERSION, f"version {version} (speak {VERSION})")
+            raise self._version(version)
         if length > MAX_PAYLOAD:
             raise self._fail(Reason.FRAME_TOO_LARGE, f"payload length {length} > {MAX_PAYLOAD}")
         end = HEADER_SIZE + length

@@ -239,6 +239,218 @@ class StepAck(Message):
     detail: Text = ""
 
 
+class Move(Message):
+    """Master → slave: one combined step that moves both axes at once (rotate-on-advance,
+    rotate-on-retract). ONE action: one sequence number, one ledger entry, one `MoveAck`; the
+    slave checks both parts before either moves (all-or-nothing), starts both drives within one
+    bus transaction of each other and acknowledges once both have completed. Each part is what a
+    single-axis `Step` of that axis would carry (`part`), in its own unit."""
+
+    TYPE: ClassVar[int] = 21
+    WIRE = (
+        ("translation_mode", "B"),
+        ("translation_delta_mm", "d"),
+        ("translation_target_mm", "d"),
+        ("translation_v_mm_s", "d"),
+        ("master_translation_mm", "d"),
+        ("rotation_mode", "B"),
+        ("rotation_delta_deg", "d"),
+        ("rotation_target_deg", "d"),
+        ("rotation_v_deg_s", "d"),
+        ("master_rotation_deg", "d"),
+    )
+    translation_mode: StepMode = StepMode.UNIFORM
+    translation_delta_mm: DeltaMu
+    translation_target_mm: PositionMu
+    translation_v_mm_s: VelocityMuS = 0.0
+    master_translation_mm: PositionMu = 0.0
+    rotation_mode: StepMode = StepMode.VARYING
+    rotation_delta_deg: DeltaMu
+    rotation_target_deg: PositionMu
+    rotation_v_deg_s: VelocityMuS = 0.0
+    master_rotation_deg: PositionMu = 0.0
+
+    @classmethod
+    def of(cls, translation: Step, rotation: Step) -> Move:
+        """The combined step of two single-axis steps (one of each axis)."""
+        if translation.axis is not Axis.TRANSLATION or rotation.axis is not Axis.ROTATION:
+            raise ValueError("a Move is one translation step and one rotation step")
+        return cls(
+            translation_mode=translation.mode,
+            translation_delta_mm=translation.delta_mu,
+            translation_target_mm=translation.target_mu,
+            translation_v_mm_s=translation.master_v_mu_s,
+            master_translation_mm=translation.master_mu,
+            rotation_mode=rotation.mode,
+            rotation_delta_deg=rotation.delta_mu,
+            rotation_target_deg=rotation.target_mu,
+            rotation_v_deg_s=rotation.master_v_mu_s,
+            master_rotation_deg=rotation.master_mu,
+        )
+
+    def part(self, axis: Axis) -> Step:
+        """One axis's part, as the single-axis step it stands for."""
+        if axis is Axis.TRANSLATION:
+            return Step(
+                axis=axis,
+                mode=self.translation_mode,
+                delta_mu=self.translation_delta_mm,
+                target_mu=self.translation_target_mm,
+                master_v_mu_s=self.translation_v_mm_s,
+                master_mu=self.master_translation_mm,
+            )
+        return Step(
+            axis=axis,
+            mode=self.rotation_mode,
+            delta_mu=self.rotation_delta_deg,
+            target_mu=self.rotation_target_deg,
+            master_v_mu_s=self.rotation_v_deg_s,
+            master_mu=self.master_rotation_deg,
+        )
+
+    def parts(self) -> dict[Axis, Step]:
+        return {axis: self.part(axis) for axis in (Axis.TRANSLATION, Axis.ROTATION)}
+
+
+#: a part of a MoveAck: (status, reason, cmd, sent, target, before, after, move_ms) per axis
+_PART_WIRE = (
+    ("status", "B"),
+    ("reason", "B"),
+    ("cmd", "d"),
+    ("sent", "d"),
+    ("target", "d"),
+    ("before", "d"),
+    ("after", "d"),
+    ("move_ms", "d"),
+)
+_UNIT = {Axis.TRANSLATION: "mm", Axis.ROTATION: "deg"}
+
+
+def _part_names(axis: Axis) -> dict[str, str]:
+    """A part's fields by their generic name: `cmd` → `rotation_cmd_deg`, …"""
+    prefix, unit = axis.name.lower(), _UNIT[axis]
+    unitless = ("status", "reason", "move_ms")
+    return {
+        name: f"{prefix}_{name}" if name in unitless else f"{prefix}_{name}_{unit}"
+        for name, _code in _PART_WIRE
+    }
+
+
+class MoveAck(Message):
+    """Slave → master: the combined step's one acknowledgement, with each axis's result. The
+    top-level `status`/`reason`/`axis` say how the step as a whole ended and which axis that
+    concerns (REJECTED: nothing moved on either axis; FAULT: both axes halted, the fault latched
+    on `axis`); `move_ms` is the combined motion's time, from the first drive write to both
+    completions. `part(axis)` gives each axis's result as the `StepAck` of that axis."""
+
+    TYPE: ClassVar[int] = 22
+    WIRE = (
+        ("status", "B"),
+        ("reason", "B"),
+        ("axis", "B"),
+        ("alarm_code", "H"),
+        *((_part_names(Axis.TRANSLATION)[n], c) for n, c in _PART_WIRE),
+        *((_part_names(Axis.ROTATION)[n], c) for n, c in _PART_WIRE),
+        ("compensate_ms", "d"),
+        ("move_ms", "d"),
+        ("total_ms", "d"),
+        ("force_n", "o"),
+        ("force_age_ms", "o"),
+        ("detail", "s"),
+    )
+    status: AckStatus
+    reason: AckReason = AckReason.NONE
+    axis: Axis = Axis.TRANSLATION
+    alarm_code: int = Field(default=0, ge=0, le=0xFFFF)
+    translation_status: AckStatus
+    translation_reason: AckReason = AckReason.NONE
+    translation_cmd_mm: DeltaMu
+    translation_sent_mm: DeltaMu = 0.0
+    translation_target_mm: PositionMu
+    translation_before_mm: PositionMu
+    translation_after_mm: PositionMu
+    translation_move_ms: DurationMs = 0.0
+    rotation_status: AckStatus
+    rotation_reason: AckReason = AckReason.NONE
+    rotation_cmd_deg: DeltaMu
+    rotation_sent_deg: DeltaMu = 0.0
+    rotation_target_deg: PositionMu
+    rotation_before_deg: PositionMu
+    rotation_after_deg: PositionMu
+    rotation_move_ms: DurationMs = 0.0
+    compensate_ms: DurationMs = 0.0
+    move_ms: DurationMs = 0.0
+    total_ms: DurationMs = 0.0
+    force_n: float | None = Field(default=None, ge=-1000.0, le=1000.0)
+    force_age_ms: float | None = Field(default=None, ge=0.0)
+    detail: Text = ""
+
+    @classmethod
+    def of(
+        cls,
+        parts: dict[Axis, StepAck],
+        *,
+        status: AckStatus,
+        reason: AckReason = AckReason.NONE,
+        axis: Axis = Axis.TRANSLATION,
+        move_ms: float = 0.0,
+        detail: str = "",
+    ) -> MoveAck:
+        """The ack of a combined step from its parts' acks (their alarm, compensation and
+        total times, force: taken from the parts)."""
+        fields: dict[str, Any] = {}
+        for part_axis, ack in parts.items():
+            names = _part_names(part_axis)
+            fields.update(
+                {
+                    names["status"]: ack.status,
+                    names["reason"]: ack.reason,
+                    names["cmd"]: ack.cmd_delta_mu,
+                    names["sent"]: ack.sent_delta_mu,
+                    names["target"]: ack.target_mu,
+                    names["before"]: ack.slave_before_mu,
+                    names["after"]: ack.slave_after_mu,
+                    names["move_ms"]: ack.move_ms,
+                }
+            )
+        first = parts[axis]
+        return cls(
+            status=status,
+            reason=reason,
+            axis=axis,
+            alarm_code=max(ack.alarm_code for ack in parts.values()),
+            compensate_ms=sum(ack.compensate_ms for ack in parts.values()),
+            move_ms=move_ms,
+            total_ms=max(ack.total_ms for ack in parts.values()),
+            force_n=first.force_n,
+            force_age_ms=first.force_age_ms,
+            detail=(detail or first.detail)[:500],
+            **fields,
+        )
+
+    def part(self, axis: Axis) -> StepAck:
+        """One axis's result, as the single-axis ack it stands for."""
+        names = _part_names(axis)
+        get = self.__getattribute__
+        return StepAck(
+            axis=axis,
+            status=get(names["status"]),
+            reason=get(names["reason"]),
+            alarm_code=self.alarm_code if axis is self.axis else 0,
+            cmd_delta_mu=get(names["cmd"]),
+            sent_delta_mu=get(names["sent"]),
+            target_mu=get(names["target"]),
+            slave_before_mu=get(names["before"]),
+            slave_after_mu=get(names["after"]),
+            compensate_ms=self.compensate_ms,
+            move_ms=get(names["move_ms"]),
+            total_ms=self.total_ms,
+            force_n=self.force_n,
+            force_age_ms=self.force_age_ms,
+            detail=self.detail,
+        )
+
+
 class Heartbeat(Message):
     TYPE: ClassVar[int] = 5
     WIRE = (("sent_ns", "Q"),)
@@ -488,6 +700,8 @@ MESSAGE_TYPES: dict[int, type[Message]] = {
         ModelUploadAck,
         DriveCommand,
         DriveCommandAck,
+        Move,
+        MoveAck,
     )
 }
 

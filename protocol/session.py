@@ -35,8 +35,22 @@ from collections import OrderedDict, deque
 from collections.abc import Callable
 from typing import Final, cast
 
-from protocol.errors import LocalProtocolError, ProtocolError, Reason, RemoteProtocolError
-from protocol.frame import FLAG_REPLAY, MAX_FRAME, Frame, FrameDecoder, encode_frame
+from protocol.errors import (
+    LocalProtocolError,
+    ProtocolError,
+    Reason,
+    RemoteProtocolError,
+    VersionMismatch,
+)
+from protocol.frame import (
+    ERROR_COMPATIBLE_VERSIONS,
+    FLAG_REPLAY,
+    MAX_FRAME,
+    VERSION,
+    Frame,
+    FrameDecoder,
+    encode_frame,
+)
 from protocol.messages import (
     Clamp,
     ClampAck,
@@ -44,14 +58,17 @@ from protocol.messages import (
     Hello,
     HelloAck,
     Message,
+    Move,
+    MoveAck,
     Role,
     Step,
     StepAck,
 )
 from protocol.state import ConnectionState, Direction, State
 
-Action = Step | Clamp
-ActionAck = StepAck | ClampAck
+#: what the master's actions are: one axis's step, a combined step of both axes, the clamp
+Action = Step | Move | Clamp
+ActionAck = StepAck | MoveAck | ClampAck
 _UP, _DOWN = Direction.TO_SLAVE, Direction.FROM_SLAVE
 #: bytes a peer may send behind a Hello before it is answered (a resend and a few controls fit)
 MAX_HELD_BYTES: Final = 16 * MAX_FRAME
@@ -265,7 +282,7 @@ class ClientSession:
         return encode_frame(message, session_id=bound or self.session_id, seq=seq)
 
     def send_action(self, action: Action) -> bytes:
-        if not isinstance(action, Step | Clamp):
+        if not isinstance(action, Action):
             self._conn.fail(Reason.BAD_STATE, f"{type(action).__name__} is no action", local=True)
         if self.unacked and not (
             len(self._conn.in_flight) == len(self.unacked) < self._conn.window
@@ -305,7 +322,7 @@ class ClientSession:
 
     def send(self, message: Message) -> bytes:
         """Any message the table allows our role to send now (actions via `send_action`)."""
-        if isinstance(message, Step | Clamp):
+        if isinstance(message, Action):
             return self.send_action(message)
         return self._encode(message)
 
@@ -335,7 +352,7 @@ class ClientSession:
             self.nonce = msg.session_nonce
             self.hello_ack = msg
             return HelloAccepted(*frame)
-        if isinstance(msg, StepAck | ClampAck):
+        if isinstance(msg, ActionAck):
             if self.unacked and self.unacked[0][0] == frame.seq:
                 self.unacked.popleft()
             self.last_acked_seq = frame.seq
@@ -580,7 +597,7 @@ class SlaveSession:
         if not isinstance(msg, Error):
             self._check_session(frame)
         self._conn.process(_UP, msg, frame.seq, local=False)
-        if isinstance(msg, Step | Clamp):
+        if isinstance(msg, Action):
             return self._action(frame, msg)
         if isinstance(msg, Error):
             return PeerError(*frame)
@@ -648,7 +665,7 @@ class SlaveSession:
                 self._conn.fail(Reason.BAD_STATE, "HelloAck before admit()", local=True)
             message = message.model_copy(update={"session_nonce": self.nonce})
         self._conn.process(_DOWN, message, seq, local=True)
-        if isinstance(message, StepAck | ClampAck):
+        if isinstance(message, ActionAck):
             try:
                 self.ledger.complete(seq, message)
             except ProtocolError as exc:
@@ -660,6 +677,15 @@ class SlaveSession:
         return encode_frame(message, session_id=session_id, seq=seq)
 
 
-def error_frame(reason: Reason, detail: str, session_id: int = 0) -> bytes:
-    """An Error frame for a connection whose session may be unusable (decoder poisoned)."""
-    return encode_frame(Error(reason=reason, detail=detail[:500]), session_id=session_id or 0)
+def error_frame(
+    reason: Reason, detail: str, session_id: int = 0, *, cause: ProtocolError | None = None
+) -> bytes:
+    """An Error frame for a connection whose session may be unusable (decoder poisoned). A
+    refusal of a peer of another protocol version (`cause`) goes in that peer's version when
+    its Error layout is ours, so that it can read why."""
+    version = VERSION
+    if isinstance(cause, VersionMismatch) and cause.peer_version in ERROR_COMPATIBLE_VERSIONS:
+        version = cause.peer_version
+    return encode_frame(
+        Error(reason=reason, detail=detail[:500]), session_id=session_id or 0, version=version
+    )

@@ -10,13 +10,14 @@ would have refused to send it.
 
 A connection has one joint state, seen alike by both ends (stop-and-wait couples them):
 
-    IDLE --Hello--> HANDSHAKE --HelloAck--> READY --Step/Clamp--> OUTSTANDING --its ack--> READY
+    IDLE --Hello--> HANDSHAKE --HelloAck--> READY --an action--> OUTSTANDING --its ack--> READY
+    (an action: a Step, a combined Move or a Clamp)
     HANDSHAKE, READY, OUTSTANDING --Error--> CLOSED;  any violation --> ERROR (sticky: close)
 
 With a window of 2 (asked in the Hello, granted in the HelloAck: `LOOKAHEAD_RULES`), one Step
 may follow the outstanding action before its ack, and the acks come back in order:
 
-    OUTSTANDING --Step--> PIPELINED --the first one's ack--> OUTSTANDING
+    OUTSTANDING --Step/Move--> PIPELINED --the first one's ack--> OUTSTANDING
 
 Which messages a peer may send depends on the role its Hello claims (`MAY_SEND`): a monitor only
 observes, an admin may also halt and clear a fault but never moves, the master moves.
@@ -44,6 +45,8 @@ from protocol.messages import (
     ModelCommandAck,
     ModelUpload,
     ModelUploadAck,
+    Move,
+    MoveAck,
     Reset,
     ResetAck,
     Role,
@@ -59,8 +62,8 @@ class State(enum.Enum):
     IDLE = "idle"  # no Hello yet (a client: not connected)
     HANDSHAKE = "handshake"  # Hello sent, HelloAck not yet
     READY = "ready"
-    OUTSTANDING = "outstanding"  # one action (Step or Clamp) sent, its ack not yet
-    PIPELINED = "pipelined"  # window 2: a Step sent behind the outstanding action
+    OUTSTANDING = "outstanding"  # one action (Step, Move or Clamp) sent, its ack not yet
+    PIPELINED = "pipelined"  # window 2: a Step or Move sent behind the outstanding action
     CLOSED = "closed"  # an Error was exchanged; reconnect to go on
     ERROR = "error"  # a violation was detected; the connection must close
     # the master's earlier names for the first two (aliases: the same members)
@@ -89,8 +92,10 @@ RULES: Final[tuple[Rule, ...]] = (
     ((State.HANDSHAKE,), _ALL, (_DOWN,), HelloAck, State.READY),
     ((State.READY,), _MASTER, (_UP,), Step, State.OUTSTANDING),
     ((State.READY,), _MASTER, (_UP,), Clamp, State.OUTSTANDING),
+    ((State.READY,), _MASTER, (_UP,), Move, State.OUTSTANDING),  # both axes at once
     ((State.OUTSTANDING,), _MASTER, (_DOWN,), StepAck, State.READY),
     ((State.OUTSTANDING,), _MASTER, (_DOWN,), ClampAck, State.READY),
+    ((State.OUTSTANDING,), _MASTER, (_DOWN,), MoveAck, State.READY),
     (_LIVE, _ALL, (_UP,), Heartbeat, None),
     (_LIVE, _ALL, (_DOWN,), HeartbeatAck, None),
     (_LIVE, _ALL, (_UP,), StatusRequest, None),
@@ -108,12 +113,15 @@ RULES: Final[tuple[Rule, ...]] = (
     ((State.ERROR,), _ALL, _BOTH, Error, None),  # say why before closing
 )
 
-#: what a window of 2 adds: one Step of look-ahead behind the outstanding action (never a
-#: Clamp: the clamp changes only with nothing in flight), its predecessor's ack first
+#: what a window of 2 adds: one step (a Step or a combined Move) of look-ahead behind the
+#: outstanding action (never a Clamp: the clamp changes only with nothing in flight), its
+#: predecessor's ack first
 LOOKAHEAD_RULES: Final[tuple[Rule, ...]] = (
     ((State.OUTSTANDING,), _MASTER, (_UP,), Step, State.PIPELINED),
+    ((State.OUTSTANDING,), _MASTER, (_UP,), Move, State.PIPELINED),
     ((State.PIPELINED,), _MASTER, (_DOWN,), StepAck, State.OUTSTANDING),
     ((State.PIPELINED,), _MASTER, (_DOWN,), ClampAck, State.OUTSTANDING),
+    ((State.PIPELINED,), _MASTER, (_DOWN,), MoveAck, State.OUTSTANDING),
 )
 
 TransitionKey = tuple[State, Role, Direction, type[Message]]
@@ -145,7 +153,11 @@ MAY_SEND: Final[dict[tuple[Role, Direction], frozenset[type[Message]]]] = {
     for direction in _BOTH
 }
 
-ACK_FOR: Final[dict[type[Message], type[Message]]] = {Step: StepAck, Clamp: ClampAck}
+ACK_FOR: Final[dict[type[Message], type[Message]]] = {
+    Step: StepAck,
+    Clamp: ClampAck,
+    Move: MoveAck,
+}
 _ACKS: Final = frozenset(ACK_FOR.values())
 
 
@@ -159,7 +171,7 @@ class ConnectionState:
     def __init__(self, role: Role | None = None) -> None:
         self.role = role
         self.state = State.IDLE
-        self.in_flight: deque[tuple[int, type[Message]]] = deque()  # (seq, Step or Clamp)
+        self.in_flight: deque[tuple[int, type[Message]]] = deque()  # (seq, the action's type)
         self.error: ProtocolError | None = None
         self.asked_window = 1
         self.window = 1

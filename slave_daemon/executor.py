@@ -7,6 +7,7 @@ The executor is independent of the network: the server feeds it steps and sends 
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 from collections.abc import Callable
@@ -18,7 +19,17 @@ import structlog
 from firmware_shims.clamp import ClampActuator, ClampFault
 from firmware_shims.drive import Drive, DriveFault, FaultReason
 from firmware_shims.position_sensor import DriveFeedback, PositionSensor
-from protocol.messages import AckReason, AckStatus, Axis, Clamp, ClampAck, Step, StepAck
+from protocol.messages import (
+    AckReason,
+    AckStatus,
+    Axis,
+    Clamp,
+    ClampAck,
+    Move,
+    MoveAck,
+    Step,
+    StepAck,
+)
 from slave_daemon.compensation import Compensator, StepContext
 
 log = structlog.get_logger("slave.executor")
@@ -143,6 +154,24 @@ class AxisRunner:
         self.target_mu = self.position_mu
 
 
+@dataclass(frozen=True, slots=True)
+class _Plan:
+    """One axis's step, checked and compensated, not yet sent."""
+
+    step: Step
+    runner: AxisRunner
+    ctx: StepContext
+    commanded: float  # the slave's commanded position after the step
+    sent: float  # the compensated displacement sent to the drive
+    speed_mu_s: float
+    before: float  # measured position before the step
+    comp_ms: float
+
+    @property
+    def drive_target_mu(self) -> float:
+        return self.runner.command_mu + self.sent
+
+
 class StepExecutor:
     def __init__(
         self,
@@ -208,6 +237,15 @@ class StepExecutor:
                 await runner.sensor.close()
 
     # ------------------------------------------------------------------------------------------
+    def _count(self, status: AckStatus) -> None:
+        """One action acknowledged (a combined step counts once)."""
+        if status is AckStatus.DONE:
+            self.steps_done += 1
+        elif status is AckStatus.REJECTED:
+            self.steps_rejected += 1
+        else:
+            self.steps_fault += 1
+
     def _ack(
         self,
         step: Step,
@@ -223,15 +261,12 @@ class StepExecutor:
         comp_ms: float = 0.0,
         move_ms: float = 0.0,
         t0: float = 0.0,
+        count: bool = True,
     ) -> StepAck:
         pos = runner.position_mu if runner is not None else 0.0
         force_n, age_ms = self.force()
-        if status is AckStatus.DONE:
-            self.steps_done += 1
-        elif status is AckStatus.REJECTED:
-            self.steps_rejected += 1
-        else:
-            self.steps_fault += 1
+        if count:
+            self._count(status)
         return StepAck(
             axis=step.axis,
             status=status,
@@ -250,10 +285,12 @@ class StepExecutor:
             detail=detail[:500],
         )
 
-    def refuse(self, step: Step, reason: AckReason, detail: str) -> StepAck:
+    def refuse(self, action: Step | Move, reason: AckReason, detail: str) -> StepAck | MoveAck:
         """Refuse a step without touching the drive (a look-ahead step that may not start)."""
         t0 = time.perf_counter()
-        return self._reject(step, reason, self.axes.get(step.axis), detail, t0)
+        if isinstance(action, Move):
+            return self._refuse_move(action, Axis.TRANSLATION, reason, detail, t0)
+        return self._reject(action, reason, self.axes.get(action.axis), detail, t0)
 
     def _reject(
         self, step: Step, reason: AckReason, runner: AxisRunner | None, detail: str, t0: float
@@ -261,62 +298,45 @@ class StepExecutor:
         log.warning("step_rejected", axis=step.axis.name, reason=reason.name, detail=detail)
         return self._ack(step, AckStatus.REJECTED, reason, runner, detail=detail, t0=t0)
 
-    async def execute_step(self, step: Step) -> StepAck:
-        t0 = time.perf_counter()
+    def _refusal(self, step: Step) -> tuple[AckReason, str] | None:
+        """Why this axis's step may not start (None: it may): the latched fault, the step and
+        speed limits, the clamp interlock, the soft limits. Touches nothing."""
         runner = self.axes.get(step.axis)
         if runner is None:
-            return self._reject(step, AckReason.UNKNOWN_AXIS, None, f"axis {step.axis}", t0)
+            return AckReason.UNKNOWN_AXIS, f"axis {step.axis}"
         if self.fault is not None:
-            return self._reject(
-                step,
-                AckReason.FAULT_LATCHED,
-                runner,
-                f"{self.fault.reason.name}: {self.fault.detail}",
-                t0,
-            )
+            return AckReason.FAULT_LATCHED, f"{self.fault.reason.name}: {self.fault.detail}"
         lim = runner.limits
         if abs(step.delta_mu) > lim.max_step_mu:
-            return self._reject(
-                step,
-                AckReason.STEP_TOO_LARGE,
-                runner,
-                f"|{step.delta_mu:.4g}| > {lim.max_step_mu:.4g}",
-                t0,
-            )
+            return AckReason.STEP_TOO_LARGE, f"|{step.delta_mu:.4g}| > {lim.max_step_mu:.4g}"
         speed = abs(step.master_v_mu_s)
         if speed > lim.max_speed_mu_s:
-            return self._reject(
-                step,
+            return (
                 AckReason.SPEED_OUT_OF_RANGE,
-                runner,
                 f"{speed:.4g} > {lim.max_speed_mu_s:.4g} per s",
-                t0,
             )
-        speed = max(speed, lim.min_speed_mu_s)
         if step.axis is Axis.TRANSLATION and not self.clamp.closed:
-            return self._reject(
-                step,
-                AckReason.CLAMP_OPEN,
-                runner,
-                "clamp open: translating would let the tool slip",
-                t0,
-            )
-        # the commanded position is the slave's own (its measured frame at the session start
-        # plus the executed steps): a target the master sent that disagrees moves nothing
-        commanded = runner.target_mu + step.delta_mu
-        self._check_master_target(runner, step, commanded)
+            return AckReason.CLAMP_OPEN, "clamp open: translating would let the tool slip"
         # the soft limits guard the carriage: where it is expected to end up, from where it
         # really is (below, the sent step is trimmed to them too); the command may differ from
         # it by no more than the following-error limit
         end = runner.position_mu + step.delta_mu
         if not lim.within(end):
-            return self._reject(
-                step,
+            return (
                 AckReason.OUT_OF_LIMITS,
-                runner,
                 f"step would end at {end:.4f}, outside [{lim.min_mu}, {lim.max_mu}]",
-                t0,
             )
+        return None
+
+    def _plan(self, step: Step) -> _Plan | tuple[AckReason, str]:
+        """Compensate a step that passed `_refusal`: what to send the drive, or why not (the
+        carriage is at a soft limit)."""
+        runner = self.axes[step.axis]
+        lim = runner.limits
+        # the commanded position is the slave's own (its measured frame at the session start
+        # plus the executed steps): a target the master sent that disagrees moves nothing
+        commanded = runner.target_mu + step.delta_mu
+        self._check_master_target(runner, step, commanded)
         ctx = StepContext(
             axis=step.axis,
             cmd_delta_mu=step.delta_mu,
@@ -330,50 +350,90 @@ class StepExecutor:
         sent = self._within_limits(runner, step, runner.compensator.compensate(ctx))
         comp_ms = (time.perf_counter() - tc) * 1e3
         if sent is None:
-            return self._reject(
-                step,
+            return (
                 AckReason.OUT_OF_LIMITS,
-                runner,
                 f"the carriage at {runner.position_mu:.4f} is at a soft limit "
                 f"[{lim.min_mu}, {lim.max_mu}]",
-                t0,
             )
-        drive_target = runner.command_mu + sent
-        before = runner.position_mu
-        # the following error of the step's predicted end (the drive doing what it is told):
-        # past the limit, nothing is sent
-        predicted_error = before + sent - commanded
-        if abs(predicted_error) > lim.following_error_mu:
+        return _Plan(
+            step,
+            runner,
+            ctx,
+            commanded,
+            sent,
+            max(abs(step.master_v_mu_s), lim.min_speed_mu_s),
+            runner.position_mu,
+            comp_ms,
+        )
+
+    @staticmethod
+    def _predicted_fault(plan: _Plan) -> str | None:
+        """The following error of the step's predicted end (the drive doing what it is told):
+        past the limit, nothing is sent."""
+        lim = plan.runner.limits
+        predicted_error = plan.before + plan.sent - plan.commanded
+        if abs(predicted_error) <= lim.following_error_mu:
+            return None
+        return (
+            f"the step would end {predicted_error:+.4f} from the commanded position "
+            f"{plan.commanded:.4f} (limit ±{lim.following_error_mu:g}); nothing sent"
+        )
+
+    @staticmethod
+    async def _drive(plan: _Plan) -> float:
+        """Move the axis as planned; the measured position after it. Raises DriveFault."""
+        runner = plan.runner
+        result = await runner.drive.move_absolute(plan.drive_target_mu, plan.speed_mu_s)
+        return runner.sensor.measure_mu(result.position_mu)
+
+    def _land(self, plan: _Plan, measured: float) -> tuple[AckReason, str] | None:
+        """The axis completed its move: its new state, and what the measurement says is wrong
+        (past a soft limit, following error), if anything."""
+        runner = plan.runner
+        runner.command_mu = plan.drive_target_mu
+        runner.target_mu = plan.commanded
+        runner.position_mu = measured
+        runner.compensator.observe(plan.ctx, plan.sent, measured - plan.before)
+        return self._measured_fault(runner, plan.commanded)
+
+    async def execute_step(self, step: Step) -> StepAck:
+        t0 = time.perf_counter()
+        runner = self.axes.get(step.axis)
+        refusal = self._refusal(step)
+        if refusal is None:
+            plan = self._plan(step)
+            if isinstance(plan, tuple):
+                refusal = plan
+        if refusal is not None:
+            reason, detail = refusal
+            return self._reject(step, reason, runner, detail, t0)
+        assert isinstance(plan, _Plan) and runner is not None
+        predicted = self._predicted_fault(plan)
+        if predicted is not None:
             return await self._latch_motion_fault(
                 step,
                 runner,
                 AckReason.FOLLOWING_ERROR,
-                f"the step would end {predicted_error:+.4f} from the commanded position "
-                f"{commanded:.4f} (limit ±{lim.following_error_mu:g}); nothing sent",
+                predicted,
                 sent=0.0,
-                comp_ms=comp_ms,
+                comp_ms=plan.comp_ms,
                 t0=t0,
             )
         tm = time.perf_counter()
         try:
-            result = await runner.drive.move_absolute(drive_target, speed)
-            measured = runner.sensor.measure_mu(result.position_mu)
+            measured = await self._drive(plan)
         except DriveFault as fault:
-            return await self._fault(step, runner, fault, sent, before, comp_ms, t0)
+            return await self._fault(step, runner, fault, plan.sent, plan.before, plan.comp_ms, t0)
         move_ms = (time.perf_counter() - tm) * 1e3  # wall time in the drive call
-        runner.command_mu = drive_target
-        runner.target_mu = commanded
-        runner.position_mu = measured
-        runner.compensator.observe(ctx, sent, measured - before)
-        latched = self._measured_fault(runner, commanded)
+        latched = self._land(plan, measured)
         if latched is not None:
             return await self._latch_motion_fault(
                 step,
                 runner,
                 *latched,
-                sent=sent,
-                before=before,
-                comp_ms=comp_ms,
+                sent=plan.sent,
+                before=plan.before,
+                comp_ms=plan.comp_ms,
                 move_ms=move_ms,
                 t0=t0,
             )
@@ -382,13 +442,199 @@ class StepExecutor:
             AckStatus.DONE,
             AckReason.NONE,
             runner,
-            sent=sent,
-            before=before,
+            sent=plan.sent,
+            before=plan.before,
             after=measured,
-            comp_ms=comp_ms,
+            comp_ms=plan.comp_ms,
             move_ms=move_ms,
             t0=t0,
         )
+
+    # -- the combined step ----------------------------------------------------------------------
+    def _refuse_move(
+        self, move: Move, axis: Axis, reason: AckReason, detail: str, t0: float
+    ) -> MoveAck:
+        """Refuse a combined step as a whole: nothing moves on either axis."""
+        log.warning("move_rejected", axis=axis.name, reason=reason.name, detail=detail)
+        self._count(AckStatus.REJECTED)
+        why = f"{axis.name.lower()}: {detail}"
+        parts = {
+            part_axis: self._ack(
+                step,
+                AckStatus.REJECTED,
+                reason,
+                self.axes.get(part_axis),
+                detail=why,
+                t0=t0,
+                count=False,
+            )
+            for part_axis, step in move.parts().items()
+        }
+        return MoveAck.of(parts, status=AckStatus.REJECTED, reason=reason, axis=axis, detail=why)
+
+    async def execute_move(self, move: Move) -> MoveAck:
+        """A combined step: every check of both parts before either moves (all-or-nothing),
+        each part compensated by its own axis's compensator, both drives started together (the
+        bus serialises their writes, so the second follows the first within one transaction),
+        one ack once both have completed. A fault on one axis halts both at once and latches;
+        the ack names the axis and why."""
+        t0 = time.perf_counter()
+        steps = move.parts()
+        plans: dict[Axis, _Plan] = {}
+        for axis, step in steps.items():
+            refusal = self._refusal(step)
+            if refusal is not None:
+                return self._refuse_move(move, axis, *refusal, t0)
+        for axis, step in steps.items():
+            plan = self._plan(step)
+            if isinstance(plan, tuple):
+                return self._refuse_move(move, axis, *plan, t0)
+            plans[axis] = plan
+        for axis, plan in plans.items():
+            predicted = self._predicted_fault(plan)
+            if predicted is not None:
+                await self._latch(axis, AckReason.FOLLOWING_ERROR, predicted)
+                return self._move_ack(move, plans, {}, AckReason.FOLLOWING_ERROR, axis, t0)
+        tm = time.perf_counter()
+        outcomes = await self._drive_together(plans)
+        move_ms = (time.perf_counter() - tm) * 1e3
+        faults = {axis: out for axis, out in outcomes.items() if isinstance(out, DriveFault)}
+        if faults:
+            # the axis that failed by itself, not the one our halt stopped
+            axis = next(
+                (a for a, f in faults.items() if f.reason is not FaultReason.STOPPED),
+                next(iter(faults)),
+            )
+            fault = faults[axis]
+            await self._latch(
+                axis,
+                wire_reason(fault.reason),
+                fault.detail,
+                fault.alarm_code,
+                fault.hint,
+                event="drive_fault",
+            )
+            landed: dict[Axis, float] = {}
+            for part_axis, out in outcomes.items():
+                if isinstance(out, DriveFault):
+                    landed[part_axis] = await self._position_after(plans[part_axis].runner, out)
+                else:
+                    self._land(plans[part_axis], out)
+                    landed[part_axis] = out
+            detail = fault.detail + (f" (hint: {fault.hint})" if fault.hint else "")
+            return self._move_ack(
+                move, plans, landed, wire_reason(fault.reason), axis, t0, move_ms, detail, faults
+            )
+        measured = {axis: out for axis, out in outcomes.items() if not isinstance(out, DriveFault)}
+        for axis, plan in plans.items():
+            latched = self._land(plan, measured[axis])
+            if latched is not None:
+                reason, detail = latched
+                await self._latch(axis, reason, detail, hint=MOTION_FAULT_HINTS[reason])
+                detail = f"{detail} (hint: {MOTION_FAULT_HINTS[reason]})"
+                return self._move_ack(move, plans, measured, reason, axis, t0, move_ms, detail)
+        return self._move_ack(move, plans, measured, AckReason.NONE, Axis.TRANSLATION, t0, move_ms)
+
+    async def _drive_together(self, plans: dict[Axis, _Plan]) -> dict[Axis, float | DriveFault]:
+        """Start every axis's move at once and wait for all; the first to fault halts the
+        others now (they end STOPPED), not when they would have completed."""
+        tasks = {axis: asyncio.ensure_future(self._drive(plan)) for axis, plan in plans.items()}
+        try:
+            _done, pending = await asyncio.wait(tasks.values(), return_when=asyncio.FIRST_EXCEPTION)
+            if pending:
+                await self.halt("one axis of a combined step faulted")
+                await asyncio.wait(pending)
+        finally:
+            for task in tasks.values():
+                task.cancel()
+        out: dict[Axis, float | DriveFault] = {}
+        for axis, task in tasks.items():
+            exc = task.exception()
+            if exc is not None and not isinstance(exc, DriveFault):
+                raise exc
+            out[axis] = exc if isinstance(exc, DriveFault) else task.result()
+        return out
+
+    def _move_ack(
+        self,
+        move: Move,
+        plans: dict[Axis, _Plan],
+        landed: dict[Axis, float],
+        reason: AckReason,
+        axis: Axis,
+        t0: float,
+        move_ms: float = 0.0,
+        detail: str = "",
+        faults: dict[Axis, DriveFault] | None = None,
+    ) -> MoveAck:
+        """The combined step's ack: DONE when `reason` is NONE, else FAULT on `axis` (the other
+        axis's part DONE if it completed before the halt, FAULT/STOPPED if the halt cut it)."""
+        status = AckStatus.DONE if reason is AckReason.NONE else AckStatus.FAULT
+        self._count(status)
+        faults = faults or {}
+        parts: dict[Axis, StepAck] = {}
+        for part_axis, step in move.parts().items():
+            plan = plans[part_axis]
+            fault = faults.get(part_axis)
+            if part_axis is axis and status is AckStatus.FAULT:
+                part_status, part_reason = AckStatus.FAULT, reason
+            elif fault is not None:
+                part_status, part_reason = AckStatus.FAULT, wire_reason(fault.reason)
+            else:
+                part_status, part_reason = AckStatus.DONE, AckReason.NONE
+            moved = part_axis in landed
+            parts[part_axis] = self._ack(
+                step,
+                part_status,
+                part_reason,
+                plan.runner,
+                sent=plan.sent if moved else 0.0,
+                before=plan.before,
+                after=landed.get(part_axis),
+                alarm=fault.alarm_code if fault is not None else 0,
+                detail=detail if part_axis is axis else "",
+                comp_ms=plan.comp_ms,
+                move_ms=move_ms if moved else 0.0,
+                t0=t0,
+                count=False,
+            )
+        return MoveAck.of(parts, status=status, reason=reason, axis=axis, move_ms=move_ms)
+
+    async def _latch(
+        self,
+        axis: Axis,
+        reason: AckReason,
+        detail: str,
+        alarm_code: int = 0,
+        hint: str = "",
+        *,
+        event: str = "fault_latched",
+    ) -> None:
+        """Latch a fault on `axis` and halt every axis."""
+        self.fault = LatchedFault(axis, reason, detail, alarm_code, hint)
+        log.error(
+            event,
+            axis=axis.name,
+            reason=reason.name,
+            detail=detail,
+            alarm_code=alarm_code,
+            hint=hint,
+        )
+        await self.halt(reason.name.lower())
+
+    async def _position_after(self, runner: AxisRunner, fault: DriveFault) -> float:
+        """Where a faulted axis is now (measured; the last known position if it cannot be read),
+        kept as its position."""
+        after = fault.position_mu
+        try:
+            if after is None:
+                after = await runner.drive.read_position_mu()
+            after = runner.sensor.measure_mu(after)
+        except DriveFault:
+            return runner.position_mu
+        if not math.isnan(after):
+            runner.position_mu = after
+        return runner.position_mu
 
     def _check_master_target(self, runner: AxisRunner, step: Step, commanded: float) -> None:
         """A master whose target is not in the slave's frame is buggy, hostile or re-anchored
@@ -457,11 +703,7 @@ class StepExecutor:
     ) -> StepAck:
         """The carriage is (or would be) where nobody commanded it: halt, latch, say why."""
         hint = MOTION_FAULT_HINTS[reason]
-        self.fault = LatchedFault(step.axis, reason, detail, hint=hint)
-        log.error(
-            "fault_latched", axis=step.axis.name, reason=reason.name, detail=detail, hint=hint
-        )
-        await self.halt(reason.name.lower())
+        await self._latch(step.axis, reason, detail, hint=hint)
         return self._ack(
             step,
             AckStatus.FAULT,
@@ -485,35 +727,24 @@ class StepExecutor:
         comp_ms: float,
         t0: float,
     ) -> StepAck:
-        reason = wire_reason(fault.reason)
-        self.fault = LatchedFault(step.axis, reason, fault.detail, fault.alarm_code, fault.hint)
-        log.error(
-            "drive_fault",
-            axis=step.axis.name,
-            reason=fault.reason.name,
-            detail=fault.detail,
-            alarm_code=fault.alarm_code,
-            hint=fault.hint,
+        await self._latch(
+            step.axis,
+            wire_reason(fault.reason),
+            fault.detail,
+            fault.alarm_code,
+            fault.hint,
+            event="drive_fault",
         )
-        await self.halt("fault")
-        after = fault.position_mu
-        try:
-            if after is None:
-                after = await runner.drive.read_position_mu()
-            after = runner.sensor.measure_mu(after)
-        except DriveFault:
-            after = math.nan
-        if not math.isnan(after):
-            runner.position_mu = after
+        after = await self._position_after(runner, fault)
         detail = fault.detail + (f" (hint: {fault.hint})" if fault.hint else "")
         return self._ack(
             step,
             AckStatus.FAULT,
-            reason,
+            wire_reason(fault.reason),
             runner,
             sent=sent,
             before=before,
-            after=runner.position_mu if math.isnan(after) else after,
+            after=after,
             alarm=fault.alarm_code,
             detail=detail,
             comp_ms=comp_ms,
@@ -552,8 +783,24 @@ class StepExecutor:
         log.info("clamp", closed=self.clamp.closed)
         return ClampAck(closed=self.clamp.closed, status=AckStatus.DONE)
 
-    def internal_error_ack(self, action: Step | Clamp, detail: str) -> StepAck | ClampAck:
+    def internal_error_ack(
+        self, action: Step | Move | Clamp, detail: str
+    ) -> StepAck | MoveAck | ClampAck:
         self.fault = LatchedFault(Axis.TRANSLATION, AckReason.INTERNAL, detail)
+        if isinstance(action, Move):
+            parts = {
+                axis: self._ack(
+                    step,
+                    AckStatus.FAULT,
+                    AckReason.INTERNAL,
+                    self.axes.get(axis),
+                    detail=detail,
+                    count=False,
+                )
+                for axis, step in action.parts().items()
+            }
+            self._count(AckStatus.FAULT)
+            return MoveAck.of(parts, status=AckStatus.FAULT, reason=AckReason.INTERNAL)
         if isinstance(action, Clamp):
             return ClampAck(
                 closed=self.clamp.closed,

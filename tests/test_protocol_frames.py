@@ -160,11 +160,14 @@ def test_oversized_message_is_refused_at_encode() -> None:
         encode_frame(ack, session_id=2**32)  # header field out of range
 
 
-def test_a_peer_speaking_version_1_is_told_so() -> None:
-    """Version 2 binds frames to the slave's nonce (HelloAck carries it): a version-1 peer
-    fails at its first header with BAD_VERSION, not with a confusing length error later."""
+@pytest.mark.parametrize("old", [1, 2])
+def test_a_peer_speaking_an_older_version_is_told_so(old: int) -> None:
+    """Version 2 binds frames to the slave's nonce, version 3 adds the combined step: an older
+    peer fails at its first header with BAD_VERSION naming both versions, not with a confusing
+    length error later."""
     dec = FrameDecoder()
-    dec.feed(_frame(1, b"", version=1)[:3])
+    dec.feed(_frame(1, b"", version=old)[:3])
     with pytest.raises(ProtocolError) as info:
         dec.next_frame()
-    assert info.value.reason is Reason.BAD_VERSION and VERSION == 2
+    assert info.value.reason is Reason.BAD_VERSION and VERSION == 3
+    assert f"version {old}" in info.value.detail and "speaks 3" in info.value.detail

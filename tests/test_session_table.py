@@ -37,6 +37,7 @@ from protocol.messages import (
     Message,
     ModelCommand,
     ModelUpload,
+    Move,
     Reset,
     ResetAck,
     Role,
@@ -88,7 +89,7 @@ def test_what_each_role_may_send() -> None:
         ModelUpload,
         DriveCommand,
     }
-    assert MAY_SEND[Role.MASTER, Direction.TO_SLAVE] == common | {Stop, Step, Clamp}
+    assert MAY_SEND[Role.MASTER, Direction.TO_SLAVE] == common | {Stop, Step, Move, Clamp}
     assert MAY_SEND[Role.MONITOR, Direction.FROM_SLAVE] == {HelloAck, HeartbeatAck, Status, Error}
     assert ResetAck in MAY_SEND[Role.ADMIN, Direction.FROM_SLAVE]
     assert StepAck in MAY_SEND[Role.MASTER, Direction.FROM_SLAVE]

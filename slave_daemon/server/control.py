@@ -248,7 +248,7 @@ class SlaveServer:
                 await writer.drain()
                 await throttle(conn)
         except ProtocolError as exc:
-            self._refuse(conn, exc.reason, exc.detail)
+            self._refuse(conn, exc.reason, exc.detail, cause=exc)
         except (ConnectionError, ssl.SSLError) as exc:
             conn.log.info("connection_error", error=str(exc))
         finally:
@@ -361,12 +361,14 @@ class SlaveServer:
             return "refused: an action is running"
         return ""
 
-    def _refuse(self, conn: Connection, reason: Reason, detail: str) -> None:
+    def _refuse(
+        self, conn: Connection, reason: Reason, detail: str, cause: ProtocolError | None = None
+    ) -> None:
         self.stats.frames_rejected += 1
         self.stats.reasons[reason.name] = self.stats.reasons.get(reason.name, 0) + 1
         self.stats.last_error = f"{reason.name}: {detail}"
         conn.log.warning("protocol_error", reason=reason.name, detail=detail, action="close")
-        conn.send(error_frame(reason, detail, conn.session.session_id or 0))
+        conn.send(error_frame(reason, detail, conn.session.session_id or 0, cause=cause))
 
     async def _on_event(self, conn: Connection, event: SlaveEvent) -> None:
         now = time.monotonic()
