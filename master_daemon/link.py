@@ -27,8 +27,8 @@ import structlog
 
 from firmware_shims.daemon.config import LinkConfig
 from master_daemon.config import ReconnectConfig
-from protocol.errors import ProtocolError, Reason, RemoteProtocolError
-from protocol.frame import Frame
+from protocol.errors import ProtocolError, Reason, RemoteProtocolError, VersionMismatch
+from protocol.frame import VERSION, Frame
 from protocol.messages import (
     ClampAck,
     Error,
@@ -184,6 +184,12 @@ class SlaveLink:
             self._up = True
             await peer.on_connected(ack)
             await self._serve(reader, writer, peer)
+        except VersionMismatch as exc:
+            raise SessionRefused(
+                f"refused the session with the slave at {link.host}:{link.port}: it speaks "
+                f"protocol version {exc.peer_version}, this master speaks {exc.own_version} "
+                "(run the same release on both)"
+            ) from exc
         except RemoteProtocolError as exc:
             # tell the slave why before closing, as it does for us; then reconnect
             self.stats.errors[exc.reason.name] = self.stats.errors.get(exc.reason.name, 0) + 1
@@ -207,6 +213,12 @@ class SlaveLink:
             for frame in self.session.receive_data(data):
                 self._watch.feed(time.monotonic())
                 if isinstance(frame.message, Error):
+                    if frame.message.reason is Reason.BAD_VERSION:  # a retry meets the same
+                        raise SessionRefused(
+                            f"refused the session with the slave at {self.config.host}:"
+                            f"{self.config.port}: {frame.message.detail} (this master speaks "
+                            f"protocol version {VERSION})"
+                        )
                     raise LinkDown(
                         f"slave refused us: {frame.message.reason.name} {frame.message.detail}"
                     )

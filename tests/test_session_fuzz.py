@@ -25,6 +25,8 @@ from protocol.messages import (
     AckStatus,
     Clamp,
     ClampAck,
+    Move,
+    MoveAck,
     Role,
     Step,
     StepAck,
@@ -33,9 +35,15 @@ from protocol.messages import (
 HELLO_ID = 0x1D
 
 
-def _ack(action: Step | Clamp) -> StepAck | ClampAck:
+def _ack(action: Step | Move | Clamp) -> StepAck | MoveAck | ClampAck:
     if isinstance(action, Clamp):
         return ClampAck(closed=action.closed, status=AckStatus.DONE)
+    if isinstance(action, Move):
+        parts = {axis: _ack(step) for axis, step in action.parts().items()}
+        return MoveAck.of(
+            {a: ack for a, ack in parts.items() if isinstance(ack, StepAck)},
+            status=AckStatus.DONE,
+        )
     return StepAck(
         axis=action.axis,
         status=AckStatus.DONE,

@@ -25,7 +25,6 @@ from protocol.messages import (
     MAX_WINDOW,
     AckReason,
     AckStatus,
-    Clamp,
     ClampAck,
     DriveCommand,
     Heartbeat,
@@ -33,15 +32,17 @@ from protocol.messages import (
     HelloAck,
     ModelCommand,
     ModelUpload,
+    Move,
     Reset,
     Role,
     Status,
     StatusRequest,
     Step,
-    StepAck,
     Stop,
 )
 from protocol.session import (
+    Action,
+    ActionAck,
     AwaitRunning,
     Control,
     ExecuteAction,
@@ -313,9 +314,9 @@ class SlaveServer:
     def _running_seq(self) -> int | None:
         return self.ledger.running[0] if self.ledger.running is not None else None
 
-    def _refusal(self, action: Step | Clamp, detail: str) -> StepAck | ClampAck:
+    def _refusal(self, action: Action, detail: str) -> ActionAck:
         """The ack of an action refused without touching the robot."""
-        if isinstance(action, Step):
+        if isinstance(action, Step | Move):
             return self.executor.refuse(action, AckReason.STOPPED, detail)
         return ClampAck(
             closed=self.executor.clamp.closed,
@@ -526,7 +527,7 @@ class SlaveServer:
     def hello_ack(self, resumed: bool, window: int = 1) -> HelloAck:
         return self.report.hello_ack(self.deadman.timeout_s, resumed, window)
 
-    async def _run_action(self, seq: int, action: Step | Clamp) -> None:
+    async def _run_action(self, seq: int, action: Action) -> None:
         """Execute the action and acknowledge it; then, at a window of 2, start the step queued
         behind it at once (no round trip): its interlocks and limits are checked now, at its
         start, and it is compensated from the position just measured. A queued step whose
@@ -538,7 +539,7 @@ class SlaveServer:
             if queued is None:
                 return
             seq, action = queued
-            assert isinstance(action, Step)  # the table lets only a Step queue
+            assert isinstance(action, Step | Move)  # the table lets only a step queue
             stopped, self._queue_stopped = self._queue_stopped, None
             if stopped is not None or ack.status is not AckStatus.DONE:
                 why = stopped or f"step {seq - 1} ended {ack.status.name}/{ack.reason.name}"
@@ -550,11 +551,13 @@ class SlaveServer:
                 assert queued is None  # one step of look-ahead, never two
                 return
 
-    async def _execute(self, seq: int, action: Step | Clamp) -> StepAck | ClampAck:
+    async def _execute(self, seq: int, action: Action) -> ActionAck:
         try:
             async with asyncio.timeout(self.action_timeout_s):
                 if isinstance(action, Step):
                     return await self.executor.execute_step(action)
+                if isinstance(action, Move):
+                    return await self.executor.execute_move(action)
                 return await self.executor.execute_clamp(action)
         except TimeoutError:  # the watchdog: an action never stays running
             self.stats.watchdog_failed += 1
@@ -570,7 +573,7 @@ class SlaveServer:
             await self.executor.halt("internal error")
             return self.executor.internal_error_ack(action, str(exc))
 
-    def _deliver(self, seq: int, ack: StepAck | ClampAck) -> None:
+    def _deliver(self, seq: int, ack: ActionAck) -> None:
         master = self.master
         if master is not None and master.session.awaits_ack(seq):
             master.send(master.session.send(ack, seq=seq))  # the session records it in the ledger

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol import ExecuteAction, ProtocolError, SlaveSession, StepLedger, encode_frame
-from protocol.frame import CRC, HEADER, HEADER_SIZE, MAX_PAYLOAD
+from protocol.frame import CRC, HEADER, HEADER_SIZE, MAX_PAYLOAD, VERSION
 from protocol.messages import (
     MAX_ABS_DELTA_MU,
     MAX_ABS_VELOCITY_MU_S,
@@ -31,11 +31,14 @@ from protocol.messages import (
     Heartbeat,
     Hello,
     HelloAck,
+    Move,
+    MoveAck,
     Role,
     StatusRequest,
     Step,
     StepAck,
 )
+from protocol.session import Action, ActionAck
 
 KINDS = (
     "random_bytes",
@@ -108,17 +111,22 @@ def _with_crc(head_and_payload: bytes) -> bytes:
 
 
 def _step(rng: random.Random, seq: int, sid: int) -> bytes:
+    """A step, or one time in three a combined step of both axes."""
     delta = rng.uniform(-5.0, 5.0)
-    return encode_frame(
-        Step(
-            axis=Axis.TRANSLATION,
-            delta_mu=delta,
-            target_mu=15.0 + abs(delta),
-            master_v_mu_s=rng.uniform(1.0, 20.0),
-        ),
-        session_id=sid,
-        seq=seq,
+    step = Step(
+        axis=Axis.TRANSLATION,
+        delta_mu=delta,
+        target_mu=15.0 + abs(delta),
+        master_v_mu_s=rng.uniform(1.0, 20.0),
     )
+    action: Step | Move = step
+    if rng.random() < 1 / 3:
+        turn = rng.uniform(-30.0, 30.0)
+        action = Move.of(
+            step,
+            Step(axis=Axis.ROTATION, delta_mu=turn, target_mu=turn, master_v_mu_s=60.0),
+        )
+    return encode_frame(action, session_id=sid, seq=seq)
 
 
 _EVIL_DOUBLES = (math.nan, math.inf, -math.inf, 1e308, -1e308, 1e12, -1e12, -0.0, 5e-324)
@@ -142,7 +150,7 @@ def _case(rng: random.Random, kind: str, sid: int, nonce: int) -> bytes:
     if kind == "huge_length":
         return HEADER.pack(
             b"\xca\x7e",
-            2,
+            VERSION,
             Step.TYPE,
             0,
             0,
@@ -176,9 +184,15 @@ def _case(rng: random.Random, kind: str, sid: int, nonce: int) -> bytes:
     )
 
 
-def _done(action: Step | Clamp) -> StepAck | ClampAck:
+def _done(action: Action) -> ActionAck:
     if isinstance(action, Clamp):
         return ClampAck(closed=action.closed, status=AckStatus.DONE)
+    if isinstance(action, Move):
+        parts = {axis: _done(step) for axis, step in action.parts().items()}
+        return MoveAck.of(
+            {axis: ack for axis, ack in parts.items() if isinstance(ack, StepAck)},
+            status=AckStatus.DONE,
+        )
     return StepAck(
         axis=action.axis,
         status=AckStatus.DONE,
@@ -241,8 +255,10 @@ def fuzz(n_frames: int, seed: int = 0) -> FuzzResult:
                     if isinstance(ev, ExecuteAction):
                         result.executed += 1
                         action = ev.action
-                        if isinstance(action, Step) and (why := _bad_value(action)):
-                            result.bad_executed.append(f"{kind}: {why}")
+                        steps = action.parts().values() if isinstance(action, Move) else [action]
+                        for step in steps:
+                            if isinstance(step, Step) and (why := _bad_value(step)):
+                                result.bad_executed.append(f"{kind}: {why}")
                         # the executor's answer completes the ledger, as the server's does
                         session.send(_done(action), seq=ev.seq)
                 pending = b""

@@ -1,0 +1,298 @@
+"""The combined step (both axes at once): its messages and place in the state table, the
+version refusal over real sockets both ways, and the executor (all-or-nothing refusal, one
+axis's fault halting both, the two drives moving concurrently in simulated time)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+from test_slave_server import LIMITS, CountingDrive, make_server
+
+from firmware_shims.clamp.sim import SimClamp
+from firmware_shims.daemon.clock import ScaledClock
+from firmware_shims.drive import DriveFault, FaultReason, MoveResult
+from firmware_shims.world.plant import baseline_plant
+from protocol import FrameDecoder, MasterSession, Reason
+from protocol.errors import ProtocolError
+from protocol.frame import VERSION, encode_frame
+from protocol.messages import (
+    AckReason,
+    AckStatus,
+    Axis,
+    Error,
+    Hello,
+    HelloAck,
+    Move,
+    MoveAck,
+    Step,
+    StepAck,
+)
+from protocol.session import ExecuteAction, SlaveSession, StepLedger
+from protocol.state import State
+from slave_daemon.compensation import IdentityCompensator
+from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
+
+pytestmark = pytest.mark.timeout(30)
+
+ROT_LIMITS = AxisLimits(-360, 360, 90, 1, 360)
+
+
+def move(dx: float = 2.0, dr: float = 10.0, x0: float = 15.0, r0: float = 0.0) -> Move:
+    return Move(
+        translation_delta_mm=dx,
+        translation_target_mm=x0 + dx,
+        translation_v_mm_s=10.0,
+        rotation_delta_deg=dr,
+        rotation_target_deg=r0 + dr,
+        rotation_v_deg_s=60.0,
+    )
+
+
+# -- messages and the table -------------------------------------------------------------------
+def test_move_and_its_ack_round_trip_and_split_into_their_axes() -> None:
+    m = move()
+    dec = FrameDecoder()
+    dec.feed(encode_frame(m, session_id=7, seq=3))
+    frame = dec.next_frame()
+    assert frame is not None and frame.message == m and frame.seq == 3
+    assert Move.of(m.part(Axis.TRANSLATION), m.part(Axis.ROTATION)) == m
+    assert m.part(Axis.ROTATION).delta_mu == 10.0 and m.part(Axis.ROTATION).axis is Axis.ROTATION
+    parts = {
+        axis: StepAck(
+            axis=axis,
+            status=AckStatus.DONE,
+            cmd_delta_mu=step.delta_mu,
+            sent_delta_mu=step.delta_mu,
+            target_mu=step.target_mu,
+            slave_before_mu=0.0,
+            slave_after_mu=step.delta_mu,
+            move_ms=5.0,
+        )
+        for axis, step in m.parts().items()
+    }
+    ack = MoveAck.of(parts, status=AckStatus.DONE, move_ms=6.0)
+    dec.feed(encode_frame(ack, session_id=7, seq=3))
+    frame = dec.next_frame()
+    assert frame is not None and frame.message == ack
+    assert ack.part(Axis.ROTATION) == parts[Axis.ROTATION]
+    with pytest.raises(ValueError):
+        Move.of(m.part(Axis.ROTATION), m.part(Axis.TRANSLATION))
+
+
+def test_a_move_is_one_action_one_ledger_entry_and_one_ack() -> None:
+    client = MasterSession(0x55)
+    slave = SlaveSession(StepLedger())
+    (_hello,) = slave.receive_data(client.connect())
+    slave.admit()
+    ack0 = HelloAck(
+        resumed=False,
+        last_executed_seq=0,
+        translation_mm=15,
+        translation_target_mm=15,
+        rotation_deg=0,
+        rotation_target_deg=0,
+        translation_min_mm=15,
+        translation_max_mm=135,
+        max_step_mm=10,
+        max_speed_mm_s=50,
+        link_timeout_ms=500,
+    )
+    client.receive_data(slave.send(ack0))
+    (event,) = slave.receive_data(client.send_action(move()))
+    assert isinstance(event, ExecuteAction) and isinstance(event.action, Move)
+    assert client.state is State.OUTSTANDING and slave.state is State.OUTSTANDING
+    assert not client.can_send_action  # window 1: nothing behind it
+    m = event.action
+    parts = {
+        axis: StepAck(
+            axis=axis,
+            status=AckStatus.DONE,
+            cmd_delta_mu=s.delta_mu,
+            target_mu=s.target_mu,
+            slave_before_mu=0,
+            slave_after_mu=0,
+        )
+        for axis, s in m.parts().items()
+    }
+    (acked,) = client.receive_data(
+        slave.send(MoveAck.of(parts, status=AckStatus.DONE), seq=event.seq)
+    )
+    assert isinstance(acked.message, MoveAck) and client.state is State.READY
+    assert slave.ledger.last_executed_seq == event.seq and not client.unacked
+    # a StepAck for a Move is refused: the ack must be of the action's own type
+    client2 = MasterSession(0x56)
+    slave2 = SlaveSession(StepLedger())
+    slave2.receive_data(client2.connect())
+    slave2.admit()
+    client2.receive_data(slave2.send(ack0))
+    (event2,) = slave2.receive_data(client2.send_action(move()))
+    with pytest.raises(ProtocolError):
+        slave2.send(parts[Axis.TRANSLATION], seq=event2.seq)
+
+
+# -- the version, over real sockets both ways -----------------------------------------------
+async def test_the_slave_refuses_an_old_master_in_its_own_version_naming_both() -> None:
+    server, _drive = await make_server()
+    try:
+        reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+        writer.write(encode_frame(Hello(), session_id=0x99, version=2))  # a version-2 master
+        data = await asyncio.wait_for(reader.read(65536), 5)
+        assert data[2] == 2  # answered in the old peer's own version: it can read why
+        reason, detail = Error.decode_payload(data[22:-4]).model_dump().values()
+        assert reason is Reason.BAD_VERSION
+        assert "version 2" in detail and f"speaks {VERSION}" in detail
+        assert await asyncio.wait_for(reader.read(65536), 5) == b""  # and closed
+        writer.close()
+        assert server.stats.reasons == {"BAD_VERSION": 1}
+    finally:
+        await server.close()
+
+
+async def test_the_master_refuses_an_old_slave_in_one_line_without_retrying() -> None:
+    from firmware_shims.daemon.config import LinkConfig
+    from master_daemon.config import ReconnectConfig
+    from master_daemon.link import SlaveLink
+
+    hellos = 0
+
+    async def old_slave(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        nonlocal hellos
+        await reader.read(65536)
+        hellos += 1
+        detail = f"version {VERSION} (speak 2)"  # what a version-2 slave says
+        writer.write(
+            encode_frame(Error(reason=Reason.BAD_VERSION, detail=detail), session_id=0, version=2)
+        )
+        await writer.drain()
+        writer.close()
+
+    server = await asyncio.start_server(old_slave, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    link = SlaveLink(
+        LinkConfig(host="127.0.0.1", port=port, plaintext=True),
+        ReconnectConfig(initial_s=0.01, give_up_after_s=5.0),
+    )
+
+    class Peer:
+        done = False
+
+    try:
+        code = await asyncio.wait_for(link.run(Peer()), 10)  # type: ignore[arg-type]
+    finally:
+        server.close()
+    assert code == 1 and hellos == 1  # refused once, never retried
+    assert link.failure is not None and "\n" not in link.failure
+    assert "version 2" in link.failure and f"this master speaks {VERSION}" in link.failure
+
+
+# -- the executor -----------------------------------------------------------------------------
+class RecordingDrive(CountingDrive):
+    """Records when each move starts and ends, in simulated time (the clock's)."""
+
+    events: list[tuple[str, Axis, float]]
+
+    async def move_absolute(self, target_mu: float, speed_mu_s: float) -> MoveResult:
+        self.events.append(("start", self.axis, self.clock.now()))
+        try:
+            return await super().move_absolute(target_mu, speed_mu_s)
+        finally:
+            self.events.append(("end", self.axis, self.clock.now()))
+
+
+async def make_executor() -> tuple[StepExecutor, RecordingDrive, RecordingDrive]:
+    clock = ScaledClock(20.0)
+    events: list[tuple[str, Axis, float]] = []
+    t = RecordingDrive(Axis.TRANSLATION, baseline_plant(0.0), clock=clock, start_mu=15.0)
+    r = RecordingDrive(Axis.ROTATION, baseline_plant(0.0), clock=clock)
+    t.events = r.events = events
+    executor = StepExecutor(
+        {
+            Axis.TRANSLATION: AxisRunner(t, LIMITS, IdentityCompensator()),
+            Axis.ROTATION: AxisRunner(r, ROT_LIMITS, IdentityCompensator()),
+        },
+        SimClamp(clock),
+    )
+    await executor.start()
+    return executor, t, r
+
+
+async def test_both_drives_move_concurrently_and_one_ack_says_both() -> None:
+    executor, t, r = await make_executor()
+    ack = await executor.execute_move(move(dx=2.0, dr=10.0))
+    assert ack.status is AckStatus.DONE and executor.steps_done == 1
+    assert (t.moves, r.moves) == (1, 1)
+    assert ack.translation_after_mm == pytest.approx(17.0, abs=0.05)
+    assert ack.rotation_after_deg == pytest.approx(10.0, abs=0.05)
+    times = {(kind, axis): at for kind, axis, at in t.events}
+    # the second drive's move starts before the first completes (simulated time)
+    assert times["start", Axis.ROTATION] < times["end", Axis.TRANSLATION]
+    assert times["start", Axis.TRANSLATION] < times["end", Axis.ROTATION]
+    # the two parts are the axes' own steps: the slave's frame moved on both
+    assert executor.axes[Axis.ROTATION].target_mu == pytest.approx(10.0)
+    assert executor.axes[Axis.TRANSLATION].target_mu == pytest.approx(17.0)
+
+
+@pytest.mark.parametrize(
+    ("change", "axis", "reason"),
+    [
+        ({"rotation_delta_deg": 120.0}, Axis.ROTATION, AckReason.STEP_TOO_LARGE),
+        ({"rotation_v_deg_s": 400.0}, Axis.ROTATION, AckReason.SPEED_OUT_OF_RANGE),
+        ({"translation_delta_mm": -3.0}, Axis.TRANSLATION, AckReason.OUT_OF_LIMITS),
+        ({"translation_v_mm_s": 80.0}, Axis.TRANSLATION, AckReason.SPEED_OUT_OF_RANGE),
+    ],
+)
+async def test_a_move_is_refused_all_or_nothing(
+    change: dict[str, float], axis: Axis, reason: AckReason
+) -> None:
+    executor, t, r = await make_executor()
+    ack = await executor.execute_move(move().model_copy(update=change))
+    assert ack.status is AckStatus.REJECTED and ack.reason is reason and ack.axis is axis
+    assert (t.moves, r.moves) == (0, 0)  # neither axis moved
+    assert ack.translation_status is ack.rotation_status is AckStatus.REJECTED
+    assert axis.name.lower() in ack.detail and executor.fault is None
+
+
+async def test_the_clamp_interlock_refuses_the_whole_move() -> None:
+    executor, t, r = await make_executor()
+    await executor.clamp.set_closed(False)
+    ack = await executor.execute_move(move())
+    assert ack.reason is AckReason.CLAMP_OPEN and ack.axis is Axis.TRANSLATION
+    assert (t.moves, r.moves) == (0, 0)  # not even the rotation, which alone may turn
+    # a rotation-only step still may
+    step = Step(axis=Axis.ROTATION, delta_mu=5.0, target_mu=5.0, master_v_mu_s=30.0)
+    assert (await executor.execute_step(step)).status is AckStatus.DONE
+
+
+async def test_one_axis_faulting_halts_both_and_the_ack_says_which() -> None:
+    executor, t, r = await make_executor()
+    r.fail_next = DriveFault(FaultReason.DRIVE_ALARM, "overload", alarm_code=0x30)
+    ack = await executor.execute_move(move(dx=8.0, dr=10.0))
+    assert ack.status is AckStatus.FAULT and ack.axis is Axis.ROTATION
+    assert ack.reason is AckReason.DRIVE_ALARM and ack.alarm_code == 0x30
+    assert ack.rotation_reason is AckReason.DRIVE_ALARM
+    # the translation was moving: halted at once (STOPPED), not left to complete
+    assert t.stops >= 1 and ack.translation_status is AckStatus.FAULT
+    assert ack.translation_reason is AckReason.STOPPED
+    assert ack.translation_after_mm < 15.0 + 8.0 - 0.5
+    assert executor.fault is not None and executor.fault.axis is Axis.ROTATION
+    assert "overload" in ack.detail and executor.steps_fault == 1
+    # latched: the next move is refused untouched until a reset
+    again = await executor.execute_move(move(x0=ack.translation_after_mm))
+    assert again.reason is AckReason.FAULT_LATCHED and (t.moves, r.moves) == (1, 1)
+
+
+async def test_a_following_error_on_one_axis_latches_and_halts_both() -> None:
+    executor, t, r = await make_executor()
+    runner = executor.axes[Axis.ROTATION]
+    executor.axes[Axis.ROTATION] = AxisRunner(
+        r, AxisLimits(-360, 360, 90, 1, 360, following_error_mu=0.01), IdentityCompensator()
+    )
+    executor.axes[Axis.ROTATION].position_mu = runner.position_mu + 1.0  # measured off by 1°
+    executor.axes[Axis.ROTATION].command_mu = runner.command_mu
+    executor.axes[Axis.ROTATION].target_mu = runner.target_mu
+    ack = await executor.execute_move(move())
+    assert ack.status is AckStatus.FAULT and ack.axis is Axis.ROTATION
+    assert ack.reason is AckReason.FOLLOWING_ERROR
+    assert (t.moves, r.moves) == (0, 0)  # predicted: nothing sent on either axis
+    assert t.stops >= 1 and r.stops >= 1
