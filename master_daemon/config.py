@@ -39,6 +39,9 @@ class MasterConfig(BaseModel):
     status: StatusEndpointConfig = StatusEndpointConfig()  # for rcs status --master, rcs watch
     run_id: int = Field(default=0, ge=0)
     exit_when_done: bool = False  # scripted sources: exit once the profile is played and acked
+    #: both axes' motion at once goes as one combined step (rotate-on-advance); false: one axis
+    #: at a time, alternating (the protocol-2 behaviour)
+    combined_steps: bool = True
     log_format: Literal["json", "console"] = "json"
     log_level: str = "info"
 

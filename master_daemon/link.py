@@ -30,15 +30,13 @@ from master_daemon.config import ReconnectConfig
 from protocol.errors import ProtocolError, Reason, RemoteProtocolError, VersionMismatch
 from protocol.frame import VERSION, Frame
 from protocol.messages import (
-    ClampAck,
     Error,
     Heartbeat,
     HeartbeatAck,
     HelloAck,
-    StepAck,
     Stop,
 )
-from protocol.session import Action, MasterSession, MasterState, error_frame
+from protocol.session import Action, ActionAck, MasterSession, MasterState, error_frame
 from protocol.timers import Deadman, HeartbeatSchedule, link_timeout_refusal
 
 log = structlog.get_logger("master")
@@ -288,7 +286,7 @@ class SlaveLink:
                 if isinstance(msg, HeartbeatAck):
                     self.stats.heartbeat_rtt_ms = (time.monotonic_ns() - msg.sent_ns) / 1e6
                     peer.on_heartbeat_ack(msg)
-                elif isinstance(msg, StepAck | ClampAck):
+                elif isinstance(msg, ActionAck):
                     if frame.replay:
                         self.stats.replays += 1
                     waiter = self._waiters.pop(frame.seq, None)

@@ -182,6 +182,19 @@ class Segmenter:
                 return None
         return self._planned(delta, now_s, self._speed_over(abs(delta)))
 
+    def companion_step(self, now_s: float) -> PlannedStep | None:
+        """What this axis has pending now, as a step to go with the other axis's step (a combined
+        step): varying mode only (a uniform step is never cut short), at least `min_step_mu`, at
+        most `max_step_mu`, at the speed the hand made it."""
+        cfg = self.p
+        pending = self.pending_mu
+        if cfg.mode != "varying" or abs(pending) < max(cfg.min_step_mu, cfg.resolution_mu):
+            return None
+        delta = (
+            pending if abs(pending) < cfg.max_step_mu else math.copysign(cfg.max_step_mu, pending)
+        )
+        return self._planned(delta, now_s, self._speed_over(abs(delta)))
+
     def _backlog_step(self, now_s: float) -> PlannedStep | None:
         """Varying mode: an increment that came to rest before the knob moved on (the link was
         busy meanwhile) goes alone, at the speed it was made. A rest that is still the current

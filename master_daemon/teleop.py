@@ -1,6 +1,13 @@
-"""Teleoperation: sample the handle, cut its motion into steps (one `Segmenter` per axis, axes
-alternating so a busy one cannot starve the other), follow the clamp lever, account for every
-acknowledgement and write the step log. It talks to the slave only through `SlaveLink.submit`.
+"""Teleoperation: sample the handle, cut its motion into steps (one `Segmenter` per axis), follow
+the clamp lever, account for every acknowledgement and write the step log. It talks to the slave
+only through `SlaveLink.submit`.
+
+Both axes at once. When an axis has a step ready and the other has motion of its own to go with
+it (its own step, or — a varying-mode axis such as the rotation — at least its smallest step
+pending), the two go as ONE combined step (`Move`: one sequence number, one ack with each axis's
+result), so the catheter rotates while it advances or retracts, as the operator's hand did.
+Otherwise single steps go, the axes alternating so that a busy one cannot starve the other.
+The clamp lever open never combines (the translation would be refused, and the rotation with it).
 
 Window. Stop-and-wait by default: one action at a time. When the slave grants a window of 2
 (`[link] window = 2`), the next translation or rotation step is sent while one executes, so that
@@ -36,6 +43,8 @@ from protocol.messages import (
     ClampAck,
     HeartbeatAck,
     HelloAck,
+    Move,
+    MoveAck,
     Step,
     StepAck,
     StepMode,
@@ -53,7 +62,8 @@ UNITS = {Axis.TRANSLATION: "mm", Axis.ROTATION: "deg"}
 
 @dataclass
 class TeleopStats:
-    steps_sent: int = 0
+    steps_sent: int = 0  # per axis: a combined step counts one on each
+    combined_sent: int = 0  # combined steps (both axes at once)
     steps_done: int = 0
     steps_rejected: int = 0
     steps_fault: int = 0
@@ -68,8 +78,8 @@ class _InFlight:
     """An action sent and not yet acknowledged (it survives a reconnect: resent)."""
 
     seq: int
-    action: Step | Clamp
-    planned: PlannedStep | None  # steps only
+    action: Step | Move | Clamp
+    planned: dict[Axis, PlannedStep]  # per axis moved (none for the clamp)
     reached_s: float | None  # translation steps: when the hand reached the step's target
     future: asyncio.Future[Acked] | None
 
@@ -113,7 +123,7 @@ class Teleoperation:
         self._run_t0: float | None = None
         self._sessions = 0
         self._steps = 0  # acknowledged steps, both axes
-        self._logged = 0  # step rows written
+        self._logged = {axis: 0 for axis in Axis}  # step rows written, per axis
         self.hand = HandTrace()  # translation, segmenter frame: when each target was reached
         self._in_flight: deque[_InFlight] = deque()  # oldest first
         self._next_axis = 0
@@ -147,7 +157,7 @@ class Teleoperation:
         else:
             # the slave's frame may have moved meanwhile (a reset, a new reference): continue
             # at its commanded position, unless a step of that axis is still to be answered
-            busy = {e.action.axis for e in self._in_flight if isinstance(e.action, Step)}
+            busy = {axis for e in self._in_flight for axis in e.planned}
             for axis, seg in self.segmenters.items():
                 if axis not in busy:
                     seg.frame.anchor(targets[axis])
@@ -208,7 +218,7 @@ class Teleoperation:
             if len(self._in_flight) < link.window:
                 next_step = self._plan()
                 if next_step is not None:
-                    self._send_step(link, *next_step)
+                    self._send_step(link, next_step)
                     continue
                 await self._next_ack_or_sample()
                 continue
@@ -219,8 +229,8 @@ class Teleoperation:
         re-base that follows to give up)."""
         while self._in_flight:
             entry = self._in_flight.popleft()
-            if isinstance(entry.action, Step):
-                self.segmenters[entry.action.axis].frame.recall(entry.action.delta_mu)
+            for axis, planned in entry.planned.items():
+                self.segmenters[axis].frame.recall(planned.delta_mu)
 
     async def _next_ack(self) -> None:
         """Wait for the oldest action's ack and account for it."""
@@ -250,22 +260,35 @@ class Teleoperation:
                 return
             frame, rtt = entry.future.result()
             self._in_flight.popleft()
-            if isinstance(entry.action, Step):
-                assert entry.planned is not None
-                self._on_step_ack(entry.action, entry.planned, frame, rtt, entry.reached_s)
-            else:
+            action, ack = entry.action, frame.message
+            if isinstance(action, Clamp):
                 self._on_clamp_ack(frame)
+                continue
+            assert isinstance(ack, StepAck | MoveAck)
+            self.stats.rtt_ms.append(rtt)
+            self.stats.overhead_ms.append(max(0.0, rtt - ack.move_ms))
+            if isinstance(action, Move):
+                assert isinstance(ack, MoveAck)
+                for axis, step in action.parts().items():
+                    reached_s = entry.reached_s if axis is Axis.TRANSLATION else None
+                    part = ack.part(axis)
+                    planned = entry.planned[axis]
+                    self._on_step_ack(step, planned, part, frame.seq, rtt, reached_s, True)
+            else:
+                assert isinstance(ack, StepAck)
+                planned = entry.planned[action.axis]
+                self._on_step_ack(action, planned, ack, frame.seq, rtt, entry.reached_s)
 
     def _submit(
         self,
         link: SlaveLink,
-        action: Step | Clamp,
-        planned: PlannedStep | None = None,
+        action: Step | Move | Clamp,
+        planned: dict[Axis, PlannedStep] | None = None,
         reached_s: float | None = None,
     ) -> None:
         future = link.submit(action)
         seq = link.session.unacked[-1][0]
-        self._in_flight.append(_InFlight(seq, action, planned, reached_s, future))
+        self._in_flight.append(_InFlight(seq, action, planned or {}, reached_s, future))
 
     # -- sampling ------------------------------------------------------------------------------
     async def _sample_loop(self) -> None:
@@ -293,7 +316,8 @@ class Teleoperation:
         for seg in self.segmenters.values():
             seg.rebase(why)
 
-    def _plan(self) -> tuple[Axis, PlannedStep] | None:
+    def _plan(self) -> dict[Axis, PlannedStep] | None:
+        """The next step: one axis's, or both axes' at once (a combined step)."""
         if self.slave_fault:
             self._rebase_all("FAULT")
             return None
@@ -307,12 +331,19 @@ class Teleoperation:
             step = self.segmenters[axis].next_step(now)
             if step is not None:
                 self._next_axis = (axes.index(axis) + 1) % 2
-                return axis, step
+                planned = {axis: step}
+                other = axes[(axes.index(axis) + 1) % 2]
+                if self.config.combined_steps and self.clamp_closed:
+                    seg = self.segmenters[other]
+                    with_it = seg.next_step(now) or seg.companion_step(now)
+                    if with_it is not None:
+                        planned[other] = with_it
+                return planned
         return None
 
-    def _send_step(self, link: SlaveLink, axis: Axis, planned: PlannedStep) -> None:
+    def _step_of(self, axis: Axis, planned: PlannedStep) -> Step:
         seg = self.segmenters[axis]
-        step = Step(
+        return Step(
             axis=axis,
             mode=self.modes[axis],
             delta_mu=planned.delta_mu,
@@ -320,34 +351,44 @@ class Teleoperation:
             master_v_mu_s=planned.master_v_mu_s,
             master_mu=seg.hand_mu(),
         )
+
+    def _send_step(self, link: SlaveLink, planned: dict[Axis, PlannedStep]) -> None:
+        """Send one axis's step, or both axes' as one combined step."""
+        steps = {axis: self._step_of(axis, p) for axis, p in planned.items()}
         reached_s = None
-        if axis is Axis.TRANSLATION:  # when the hand reached this step's target (segmenter frame)
+        if (t := planned.get(Axis.TRANSLATION)) is not None:
+            seg = self.segmenters[Axis.TRANSLATION]
+            # when the hand reached this step's target (segmenter frame)
             reached_s = self.hand.reached_at(
-                seg.position_mu - seg.pending_mu + planned.delta_mu,
-                planned.delta_mu,
-                self.clock.now(),
+                seg.position_mu - seg.pending_mu + t.delta_mu, t.delta_mu, self.clock.now()
             )
-        self._submit(link, step, planned, reached_s)
-        seg.frame.dispatch(planned.delta_mu)
-        self.stats.steps_sent += 1
+        action: Step | Move
+        if len(steps) == 2:
+            action = Move.of(steps[Axis.TRANSLATION], steps[Axis.ROTATION])
+            self.stats.combined_sent += 1
+        else:
+            (action,) = steps.values()
+        self._submit(link, action, planned, reached_s)
+        for axis, p in planned.items():
+            self.segmenters[axis].frame.dispatch(p.delta_mu)
+        self.stats.steps_sent += len(planned)
 
     # -- acknowledgements ----------------------------------------------------------------------
     def _on_step_ack(
         self,
         step: Step,
         planned: PlannedStep,
-        frame: Frame,
+        ack: StepAck,
+        seq: int,
         rtt: float,
         reached_s: float | None = None,
+        combined: bool = False,
     ) -> None:
-        ack = frame.message
-        assert isinstance(ack, StepAck)
+        """One axis's step acknowledged (a combined step's part, `combined`, likewise)."""
         if ack.force_n is not None:
             self.motion.show_force(ack.force_n)  # the operator's force indicator (DAC)
         axis = step.axis
         seg = self.segmenters[axis]
-        self.stats.rtt_ms.append(rtt)
-        self.stats.overhead_ms.append(max(0.0, rtt - ack.move_ms))
         if axis is Axis.TRANSLATION:
             self.slave_mm = ack.slave_after_mu
         if ack.status is AckStatus.REJECTED:
@@ -357,7 +398,7 @@ class Teleoperation:
                 self.slave_fault = True
             log.warning(
                 "step_rejected",
-                seq=frame.seq,
+                seq=seq,
                 axis=axis.name,
                 reason=ack.reason.name,
                 detail=ack.detail,
@@ -367,11 +408,11 @@ class Teleoperation:
         seg.frame.executed(step.delta_mu)
         if ack.status is AckStatus.FAULT:
             self.stats.steps_fault += 1
-            self.stats.last_fault = f"seq {frame.seq} FAULT/{ack.reason.name}"
+            self.stats.last_fault = f"seq {seq} FAULT/{ack.reason.name}"
             self.slave_fault = True
             log.error(
                 "step_fault",
-                seq=frame.seq,
+                seq=seq,
                 reason=ack.reason.name,
                 alarm_code=ack.alarm_code,
                 detail=ack.detail,
@@ -379,8 +420,7 @@ class Teleoperation:
             )
         else:
             self.stats.steps_done += 1
-        if axis is Axis.TRANSLATION:
-            self._log_step(frame.seq, step, planned, ack, rtt, reached_s)
+        self._log_step(seq, step, planned, ack, rtt, reached_s, combined)
         self._steps += 1
 
     def _on_clamp_ack(self, frame: Frame) -> None:
@@ -404,15 +444,19 @@ class Teleoperation:
         ack: StepAck,
         rtt: float,
         reached: float | None,
+        combined: bool,
     ) -> None:
+        """One row per axis a step moved (a combined step: a row for each, the same `seq`); the
+        value columns hold the axis's machine unit (degrees on a rotation row)."""
         if self.step_log is None:
             return
         now = self.clock.now()
-        seg = self.segmenters[Axis.TRANSLATION]
+        axis = step.axis
+        seg = self.segmenters[axis]
         self.step_log.write(
             {
                 "run": self.config.run_id,
-                "step": self._logged,
+                "step": self._logged[axis],
                 "t_s": self._t_s(planned.t_s),
                 "master_mm": step.master_mu,
                 "cmd_mm": step.delta_mu,
@@ -431,9 +475,12 @@ class Teleoperation:
                 # tracking lag: the hand at the target → the slave's ack there (master's clock)
                 "lag_ms": (now - reached) * 1e3 if reached is not None else None,
                 "trail_mm": seg.hand_mu() - ack.slave_after_mu,  # the hand now, slave's frame
+                "axis": axis.name.lower(),
+                "unit": UNITS[axis],
+                "combined": int(combined),
             }
         )
-        self._logged += 1
+        self._logged[axis] += 1
 
     def _log_outage(self, outage: _Outage, how: str, lost_mm: float, target_mm: float) -> None:
         """A `LINK_DOWN` event row: when the session was lost, how it ended (RESUMED: pending
@@ -454,7 +501,7 @@ class Teleoperation:
         self.step_log.write(
             {
                 "run": self.config.run_id,
-                "step": self._logged,
+                "step": self._logged[Axis.TRANSLATION],
                 "t_s": self._t_s(outage.t_s),
                 "master_mm": seg.hand_mu(),
                 "cmd_mm": lost_mm,

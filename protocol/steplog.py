@@ -19,6 +19,12 @@ rtt_ms, force_n, and the tracking lag: lag_ms (from the hand reaching the step's
 slave's ack of it, in the master's clock — see protocol/tracking.py) and trail_mm (hand minus
 slave position when the ack arrived, mm).
 
+Rows of the second axis: the columns `axis` ("translation" | "rotation"), `unit` ("mm" | "deg")
+and `combined` (1: the step moved both axes, a combined step, logged as one row per axis with
+the same `seq`). On a rotation row the value columns keep their names but hold degrees (the
+row's machine unit). A row without an `axis` is a translation row; `read_steplog` returns one
+axis's rows (translation unless asked).
+
 Event rows: a row whose `status` is in `EVENT_STATUSES` records something that happened between
 steps, not a step. `LINK_DOWN`: a link outage; `t_s` when it began, `reason` how it ended
 (RESUMED, SLAVE_RESTARTED, GAVE_UP, SHUTDOWN), `cmd_mm` the master travel it cost (never executed),
@@ -60,6 +66,9 @@ EXTRA_COLUMNS = (
     "force_n",
     "lag_ms",
     "trail_mm",
+    "axis",
+    "unit",
+    "combined",
 )
 COLUMNS = REQUIRED_COLUMNS + EXTRA_COLUMNS
 LINK_DOWN = "LINK_DOWN"
@@ -188,7 +197,10 @@ def _run_column(values: list[str]) -> np.ndarray:
 
 
 def read_steplog(
-    source: str | os.PathLike[str] | io.TextIOBase, *, events: bool = False
+    source: str | os.PathLike[str] | io.TextIOBase,
+    *,
+    events: bool = False,
+    axis: str | None = "translation",
 ) -> dict[str, np.ndarray]:
     """Read a step log into columns: `run` int64 (or str when the file labels its runs, e.g.
     `r00`; runs keep their order of first appearance), int64 for step, float64 for the
@@ -223,6 +235,9 @@ def read_steplog(
     finally:
         if close:
             handle.close()
+    if axis is not None and "axis" in raw:  # a row without an axis is a translation row
+        keep = [i for i, v in enumerate(raw["axis"]) if (v or "translation") == axis]
+        raw = {k: [v[i] for i in keep] for k, v in raw.items()} if keep else {}
     if not events and "status" in raw:
         keep = [i for i, v in enumerate(raw["status"]) if v not in EVENT_STATUSES]
         raw = {k: [v[i] for i in keep] for k, v in raw.items()} if keep else {}

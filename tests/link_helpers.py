@@ -13,7 +13,7 @@ from firmware_shims.world.profiles import UniformProfile
 from master_daemon.app import MasterApp, build_master
 from master_daemon.config import MasterConfig
 from protocol import FrameDecoder
-from protocol.messages import StepAck
+from protocol.messages import MoveAck, StepAck
 from protocol.steplog import StepLogWriter
 
 
@@ -75,7 +75,7 @@ class AckProxy:
             dec = FrameDecoder()
             while data := await sr.read(65536):
                 dec.feed(data)
-                if any(isinstance(f.message, StepAck) for f in dec.frames()):
+                if any(isinstance(f.message, StepAck | MoveAck) for f in dec.frames()):
                     self.acks += 1
                     if await self.cut_at_ack(data, cw):
                         self.cuts += 1

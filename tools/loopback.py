@@ -66,6 +66,8 @@ class LoopbackResult:
 #: where the simulated carriage starts for the operator profile: 2 mm inside the lower soft
 #: limit (15 mm), with the longest operator target (115 mm) still 3 mm short of the upper one
 OPERATOR_START_MM = 17.0
+#: the profiles played by the operator model (operator-steer: the hand steering as it goes)
+OPERATOR_PROFILES = ("operator", "operator-steer")
 
 
 def slave_overrides(spec: LoopbackRun) -> list[str]:
@@ -80,7 +82,7 @@ def slave_overrides(spec: LoopbackRun) -> list[str]:
     if not any(s.startswith("drive.backend") for s in spec.slave_set):
         # the simulated AZD-KD shares a loaded machine: its answers get 0.5 s, not 100 ms
         sets.append("drive.timeout_s=0.5")
-    if spec.profile == "operator" and not any(
+    if spec.profile in OPERATOR_PROFILES and not any(
         s.startswith("drive.start_mm") for s in spec.slave_set
     ):
         # the operator retracts to where it started: without compensation or feedback the
@@ -102,7 +104,7 @@ def _link_timeout(spec: LoopbackRun) -> list[str]:
 
 def master_overrides(spec: LoopbackRun, port: int, run: int, log_path: Path) -> list[str]:
     direction = 1.0 if run % 2 == 0 else -1.0  # odd runs retract back along the stroke
-    mode = "uniform" if spec.profile == "uniform" else "varying"
+    mode = "uniform" if spec.profile in ("uniform", "rotate-advance") else "varying"
     sets = [
         "link.host=127.0.0.1",
         f"link.port={port}",
@@ -117,10 +119,12 @@ def master_overrides(spec: LoopbackRun, port: int, run: int, log_path: Path) -> 
         f"motion.seed={spec.seed * 1000 + run}",
     ]
     sets += _link_timeout(spec)
-    if spec.profile == "operator":  # the operator model: its own targets, there and back
-        return [*sets, 'motion.backend="operator"', *spec.master_set]
+    if spec.profile in OPERATOR_PROFILES:  # the operator model: its own targets, there and back
+        steer = ["motion.steer_prob=0.5"] if spec.profile == "operator-steer" else []
+        return [*sets, 'motion.backend="operator"', *steer, *spec.master_set]
+    profile = {"uniform": "uniform", "rotate-advance": "rotate_advance"}.get(spec.profile)
     sets += [
-        f"motion.profile={'uniform' if spec.profile == 'uniform' else 'varying'}",
+        f'motion.profile="{profile or "varying"}"',
         f"motion.distance_mm={direction * spec.distance_mm}",
         f"motion.velocity_mm_s={spec.velocity_mm_s}",
         f"motion.steps_mm=[{spec.steps_mm[0]}, {spec.steps_mm[1]}]",
@@ -144,7 +148,7 @@ def run_failure(run: int, code: int, part: Path, master_log: Path) -> str | None
         return f"run {run}: master exited with {code}: {why} (see {master_log})"
     if not part.exists():
         return f"run {run}: missing, the master wrote no step log (see {master_log})"
-    cols = read_steplog(part)
+    cols = read_steplog(part, axis=None)  # a rotation step not DONE fails the run too
     if cols["run"].size == 0:
         return f"run {run}: missing, no step in its step log (see {master_log})"
     if "status" in cols:
@@ -255,11 +259,12 @@ def _readable(path: Path) -> bool:
 
 
 def _merge(parts: list[Path], out: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Concatenate the runs' step logs into `out`, event rows included; returns the step rows
-    and the event rows."""
+    """Concatenate the runs' step logs into `out`, event rows and rotation rows included;
+    returns the translation step rows (the rotation's combined steps counted in them) and the
+    event rows."""
     merged: dict[str, list] = {}
     for part in parts:
-        cols = read_steplog(part, events=True)
+        cols = read_steplog(part, events=True, axis=None)
         for key, values in cols.items():
             merged.setdefault(key, []).extend(values.tolist())
     columns = {k: np.asarray(v) for k, v in merged.items()}
@@ -269,8 +274,9 @@ def _merge(parts: list[Path], out: Path) -> tuple[dict[str, np.ndarray], dict[st
     if "status" not in columns:
         return columns, {}
     is_event = np.isin(columns["status"], EVENT_STATUSES)
+    rotation = columns["axis"] == "rotation" if "axis" in columns else np.zeros_like(is_event)
     return (
-        {k: v[~is_event] for k, v in columns.items()},
+        {k: v[~is_event & ~rotation] for k, v in columns.items()},
         {k: v[is_event] for k, v in columns.items()},
     )
 
@@ -317,6 +323,8 @@ def summarise(cols: dict[str, np.ndarray], spec: LoopbackRun | None = None) -> d
         summary["tracking_lag_ms_max"] = float(np.nanmax(lag))
     if "trail_mm" in cols and np.isfinite(cols["trail_mm"]).any():
         summary["trail_mm_max"] = float(np.nanmax(np.abs(cols["trail_mm"])))
+    if "combined" in cols and np.isfinite(cols["combined"]).any():  # both axes at once
+        summary["combined_steps"] = int(np.nansum(cols["combined"]))
     if spec is not None:
         summary["profile"] = spec.profile
         summary["distance_mm"] = spec.distance_mm

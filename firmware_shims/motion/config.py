@@ -38,6 +38,10 @@ class OperatorParams(BaseModel):
     reversal_mm: tuple[float, float] = (0.3, 1.5)
     twist_prob: float = Field(default=0.0, ge=0.0, le=1.0)  # a rotary twist in a pause
     twist_deg: tuple[float, float] = (5.0, 30.0)
+    #: a sub-movement steered: the collector turned while the knob travels (rotate-on-advance
+    #: or -retract), by an angle from `steer_deg` either way, over the whole stroke
+    steer_prob: float = Field(default=0.0, ge=0.0, le=1.0)
+    steer_deg: tuple[float, float] = (5.0, 30.0)
     return_speed_mm_s: float = Field(default=60.0, gt=0.0)  # clutch returns (not sent)
     start_delay_s: float = Field(default=0.5, ge=0.0)
     rest_between_s: float = Field(default=1.0, ge=0.0)
@@ -46,7 +50,7 @@ class OperatorParams(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> OperatorParams:
-        for name in ("submove_mm", "pause_s", "reversal_mm", "twist_deg"):
+        for name in ("submove_mm", "pause_s", "reversal_mm", "twist_deg", "steer_deg"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
                 raise ValueError(f"{name} must satisfy 0 <= lo <= hi")
@@ -60,12 +64,16 @@ class ProfileMotionConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     backend: Literal["profile"] = "profile"
-    profile: Literal["uniform", "varying"] = "uniform"
+    #: rotate_advance: uniform, the collector turned `turn_deg` over each `turn_every_mm` of
+    #: travel, one way then back (rotate-on-advance; on a retract, rotate-on-retract)
+    profile: Literal["uniform", "varying", "rotate_advance"] = "uniform"
     distance_mm: float = Field(default=120.0, ge=-1000.0, le=1000.0)
     velocity_mm_s: float = Field(default=10.0, gt=0.0, le=200.0)
     steps_mm: tuple[float, float] = (3.0, 5.0)  # varying profile increments
     pause_s: float = Field(default=0.4, ge=0.0)
     seed: int = 0
+    turn_deg: float = Field(default=30.0, ge=-360.0, le=360.0)
+    turn_every_mm: float = Field(default=10.0, gt=0.0)
 
 
 class OperatorMotionConfig(OperatorParams):

@@ -7,7 +7,12 @@ from firmware_shims.daemon.clock import Clock
 from firmware_shims.motion import KnobSample, MotionSource
 from firmware_shims.motion.config import OperatorMotionConfig, ProfileMotionConfig
 from firmware_shims.world.operator_model import OperatorScript, Timeline, build_script
-from firmware_shims.world.profiles import MotionProfile, UniformProfile, VaryingProfile
+from firmware_shims.world.profiles import (
+    MotionProfile,
+    RotateOnAdvance,
+    UniformProfile,
+    VaryingProfile,
+)
 
 
 class ProfileMotionSource(MotionSource):
@@ -19,8 +24,15 @@ class ProfileMotionSource(MotionSource):
     its rests, and the segmenter receives the asked increments whatever the load; at the
     sampling rate nothing changes."""
 
-    def __init__(self, profile: MotionProfile, clock: Clock, start_delay_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        profile: MotionProfile,
+        clock: Clock,
+        start_delay_s: float = 0.0,
+        rotation: RotateOnAdvance | None = None,
+    ) -> None:
         self.profile = profile
+        self.rotation = rotation  # the collector turned as the knob travels (None: still)
         self.clock = clock
         self.start_delay_s = start_delay_s
         self._t0: float | None = None
@@ -43,7 +55,9 @@ class ProfileMotionSource(MotionSource):
                 break
         if t >= self.profile.duration_s:
             self._finished = True
-        return KnobSample(t_s=now, translation_mm=float(self.profile.position_at(t)))
+        x = float(self.profile.position_at(t))
+        r = self.rotation.rotation_at(x) if self.rotation is not None else 0.0
+        return KnobSample(t_s=now, translation_mm=x, rotation_deg=r)
 
     @property
     def finished(self) -> bool:
@@ -86,15 +100,19 @@ class OperatorMotionSource(MotionSource):
 
 
 def build_profile_source(config: ProfileMotionConfig, clock: Clock) -> ProfileMotionSource:
-    """The "profile" backend: a scripted knob (uniform or varying increments)."""
+    """The "profile" backend: a scripted knob (uniform or varying increments; rotate_advance:
+    uniform, the collector turning as it goes)."""
     profile: MotionProfile
-    if config.profile == "uniform":
+    if config.profile in ("uniform", "rotate_advance"):
         profile = UniformProfile(config.distance_mm, config.velocity_mm_s)
     else:
         profile = VaryingProfile(
             config.distance_mm, config.steps_mm, config.velocity_mm_s, config.pause_s, config.seed
         )
-    return ProfileMotionSource(profile, clock)
+    rotation = None
+    if config.profile == "rotate_advance":
+        rotation = RotateOnAdvance(config.turn_deg, config.turn_every_mm)
+    return ProfileMotionSource(profile, clock, rotation=rotation)
 
 
 def build_operator_source(config: OperatorMotionConfig, clock: Clock) -> OperatorMotionSource:

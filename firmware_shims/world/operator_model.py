@@ -3,7 +3,9 @@
 Behaviour from the paper (§3.1): the operator moves the knob from the start to a target (30,
 45, 70, 100, 120 mm); a novice moves faster over short distances than long ones; the hand moves
 in sub-movements (minimum-jerk strokes) with pauses between them and occasional small
-reversals. When the knob would run off the 120 mm handle the operator presses the remote switch
+reversals; a hand that steers turns the rotary collector during a sub-movement
+(rotate-on-advance, rotate-on-retract: `steer_prob`), as when a wire is steered into a side
+branch. When the knob would run off the 120 mm handle the operator presses the remote switch
 (clutch), returns the knob and releases it — travel is unlimited.
 
 `build_script` turns parameters and a seed into an `OperatorScript`: the *physical* knob
@@ -103,11 +105,22 @@ class _Planner:
         tau = np.linspace(0.0, 1.0, n + 1)[1:]
         self.times.extend((self.t + tau * dur).tolist())
         self.xs.extend((self.knob + delta * min_jerk(tau)).tolist())
+        if sent and self.p.steer_prob and self.rng.random() < self.p.steer_prob:
+            self.steer(tau, dur)
         self.t += dur
         self.knob += delta
         self.xs[-1] = self.knob
         if sent:
             self.effective += delta
+
+    def steer(self, tau: np.ndarray, dur: float) -> None:
+        """Turn the collector during the stroke starting now (rotate-on-advance or -retract),
+        along the same minimum-jerk course as the knob."""
+        p = self.p
+        turn = float(self.rng.uniform(*p.steer_deg)) * float(self.rng.choice([-1.0, 1.0]))
+        self.rot_t += [self.t, *(self.t + tau * dur).tolist()]
+        self.rot += [self.angle, *(self.angle + turn * min_jerk(tau)).tolist()]
+        self.angle += turn
 
     def hold(self, seconds: float) -> None:
         if seconds > 0:

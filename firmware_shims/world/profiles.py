@@ -3,7 +3,9 @@
 `UniformProfile` moves the knob steadily over the distance (the segmenter cuts it into fixed
 steps); `VaryingProfile` moves it in the operator's own increments (drawn from a range, seeded)
 with a pause after each, as a hand does. Both are pure functions of time, so the encoder
-simulations can be driven by the same profiles.
+simulations can be driven by the same profiles. `RotateOnAdvance` is the rotary collector turned
+while the knob travels (rotate-on-advance and, on the way back, rotate-on-retract: how a wire is
+steered into a side branch), as a function of the knob's position.
 """
 
 from __future__ import annotations
@@ -104,3 +106,20 @@ class VaryingProfile(PiecewiseProfile):
             xs.append(sign * x)
         super().__init__(times, xs)
         self.increments_mm = np.diff(np.asarray(xs[::2])).tolist()
+
+
+class RotateOnAdvance:
+    """The rotation a hand makes while it advances: it turns the collector by `turn_deg` over
+    each `every_mm` of travel, one way then back (a triangle wave of the knob's position, from
+    0), so the rotation moves exactly when the translation does, at the speed the knob sets."""
+
+    def __init__(self, turn_deg: float = 30.0, every_mm: float = 10.0) -> None:
+        if every_mm <= 0:
+            raise ValueError("every_mm must be > 0")
+        self.turn_deg = turn_deg
+        self.every_mm = every_mm
+
+    def rotation_at(self, translation_mm: float) -> float:
+        """The collector's angle (degrees) with the knob at `translation_mm` from its start."""
+        phase = (abs(translation_mm) / self.every_mm) % 2.0
+        return self.turn_deg * (phase if phase <= 1.0 else 2.0 - phase)

@@ -15,7 +15,9 @@ from firmware_shims.daemon.config import ConfigError
 from tools.commands import add_json_options, emit_json, positive_float, positive_int
 from tools.loopback import LoopbackError, LoopbackInterrupted, LoopbackRun, run_loopback
 
-PROFILES = ["uniform", "varying", "operator"]  # operator: firmware_shims/world/operator_model.py
+# operator: firmware_shims/world/operator_model.py; rotate-advance and operator-steer turn the
+# rotation while the knob travels (combined steps: both axes at once)
+PROFILES = ["uniform", "varying", "operator", "rotate-advance", "operator-steer"]
 
 
 def _range(text: str) -> tuple[float, float]:
@@ -36,7 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--profile",
         choices=PROFILES,
         default="uniform",
-        help="the operator: uniform steps, varying increments, or the operator model",
+        help="the operator: uniform steps, varying increments, the operator model; "
+        "rotate-advance (uniform, rotating as it goes) and operator-steer (the operator model "
+        "steering) move both axes at once",
     )
     p.add_argument(
         "--step-mm", type=positive_float, default=5.0, help="uniform step size (1-10 mm)"
@@ -174,7 +178,8 @@ def _run(args: argparse.Namespace) -> int:
     s["logs"] = str(result.logs_dir) if args.keep_logs else None
     if emit_json(args, s, "rcs loopback"):
         return 0
-    print(f"loopback: {s['runs']} run(s), {s['steps']} steps, profile {args.profile}")
+    combined = f" ({s['combined_steps']} combined)" if s.get("combined_steps") else ""
+    print(f"loopback: {s['runs']} run(s), {s['steps']} steps{combined}, profile {args.profile}")
     print("  per-step error = slave displacement − command; final error = master − slave")
     print(
         f"  per-step error  mean {s['mean_step_error_mm']:+.4f} mm  "
