@@ -182,18 +182,38 @@ class Segmenter:
                 return None
         return self._planned(delta, now_s, self._speed_over(abs(delta)))
 
-    def companion_step(self, now_s: float) -> PlannedStep | None:
-        """What this axis has pending now, as a step to go with the other axis's step (a combined
-        step): varying mode only (a uniform step is never cut short), at least `min_step_mu`, at
-        most `max_step_mu`, at the speed the hand made it."""
+    def companion_step(self, now_s: float, until_s: float | None = None) -> PlannedStep | None:
+        """This axis's motion as a step to go with the other axis's step (a combined step).
+        `until_s`: when the hand reached the end of that step; this one is what the hand had
+        done on this axis by then, so that the two stay coupled as the hand made them even when
+        the link lags behind the hand. Varying mode: at least `min_step_mu`, at most
+        `max_step_mu`, at the speed the hand made it; uniform mode: its own next step if one
+        is ready (a uniform step is never cut short)."""
         cfg = self.p
-        pending = self.pending_mu
-        if cfg.mode != "varying" or abs(pending) < max(cfg.min_step_mu, cfg.resolution_mu):
+        if cfg.mode != "varying":
+            return self.next_step(now_s)
+        if until_s is None or until_s >= self._t:
+            pending, end_t = self.pending_mu, math.inf
+        else:
+            pending, end_t = self.frame.pending(self.travel_at(until_s)), until_s
+        if abs(pending) < max(cfg.min_step_mu, cfg.resolution_mu):
             return None
         delta = (
             pending if abs(pending) < cfg.max_step_mu else math.copysign(cfg.max_step_mu, pending)
         )
-        return self._planned(delta, now_s, self._speed_over(abs(delta)))
+        return self._planned(delta, now_s, self._speed_over(abs(delta), end_t))
+
+    def travel_at(self, t_s: float) -> float:
+        """The knob's travel from its origin at time `t_s` (the last sample then), from the
+        recent samples where it moved."""
+        if self.origin_mu is None:
+            return 0.0
+        position = self.position_mu
+        for t, x in reversed(self._history):
+            position = x
+            if t <= t_s:
+                break
+        return position - self.origin_mu
 
     def _backlog_step(self, now_s: float) -> PlannedStep | None:
         """Varying mode: an increment that came to rest before the knob moved on (the link was

@@ -325,21 +325,39 @@ class Teleoperation:
             self._rebase_all("SOURCE_FAULT")
             return None
         now = self.clock.now()
+        if self.config.combined_steps and self.clamp_closed:
+            return self._plan_combined(now)
         axes = (Axis.TRANSLATION, Axis.ROTATION)
         for i in range(2):  # alternate axes so one busy axis cannot starve the other
             axis = axes[(self._next_axis + i) % 2]
             step = self.segmenters[axis].next_step(now)
             if step is not None:
                 self._next_axis = (axes.index(axis) + 1) % 2
-                planned = {axis: step}
-                other = axes[(axes.index(axis) + 1) % 2]
-                if self.config.combined_steps and self.clamp_closed:
-                    seg = self.segmenters[other]
-                    with_it = seg.next_step(now) or seg.companion_step(now)
-                    if with_it is not None:
-                        planned[other] = with_it
-                return planned
+                return {axis: step}
         return None
+
+    def _plan_combined(self, now: float) -> dict[Axis, PlannedStep] | None:
+        """A translation step takes with it the rotation the hand made over its travel (a
+        combined step when that is at least the rotation's smallest step), so the rotation is
+        never starved and never runs ahead of the translation; the rotation goes alone only
+        while the translation has nothing to send (it is caught up with the hand)."""
+        translation = self.segmenters[Axis.TRANSLATION].next_step(now)
+        rotation = self.segmenters[Axis.ROTATION]
+        if translation is None:
+            alone = rotation.next_step(now)
+            return {Axis.ROTATION: alone} if alone is not None else None
+        planned = {Axis.TRANSLATION: translation}
+        with_it = rotation.companion_step(now, self._reached_s(translation))
+        if with_it is not None:
+            planned[Axis.ROTATION] = with_it
+        return planned
+
+    def _reached_s(self, planned: PlannedStep) -> float:
+        """When the hand reached the end of this translation step (segmenter frame)."""
+        seg = self.segmenters[Axis.TRANSLATION]
+        return self.hand.reached_at(
+            seg.position_mu - seg.pending_mu + planned.delta_mu, planned.delta_mu, self.clock.now()
+        )
 
     def _step_of(self, axis: Axis, planned: PlannedStep) -> Step:
         seg = self.segmenters[axis]
@@ -355,13 +373,8 @@ class Teleoperation:
     def _send_step(self, link: SlaveLink, planned: dict[Axis, PlannedStep]) -> None:
         """Send one axis's step, or both axes' as one combined step."""
         steps = {axis: self._step_of(axis, p) for axis, p in planned.items()}
-        reached_s = None
-        if (t := planned.get(Axis.TRANSLATION)) is not None:
-            seg = self.segmenters[Axis.TRANSLATION]
-            # when the hand reached this step's target (segmenter frame)
-            reached_s = self.hand.reached_at(
-                seg.position_mu - seg.pending_mu + t.delta_mu, t.delta_mu, self.clock.now()
-            )
+        t = planned.get(Axis.TRANSLATION)
+        reached_s = self._reached_s(t) if t is not None else None
         action: Step | Move
         if len(steps) == 2:
             action = Move.of(steps[Axis.TRANSLATION], steps[Axis.ROTATION])

@@ -12,7 +12,11 @@ from test_slave_server import LIMITS, CountingDrive, make_server
 from firmware_shims.clamp.sim import SimClamp
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive import DriveFault, FaultReason, MoveResult
+from firmware_shims.motion.sim import ProfileMotionSource
 from firmware_shims.world.plant import baseline_plant
+from firmware_shims.world.profiles import UniformProfile
+from master_daemon.config import MasterConfig
+from master_daemon.teleop import Teleoperation
 from protocol import FrameDecoder, MasterSession, Reason
 from protocol.errors import ProtocolError
 from protocol.frame import VERSION, encode_frame
@@ -296,3 +300,52 @@ async def test_a_following_error_on_one_axis_latches_and_halts_both() -> None:
     assert ack.reason is AckReason.FOLLOWING_ERROR
     assert (t.moves, r.moves) == (0, 0)  # predicted: nothing sent on either axis
     assert t.stops >= 1 and r.stops >= 1
+
+
+# -- the master: segmentation into combined steps ---------------------------------------------
+def _teleop(**cfg: object) -> Teleoperation:
+    clock = ScaledClock(1.0)
+    config = MasterConfig(**cfg)  # type: ignore[arg-type]
+    source = ProfileMotionSource(UniformProfile(10.0), clock)
+    return Teleoperation(config, source, clock)
+
+
+def _hand(teleop: Teleoperation, x_mm: float, r_deg: float, t_s: float) -> None:
+    """The hand from 0 to (`x_mm`, `r_deg`) in 0.5 s, then still until `t_s`."""
+    for i in range(51):
+        t = i / 100
+        teleop.segmenters[Axis.TRANSLATION].update(t, x_mm * min(1.0, t / 0.5))
+        teleop.segmenters[Axis.ROTATION].update(t, r_deg * min(1.0, t / 0.5))
+    teleop.segmenters[Axis.TRANSLATION].update(t_s, x_mm)
+    teleop.segmenters[Axis.ROTATION].update(t_s, r_deg)
+
+
+def test_the_master_sends_both_axes_motion_as_one_combined_step() -> None:
+    teleop = _teleop()
+    _hand(teleop, 5.0, 12.0, 0.5)  # still moving: the translation's 5 mm step is ready
+    teleop.clock.now = lambda: 0.5  # type: ignore[method-assign]
+    planned = teleop._plan()
+    assert planned is not None and set(planned) == {Axis.TRANSLATION, Axis.ROTATION}
+    assert planned[Axis.TRANSLATION].delta_mu == pytest.approx(5.0)
+    assert planned[Axis.ROTATION].delta_mu == pytest.approx(12.0)
+    # the rotation at the speed the hand turned (12° in 0.5 s), the translation at its own
+    assert planned[Axis.ROTATION].master_v_mu_s == pytest.approx(24.0, rel=0.05)
+
+
+@pytest.mark.parametrize(
+    ("cfg", "rotation_deg", "clamp_closed"),
+    [
+        ({}, 0.3, True),  # less than the rotation's smallest step: it waits
+        ({}, 12.0, False),  # the clamp lever open: the translation alone (it is refused)
+        ({"combined_steps": False}, 12.0, True),  # one axis at a time, as protocol 2 did
+    ],
+)
+def test_single_steps_when_the_other_axis_has_nothing_to_go_with_it(
+    cfg: dict[str, object], rotation_deg: float, clamp_closed: bool
+) -> None:
+    teleop = _teleop(**cfg)
+    teleop.clamp_closed = clamp_closed
+    _hand(teleop, 5.0, rotation_deg, 0.5)
+    teleop.clock.now = lambda: 0.5  # type: ignore[method-assign]
+    planned = teleop._plan()
+    assert planned is not None and set(planned) == {Axis.TRANSLATION}

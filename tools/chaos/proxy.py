@@ -1,8 +1,10 @@
 """A TCP proxy between master and slave that cuts the link at the worst moments: in the middle
 of a frame, after a step has reached the slave but before its acknowledgement is forwarded, and
 in the middle of the acknowledgement; at link window 2 also (`LOOKAHEAD_MODES`) just after a
-step has reached the slave behind one still unacknowledged, i.e. while it is queued there.
-Seeded, so a run can be repeated."""
+step has reached the slave behind one still unacknowledged, i.e. while it is queued there. A
+step is a `Step` or a combined `Move` (both axes at once); with `only_combined` every cut falls
+on a combined step (`CutStats.combined_cuts` counts them either way). Seeded, so a run can be
+repeated."""
 
 from __future__ import annotations
 
@@ -13,10 +15,12 @@ import struct
 from dataclasses import dataclass, field
 
 from protocol.frame import CRC, HEADER, HEADER_SIZE
-from protocol.messages import Step, StepAck
+from protocol.messages import Move, MoveAck, Step, StepAck
 
 CUT_MODES = ("mid_frame", "after_step", "mid_ack")
 LOOKAHEAD_MODES = (*CUT_MODES, "while_queued")
+STEP_TYPES = frozenset({Step.TYPE, Move.TYPE})
+ACK_TYPES = frozenset({StepAck.TYPE, MoveAck.TYPE})
 
 
 def split_frames(buffer: bytearray) -> list[bytes]:
@@ -49,6 +53,7 @@ class CutStats:
     cuts: dict[str, int] = field(default_factory=dict)
     steps_forwarded: int = 0
     acks_forwarded: int = 0
+    combined_cuts: int = 0  # cuts that fell on a combined step (in it, or in its ack)
 
     @property
     def total_cuts(self) -> int:
@@ -68,8 +73,10 @@ class CuttingProxy:
         seed: int = 0,
         max_steps_between: int = 2,
         modes: tuple[str, ...] = CUT_MODES,
+        only_combined: bool = False,
     ) -> None:
         self.upstream_port = upstream_port
+        self.only_combined = only_combined
         self.max_cuts = max_cuts
         self.rng = random.Random(seed)
         self.max_steps_between = max_steps_between
@@ -101,11 +108,13 @@ class CuttingProxy:
             return
         plan = self._plan()
         cut = asyncio.Event()
-        state = {"steps": 0, "acks": 0, "armed": False}  # (steps: forwarded here)
+        state = {"steps": 0, "acks": 0, "armed": False, "combined": False}  # (steps: forwarded)
+        cuts_on = frozenset({Move.TYPE}) if self.only_combined else STEP_TYPES
 
         def do_cut(mode: str) -> None:
             if not cut.is_set():
                 self.stats.cuts[mode] += 1
+                self.stats.combined_cuts += bool(state["combined"])
                 cut.set()
                 for w in (cw, sw):
                     # abort: no FIN handshake, the peer sees a reset as after a pulled cable
@@ -117,9 +126,10 @@ class CuttingProxy:
             while not cut.is_set() and (data := await cr.read(65536)):
                 buf += data
                 for frame in split_frames(buf):
-                    if plan is not None and frame_type(frame) == Step.TYPE:
+                    if plan is not None and frame_type(frame) in cuts_on and not state["armed"]:
                         mode, after = plan
                         if state["acks"] >= after:
+                            state["combined"] = frame_type(frame) == Move.TYPE
                             if mode == "mid_frame":
                                 sw.write(frame[: self.rng.randint(1, len(frame) - 1)])
                                 await sw.drain()
@@ -135,7 +145,7 @@ class CuttingProxy:
                             else:
                                 state["armed"] = True  # cut on (or in) this step's ack
                     sw.write(frame)
-                    if frame_type(frame) == Step.TYPE:
+                    if frame_type(frame) in STEP_TYPES:
                         state["steps"] += 1
                         self.stats.steps_forwarded += 1
                 await sw.drain()
@@ -147,7 +157,7 @@ class CuttingProxy:
             while not cut.is_set() and (data := await sr.read(65536)):
                 buf += data
                 for frame in split_frames(buf):
-                    if frame_type(frame) == StepAck.TYPE:
+                    if frame_type(frame) in ACK_TYPES:
                         if state["armed"] and plan is not None:
                             mode = plan[0]
                             if mode == "mid_ack":

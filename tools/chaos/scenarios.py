@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from firmware_shims.world.profiles import RotateOnAdvance
 from protocol import encode_frame
 from protocol.errors import ProtocolError
 from protocol.messages import Hello, Role, StatusRequest, Step
@@ -31,6 +32,8 @@ from tools.client import ClientError, monitor_call
 from tools.procs import ProcessError, event_time
 
 LINK_TIMEOUT_S = 0.5
+#: the rotate-on-advance hand of the combined-step scenarios: 20° out and back every 5 mm
+ROTATE_ADVANCE = RotateOnAdvance(turn_deg=20.0, every_mm=5.0)
 
 
 def _slave_sets(*extra: str, time_scale: float = 20.0) -> list[str]:
@@ -126,18 +129,36 @@ def link_cuts(
     distance_mm: float = 120.0,
     window: int = 1,
     velocity_mm_s: float = 10.0,
+    rotate: bool = False,
 ) -> dict[str, Any]:
     """Random cuts through a cutting proxy (mid-frame, step delivered but ack not, mid-ack)
     over one stroke: every step executed exactly once, none lost, slave travel = master's. At
     `window` 2 the master keeps a step queued behind the running one, so cuts also fall while
-    one is queued (`queued_dropped`: dropped unstarted, resent, executed once)."""
+    one is queued (`queued_dropped`: dropped unstarted, resent, executed once). With `rotate`
+    the hand turns the rotation as it advances (rotate-on-advance: combined steps) and every
+    cut falls on a combined step; exactly once and nothing lost then hold on either axis."""
     with Harness(workdir) as h:
         _slave, port = h.slave(_slave_sets())
         before = status(port)
+        turn = ROTATE_ADVANCE if rotate else None
+        extra = [f"link.window={window}"]
+        if turn is not None:
+            extra += [
+                'motion.profile="rotate_advance"',
+                f"motion.turn_deg={turn.turn_deg}",
+                f"motion.turn_every_mm={turn.every_mm}",
+            ]
 
         async def run() -> tuple[int, CuttingProxy]:
             modes = LOOKAHEAD_MODES if window > 1 else CUT_MODES
-            proxy = CuttingProxy(port, max_cuts=cuts, seed=seed, max_steps_between=1, modes=modes)
+            proxy = CuttingProxy(
+                port,
+                max_cuts=cuts,
+                seed=seed,
+                max_steps_between=1,
+                modes=modes,
+                only_combined=rotate,
+            )
             pport = await proxy.start()
             log = workdir / "cuts.csv"
             master = h.master(
@@ -147,7 +168,7 @@ def link_cuts(
                     distance_mm=distance_mm,
                     step_mm=step_mm,
                     velocity_mm_s=velocity_mm_s,
-                    extra=(f"link.window={window}",),
+                    extra=tuple(extra),
                 )
             )
             while master.alive():
@@ -160,21 +181,26 @@ def link_cuts(
         cols = read_steplog(workdir / "cuts.csv")
         done = _done_rows(cols)
         seqs = np.asarray(cols["seq"])[done]
+        rot = read_steplog(workdir / "cuts.csv", axis="rotation")
+        rot_seqs = np.asarray(rot["seq"])[_done_rows(rot)] if rot["run"].size else np.array([])
+        actions = np.union1d(seqs, rot_seqs)  # a combined step: one seq on both axes
         master_travel = float(np.sum(cols["cmd_mm"][done]))
         slave_travel = after["translation_mm"] - before["translation_mm"]
         executed = after["steps_done"] - before["steps_done"]
         link_before, link_after = _link_stats(before), _link_stats(after)
-        return {
+        twice = seqs.size - np.unique(seqs).size + rot_seqs.size - np.unique(rot_seqs).size
+        figures = {
             "master_exit": code,
             "window": window,
             "steps_queued": link_after["steps_queued"] - link_before["steps_queued"],
             "queued_dropped": link_after["queued_dropped"] - link_before["queued_dropped"],
             "cuts": proxy.stats.total_cuts,
             "cuts_by_mode": dict(proxy.stats.cuts),
+            "combined_cuts": proxy.stats.combined_cuts,
             "connections": proxy.stats.connections,
             "steps_acked": int(seqs.size),
             "steps_executed": int(executed),
-            "executed_twice": int(seqs.size - np.unique(seqs).size + max(0, executed - seqs.size)),
+            "executed_twice": int(twice + max(0, executed - actions.size)),
             "lost_steps": int(max(0, round(distance_mm / step_mm) - np.unique(seqs).size)),
             "replayed": after["steps_replayed"] - before["steps_replayed"],
             "master_travel_mm": master_travel,
@@ -182,6 +208,21 @@ def link_cuts(
             "travel_gap_mm": abs(slave_travel - master_travel),
             "commanded_mm": distance_mm,
         }
+        if turn is not None:
+            rot_done = rot["cmd_mm"][_done_rows(rot)] if rot["run"].size else np.array([])
+            master_turn = float(np.sum(rot_done))
+            slave_turn = after["rotation_deg"] - before["rotation_deg"]
+            commanded = turn.rotation_at(distance_mm)
+            figures.update(
+                combined_steps=int(np.sum(cols["combined"][done] == 1)),
+                master_rotation_deg=master_turn,
+                slave_rotation_deg=slave_turn,
+                rotation_gap_deg=abs(slave_turn - master_turn),
+                commanded_rotation_deg=commanded,
+                # what the hand turned and the slave never did (the segmenter's resolution aside)
+                lost_rotation_deg=abs(commanded - master_turn),
+            )
+        return figures
 
 
 # -- kill -9 of the slave ----------------------------------------------------------------------
@@ -275,9 +316,18 @@ def kill_slave(
 
 
 # -- kill -9 of the master ---------------------------------------------------------------------
-def kill_master(workdir: Path, *, seed: int = 0) -> dict[str, Any]:
-    """`kill -9` of the master while a step is moving: the time until the slave halts."""
+def kill_master(workdir: Path, *, seed: int = 0, rotate: bool = False) -> dict[str, Any]:
+    """`kill -9` of the master while a step is moving: the time until the slave halts. With
+    `rotate` the hand turns the rotation as it advances, so the step moving is a combined one:
+    the deadman halts both axes (neither moves after the halt)."""
     rng = random.Random(seed)
+    extra: tuple[str, ...] = ()
+    if rotate:
+        extra = (
+            'motion.profile="rotate_advance"',
+            f"motion.turn_deg={ROTATE_ADVANCE.turn_deg}",
+            f"motion.turn_every_mm={ROTATE_ADVANCE.every_mm}",
+        )
     with Harness(workdir) as h:
         slave, port = h.slave(_slave_sets(time_scale=1.0))
         master = h.master(
@@ -288,6 +338,7 @@ def kill_master(workdir: Path, *, seed: int = 0) -> dict[str, Any]:
                 step_mm=5.0,
                 velocity_mm_s=10.0,
                 time_scale=1.0,
+                extra=extra,
             )
         )
         wait_until(lambda: status(port)["master_connected"], 20.0, "the master to connect")
@@ -300,12 +351,22 @@ def kill_master(workdir: Path, *, seed: int = 0) -> dict[str, Any]:
             "the slave's deadman",
         )
         t_halt = next(event_time(e) for e in slave.events() if e.get("event") == "deadman")
+        wait_until(lambda: status(port)["state"] != "busy", 10.0, "the slave to come to rest")
         st = status(port)
-        return {
+        time.sleep(0.3)  # and it stays there, on both axes
+        later = status(port)
+        figures: dict[str, Any] = {
             "kill_to_halt_s": t_halt - t_kill,
             "link_timeout_s": LINK_TIMEOUT_S,
             "master_connected_after": st["master_connected"],
+            "moved_after_halt_mm": abs(later["translation_mm"] - st["translation_mm"]),
+            "moved_after_halt_deg": abs(later["rotation_deg"] - st["rotation_deg"]),
         }
+        if rotate:
+            cols = read_steplog(workdir / "km.csv")
+            combined = cols["combined"] == 1 if "combined" in cols else np.zeros(0, bool)
+            figures["combined_fraction"] = float(np.mean(combined)) if combined.size else 0.0
+        return figures
 
 
 def kill_master_lookahead(workdir: Path, *, seed: int = 0) -> dict[str, Any]:
