@@ -15,7 +15,12 @@ start before the previous one is done:
   this hand motion.
 
 The service time (step sent → ack, the part that bus and protocol overhead add to) is also
-compared with the floor. `--window 1,2` runs each profile at both link windows, side by side:
+compared with the floor. The rotate-advance profile turns the rotation as the knob advances, so
+its steps are combined (both axes at once, one action): each combined step's time on the slave
+(`total_ms`: compensation, both drives' bus transactions and motion, readback) is compared with
+the longer axis's motion plus one bus cycle (a step's three transactions), the target being at
+most 1.1 × that — not the sum of the two axes' motions, as one axis after the other would take.
+`--window 1,2` runs each profile at both link windows, side by side:
 at 2 the master sends the next step while one executes and the slave starts it on completion
 (its service time then includes the wait behind the step before it). Figures only; a loaded
 machine shifts them.
@@ -31,17 +36,23 @@ from typing import Any
 import numpy as np
 
 from firmware_shims.daemon.logs import configure_logging
+from firmware_shims.drive.azd_kd.config import AzdKdBusConfig
 from firmware_shims.drive.azd_kd.drive import AzdKdAxisConfig, step_frames
 from firmware_shims.drive.azd_kd.registers import BitTable, wire_time_s
 from firmware_shims.drive.azd_kd.units import Trapezoid
 from firmware_shims.serial_line import char_time_s
-from slave_daemon.config import AxisLimitsConfig, translation_limits
+from protocol.steplog import read_steplog
+from slave_daemon.config import AxisLimitsConfig, rotation_limits, translation_limits
 from tools.bench import BenchResult, percentiles
 from tools.loopback import LoopbackError, LoopbackRun, run_loopback
 
 NAME = "tracking"
 DESCRIPTION = "tracking lag per step (hand at target -> slave there) vs the physical limit"
-PROFILES = ("uniform", "varying", "operator")
+PROFILES = ("uniform", "varying", "operator", "rotate-advance")
+#: both axes' drives as the slave configures them by default (one bus)
+AZD = AzdKdBusConfig()
+#: a combined step may take at most this × (the longer axis's motion + one bus cycle)
+COMBINED_TARGET = 1.1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -186,6 +197,63 @@ def analyse(
     }
 
 
+def motion_s(
+    cols: dict[str, np.ndarray], axis: AzdKdAxisConfig, limits: AxisLimitsConfig
+) -> np.ndarray:
+    """Per step: the drive's motion time for what it was sent (no wire time)."""
+    return step_limits_s(
+        cols,
+        accel_mm_s2=axis.accel_mu_s2,
+        decel_mm_s2=axis.decel_mu_s2,
+        min_speed_mm_s=limits.min_speed_mu_s,
+        max_speed_mm_s=limits.max_speed_mu_s,
+        wire_s=0.0,
+    )
+
+
+def analyse_combined(
+    translation: dict[str, np.ndarray],
+    rotation: dict[str, np.ndarray],
+    *,
+    time_scale: float,
+    wire_s: float,
+) -> dict[str, Any]:
+    """The combined steps (a translation row and a rotation row with one run and seq): the
+    slave's time for each against the longer axis's motion + one bus cycle (`wire_s`), and
+    against the sum of the two motions (one axis after the other)."""
+
+    def done(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        ok = (cols["status"] == "DONE") & (cols["combined"] == 1)
+        return {k: v[ok] for k, v in cols.items()}
+
+    t, r = done(translation), done(rotation)
+    index = {
+        (int(run), int(seq)): i for i, (run, seq) in enumerate(zip(r["run"], r["seq"], strict=True))
+    }
+    pairs = [
+        (i, index[int(run), int(seq)])
+        for i, (run, seq) in enumerate(zip(t["run"], t["seq"], strict=True))
+        if (int(run), int(seq)) in index
+    ]
+    if not pairs:
+        return {"combined_steps": 0}
+    ti, ri = (np.array(x) for x in zip(*pairs, strict=True))
+    t_motion = motion_s({k: v[ti] for k, v in t.items()}, AZD.translation, translation_limits())
+    r_motion = motion_s({k: v[ri] for k, v in r.items()}, AZD.rotation, rotation_limits())
+    took_s = t["total_ms"][ti] / 1e3 * time_scale
+    limit_s = np.maximum(t_motion, r_motion) + wire_s * time_scale
+    ratio = took_s / limit_s
+    return {
+        "combined_steps": len(pairs),
+        "combined_p50_ms": float(np.median(took_s)) * 1e3,
+        "combined/limit_p50": float(np.median(ratio)),
+        "combined/limit_p99": float(np.percentile(ratio, 99)),
+        "combined/limit_max": float(np.max(ratio)),
+        "combined/sum_p50": float(np.median(took_s / (t_motion + r_motion + wire_s * time_scale))),
+        "rotation_p50_deg": float(np.median(np.abs(r["cmd_mm"][ri]))),
+    }
+
+
 def run(args: argparse.Namespace) -> BenchResult:
     configure_logging("console", "warning")
     axis = AzdKdAxisConfig(device_id=1)  # the translation axis as the slave configures it
@@ -198,6 +266,7 @@ def run(args: argparse.Namespace) -> BenchResult:
     if not windows or any(w not in (1, 2) for w in windows):
         raise SystemExit(f"rcs bench tracking: --window {args.window!r}: each must be 1 or 2")
     rows: list[dict[str, Any]] = []
+    combined: dict[str, dict[str, Any]] = {}
     profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
     for profile, window in [(p, w) for p in profiles for w in windows]:
         spec = LoopbackRun(
@@ -220,6 +289,11 @@ def run(args: argparse.Namespace) -> BenchResult:
                 result = run_loopback(spec, Path(tmp) / "steps.csv", Path(tmp) / "logs")
             except LoopbackError as exc:
                 raise SystemExit(f"rcs bench tracking: {profile}: {exc}") from None
+            rotation = read_steplog(Path(tmp) / "steps.csv", axis="rotation")
+        if "combined" in result.columns and rotation["run"].size:
+            combined[_key(profile, window, windows)] = analyse_combined(
+                result.columns, rotation, time_scale=args.time_scale, wire_s=wire_s
+            )
         rows.append(
             {
                 "profile": profile,
@@ -252,7 +326,30 @@ def run(args: argparse.Namespace) -> BenchResult:
         for r in rows
     }
     figures["wire_ms"] = wire_s * 1e3
-    return BenchResult(NAME, rows, figures, notes)
+    bench = BenchResult(NAME, rows, figures, notes)
+    for key, c in combined.items():
+        figures[key]["combined"] = c
+        if not c["combined_steps"]:
+            continue
+        notes.append(
+            f"{key}: {c['combined_steps']} combined steps (both axes at once, rotation p50 "
+            f"{c['rotation_p50_deg']:.1f} deg), slave time p50 {c['combined_p50_ms']:.0f} ms = "
+            f"{c['combined/limit_p50']:.3f} x (longer axis's motion + one bus cycle), "
+            f"max {c['combined/limit_max']:.3f}; {c['combined/sum_p50']:.3f} x the two motions "
+            "one after the other"
+        )
+        bench.with_target(
+            f"{key}: combined-step time p99 / (longer axis's motion + one bus cycle)",
+            c["combined/limit_p99"],
+            COMBINED_TARGET,
+        )
+        bench.with_target(
+            f"{key}: translation per-step max |error|",
+            figures[key]["step_err_max_mm"],
+            0.032,
+            unit=" mm",
+        )
+    return bench
 
 
 def _key(profile: str, window: int, windows: list[int]) -> str:
