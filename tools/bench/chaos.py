@@ -42,9 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 SCENARIOS = (
     "cuts",
     "cuts-w2",
+    "cuts-combined",
     "kill-slave",
     "kill-master",
     "kill-master-w2",
+    "kill-master-combined",
     "lockout",
     "replay",
     "flood",
@@ -131,6 +133,40 @@ def run(args: argparse.Namespace) -> BenchResult:
                     r["executed_twice"] == 0 and r["lost_steps"] == 0,
                 ),
             ]
+        if want("cuts-combined"):
+            r = figures["cuts_combined"] = scenarios.link_cuts(
+                work / "cuts-combined", cuts=args.cuts, seed=args.seed, rotate=True
+            )
+            rows += [
+                _row(
+                    "link cuts, combined steps",
+                    "cuts during combined steps / combined steps",
+                    f"{r['combined_cuts']} / {r['combined_steps']}",
+                    f">= {args.cuts} / > 0",
+                    r["combined_cuts"] >= args.cuts and r["combined_steps"] > 0,
+                ),
+                _row(
+                    "link cuts, combined steps",
+                    "steps executed twice / lost (translation)",
+                    f"{r['executed_twice']} / {r['lost_steps']}",
+                    "0 / 0",
+                    r["executed_twice"] == 0 and r["lost_steps"] == 0,
+                ),
+                _row(
+                    "link cuts, combined steps",
+                    "rotation lost / |slave - master| (deg)",
+                    f"{r['lost_rotation_deg']:.4f} / {r['rotation_gap_deg']:.4f}",
+                    "< 0.05 / < 0.5",
+                    r["lost_rotation_deg"] < 0.05 and r["rotation_gap_deg"] < 0.5,
+                ),
+                _row(
+                    "link cuts, combined steps",
+                    "|slave travel - master travel| mm",
+                    round(r["travel_gap_mm"], 4),
+                    "< 0.1 (carriage error)",
+                    r["travel_gap_mm"] < 0.1,
+                ),
+            ]
         if want("kill-slave"):
             r = figures["kill_slave"] = scenarios.kill_slave(
                 work / "kill-slave", kills=args.kills, seed=args.seed
@@ -182,6 +218,26 @@ def run(args: argparse.Namespace) -> BenchResult:
                     r["kill_to_halt_s"] <= lt + 0.02,
                 )
             )
+        if want("kill-master-combined"):
+            r = figures["kill_master_combined"] = scenarios.kill_master(
+                work / "kill-master-combined", seed=args.seed, rotate=True
+            )
+            rows += [
+                _row(
+                    "kill -9 master, combined step",
+                    "kill to halt (s) / steps combined",
+                    f"{r['kill_to_halt_s']:.3f} / {r['combined_fraction']:.0%}",
+                    f"<= link timeout {lt} + one poll 0.02 / > 90%",
+                    r["kill_to_halt_s"] <= lt + 0.02 and r["combined_fraction"] > 0.9,
+                ),
+                _row(
+                    "kill -9 master, combined step",
+                    "moved after the halt (mm / deg)",
+                    f"{r['moved_after_halt_mm']:.4f} / {r['moved_after_halt_deg']:.4f}",
+                    "0 / 0",
+                    r["moved_after_halt_mm"] == 0 and r["moved_after_halt_deg"] == 0,
+                ),
+            ]
         if want("kill-master-w2"):
             r = figures["kill_master_w2"] = scenarios.kill_master_lookahead(
                 work / "kill-master-w2", seed=args.seed
