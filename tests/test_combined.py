@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import asyncio
 
+import numpy as np
 import pytest
-from test_slave_server import LIMITS, CountingDrive, make_server
+from test_slave_server import LIMITS, CountingDrive, RawClient, make_server
 
 from firmware_shims.clamp.sim import SimClamp
 from firmware_shims.daemon.clock import ScaledClock
@@ -349,3 +350,83 @@ def test_single_steps_when_the_other_axis_has_nothing_to_go_with_it(
     teleop.clock.now = lambda: 0.5  # type: ignore[method-assign]
     planned = teleop._plan()
     assert planned is not None and set(planned) == {Axis.TRANSLATION}
+
+
+# -- over real sockets and processes -----------------------------------------------------------
+async def test_a_scripted_master_sends_combined_steps_and_a_resend_never_moves_twice() -> None:
+    from tools.client import ScriptedMaster
+    from tools.client.connection import Target
+
+    server, drive = await make_server()
+    try:
+        async with ScriptedMaster(Target("127.0.0.1", server.port)) as master:
+            ack = await master.move(3.0, 10.0, 20.0, 60.0)
+            assert isinstance(ack, MoveAck) and ack.status is AckStatus.DONE
+            assert master.commanded_mm == pytest.approx(18.0)
+            assert master.rotation_commanded_deg == pytest.approx(20.0)
+            assert master.rotation_deg == pytest.approx(20.0, abs=0.05)
+        moves = drive.moves
+        c = RawClient(session_id=0x4242)
+        await c.connect(server.port)
+        c.writer.write(c.session.send_action(move(2.0, 5.0, x0=18.0, r0=20.0)))
+        await c.writer.drain()
+        c.close()  # the link cut during the combined step: its ack never arrives
+        c.session.connection_lost()
+        c2 = RawClient()
+        c2.session = c.session  # the same master instance reconnects and resends it
+        await c2.connect(server.port)
+        resent = c2.session.resend_outstanding()
+        assert resent is not None
+        c2.writer.write(resent)
+        acks = []
+        while not acks:
+            acks = [f for f in await c2.frames() if isinstance(f.message, MoveAck)]
+        c2.close()
+        assert acks[0].message.status is AckStatus.DONE and acks[0].seq == 1
+        assert drive.moves == moves + 1  # executed once: replayed, or awaited while it ran
+        assert server.executor.axes[Axis.ROTATION].target_mu == pytest.approx(25.0)
+    finally:
+        await server.close()
+
+
+def test_loopback_with_a_rotate_on_advance_profile_moves_both_axes_at_once(tmp_path) -> None:
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from protocol.steplog import read_steplog
+
+    out = tmp_path / "steps.csv"
+    rcs = str(Path(sys.executable).with_name("rcs"))
+    proc = subprocess.run(
+        [
+            rcs,
+            "loopback",
+            "--json",
+            "--profile",
+            "rotate-advance",
+            "--distance-mm",
+            "30",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    summary = json.loads(proc.stdout)
+    t = read_steplog(out)
+    r = read_steplog(out, axis="rotation")
+    assert summary["steps"] == t["run"].size == 6  # 30 mm in 5 mm steps
+    assert summary["combined_steps"] >= 5 and (t["status"] == "DONE").all()
+    assert (r["status"] == "DONE").all() and (r["unit"] == "deg").all()
+    # each combined step is one action: its two rows share the seq
+    assert set(r["seq"][r["combined"] == 1]) <= set(t["seq"])
+    # the hand turned 30 deg out and back every 10 mm: at 30 mm it is at 30 deg
+    assert r["cmd_mm"].sum() == pytest.approx(30.0, abs=0.02)
+    assert np.allclose(r["slave_before_mm"][1:], r["slave_after_mm"][:-1])
+    assert r["slave_after_mm"][-1] == pytest.approx(30.0, abs=0.5)  # the drive's own error
+    assert t["cmd_mm"].sum() == pytest.approx(30.0, abs=1e-3)

@@ -1,6 +1,7 @@
 """`ScriptedMaster`: a master connection that sends exactly the steps it is given (size, speed,
 mode), one at a time, with heartbeats so the slave's deadman stays fed, and returns each
-`StepAck`. It is the operator of the calibration's excitation and validation, and of `rcs jog`.
+`StepAck`; `move` sends a combined step of both axes (rotate-on-advance) and returns its
+`MoveAck`. It is the operator of the calibration's excitation and validation, and of `rcs jog`.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from protocol.messages import (
     Axis,
     Heartbeat,
     HeartbeatAck,
+    Move,
+    MoveAck,
     Role,
     Step,
     StepAck,
@@ -37,6 +40,8 @@ class ScriptedMaster(Connection):
         self.heartbeat_s = heartbeat_s
         self.position_mm = math.nan
         self.commanded_mm = math.nan
+        self.rotation_deg = math.nan
+        self.rotation_commanded_deg = math.nan
         self._beat: asyncio.Task[None] | None = None
 
     async def __aenter__(self) -> ScriptedMaster:
@@ -53,6 +58,8 @@ class ScriptedMaster(Connection):
                 await asyncio.sleep(0.05)
         self.position_mm = hello.translation_mm
         self.commanded_mm = hello.translation_target_mm
+        self.rotation_deg = hello.rotation_deg
+        self.rotation_commanded_deg = hello.rotation_target_deg
         self._beat = asyncio.create_task(self._heartbeats())
         return self
 
@@ -90,6 +97,40 @@ class ScriptedMaster(Connection):
                 self.position_mm = msg.slave_after_mu
                 if msg.status is AckStatus.DONE:  # the slave's frame moves by what it executed
                     self.commanded_mm += msg.cmd_delta_mu
+                return msg
+
+    async def move(
+        self,
+        delta_mm: float,
+        v_mm_s: float,
+        delta_deg: float,
+        v_deg_s: float,
+        *,
+        timeout_s: float = 60.0,
+    ) -> MoveAck:
+        """One combined step: `delta_mm` of translation and `delta_deg` of rotation at once
+        (rotate-on-advance), each at its own speed; targets from the slave's frame."""
+        rotation_deg = self.rotation_commanded_deg
+        move = Move(
+            translation_mode=StepMode.VARYING,
+            translation_delta_mm=delta_mm,
+            translation_target_mm=self.commanded_mm + delta_mm,
+            translation_v_mm_s=v_mm_s,
+            master_translation_mm=self.commanded_mm + delta_mm,
+            rotation_delta_deg=delta_deg,
+            rotation_target_deg=rotation_deg + delta_deg,
+            rotation_v_deg_s=v_deg_s,
+            master_rotation_deg=rotation_deg + delta_deg,
+        )
+        self.send_bytes(self.session.send_action(move))
+        while True:
+            msg = await self.receive((MoveAck, HeartbeatAck), timeout_s)
+            if isinstance(msg, MoveAck):
+                self.position_mm = msg.translation_after_mm
+                self.rotation_deg = msg.rotation_after_deg
+                if msg.status is AckStatus.DONE:
+                    self.commanded_mm += msg.translation_cmd_mm
+                    self.rotation_commanded_deg += msg.rotation_cmd_deg
                 return msg
 
     async def stop(self, reason: str) -> None:
