@@ -135,7 +135,7 @@ def run(args: argparse.Namespace) -> BenchResult:
             ]
         if want("cuts-combined"):
             r = figures["cuts_combined"] = scenarios.link_cuts(
-                work / "cuts-combined", cuts=args.cuts, seed=args.seed, rotate=True
+                work / "cuts-combined", cuts=args.cuts, seed=args.seed, rotate=True, strokes=2
             )
             rows += [
                 _row(

@@ -130,26 +130,29 @@ def link_cuts(
     window: int = 1,
     velocity_mm_s: float = 10.0,
     rotate: bool = False,
+    strokes: int = 1,
 ) -> dict[str, Any]:
     """Random cuts through a cutting proxy (mid-frame, step delivered but ack not, mid-ack)
-    over one stroke: every step executed exactly once, none lost, slave travel = master's. At
-    `window` 2 the master keeps a step queued behind the running one, so cuts also fall while
-    one is queued (`queued_dropped`: dropped unstarted, resent, executed once). With `rotate`
-    the hand turns the rotation as it advances (rotate-on-advance: combined steps) and every
-    cut falls on a combined step; exactly once and nothing lost then hold on either axis."""
+    over one stroke (or `strokes`, there and back, one master run each): every step executed
+    exactly once, none lost, slave travel = master's. At `window` 2 the master keeps a step
+    queued behind the running one, so cuts also fall while one is queued (`queued_dropped`:
+    dropped unstarted, resent, executed once). With `rotate` the hand turns the rotation as it
+    advances or retracts (combined steps) and every cut falls on a combined step; exactly once
+    and nothing lost then hold on either axis."""
+    turn = ROTATE_ADVANCE if rotate else None
+    extra = [f"link.window={window}"]
+    if turn is not None:
+        extra += [
+            'motion.profile="rotate_advance"',
+            f"motion.turn_deg={turn.turn_deg}",
+            f"motion.turn_every_mm={turn.every_mm}",
+        ]
+    logs = [workdir / f"cuts-{i}.csv" for i in range(strokes)]
     with Harness(workdir) as h:
         _slave, port = h.slave(_slave_sets())
         before = status(port)
-        turn = ROTATE_ADVANCE if rotate else None
-        extra = [f"link.window={window}"]
-        if turn is not None:
-            extra += [
-                'motion.profile="rotate_advance"',
-                f"motion.turn_deg={turn.turn_deg}",
-                f"motion.turn_every_mm={turn.every_mm}",
-            ]
 
-        async def run() -> tuple[int, CuttingProxy]:
+        async def run() -> tuple[list[int], CuttingProxy]:
             modes = LOOKAHEAD_MODES if window > 1 else CUT_MODES
             proxy = CuttingProxy(
                 port,
@@ -160,69 +163,82 @@ def link_cuts(
                 only_combined=rotate,
             )
             pport = await proxy.start()
-            log = workdir / "cuts.csv"
-            master = h.master(
-                _master_sets(
-                    pport,
-                    log,
-                    distance_mm=distance_mm,
-                    step_mm=step_mm,
-                    velocity_mm_s=velocity_mm_s,
-                    extra=tuple(extra),
+            codes = []
+            for i, log in enumerate(logs):  # odd strokes retract
+                master = h.master(
+                    _master_sets(
+                        pport,
+                        log,
+                        distance_mm=distance_mm if i % 2 == 0 else -distance_mm,
+                        step_mm=step_mm,
+                        velocity_mm_s=velocity_mm_s,
+                        run_id=i,
+                        extra=tuple(extra),
+                    ),
+                    name=f"master-{i}",
                 )
-            )
-            while master.alive():
-                await asyncio.sleep(0.05)
+                while master.alive():
+                    await asyncio.sleep(0.05)
+                codes.append(master.wait(5.0))
             await proxy.close()
-            return master.wait(5.0), proxy
+            return codes, proxy
 
-        code, proxy = asyncio.run(run())
+        codes, proxy = asyncio.run(run())
         after = status(port)
-        cols = read_steplog(workdir / "cuts.csv")
+    executed = after["steps_done"] - before["steps_done"]
+    twice = acked = lost = 0
+    master_travel = master_turn = 0.0
+    combined = 0
+    for log in logs:  # each stroke is a master session of its own: numbered from 1
+        cols = read_steplog(log)
+        rot = read_steplog(log, axis="rotation")
         done = _done_rows(cols)
+        rot_done = _done_rows(rot) if rot["run"].size else np.zeros(0, dtype=bool)
         seqs = np.asarray(cols["seq"])[done]
-        rot = read_steplog(workdir / "cuts.csv", axis="rotation")
-        rot_seqs = np.asarray(rot["seq"])[_done_rows(rot)] if rot["run"].size else np.array([])
-        actions = np.union1d(seqs, rot_seqs)  # a combined step: one seq on both axes
-        master_travel = float(np.sum(cols["cmd_mm"][done]))
-        slave_travel = after["translation_mm"] - before["translation_mm"]
-        executed = after["steps_done"] - before["steps_done"]
-        link_before, link_after = _link_stats(before), _link_stats(after)
-        twice = seqs.size - np.unique(seqs).size + rot_seqs.size - np.unique(rot_seqs).size
-        figures = {
-            "master_exit": code,
-            "window": window,
-            "steps_queued": link_after["steps_queued"] - link_before["steps_queued"],
-            "queued_dropped": link_after["queued_dropped"] - link_before["queued_dropped"],
-            "cuts": proxy.stats.total_cuts,
-            "cuts_by_mode": dict(proxy.stats.cuts),
-            "combined_cuts": proxy.stats.combined_cuts,
-            "connections": proxy.stats.connections,
-            "steps_acked": int(seqs.size),
-            "steps_executed": int(executed),
-            "executed_twice": int(twice + max(0, executed - actions.size)),
-            "lost_steps": int(max(0, round(distance_mm / step_mm) - np.unique(seqs).size)),
-            "replayed": after["steps_replayed"] - before["steps_replayed"],
-            "master_travel_mm": master_travel,
-            "slave_travel_mm": slave_travel,
-            "travel_gap_mm": abs(slave_travel - master_travel),
-            "commanded_mm": distance_mm,
-        }
-        if turn is not None:
-            rot_done = rot["cmd_mm"][_done_rows(rot)] if rot["run"].size else np.array([])
-            master_turn = float(np.sum(rot_done))
-            slave_turn = after["rotation_deg"] - before["rotation_deg"]
-            commanded = turn.rotation_at(distance_mm)
-            figures.update(
-                combined_steps=int(np.sum(cols["combined"][done] == 1)),
-                master_rotation_deg=master_turn,
-                slave_rotation_deg=slave_turn,
-                rotation_gap_deg=abs(slave_turn - master_turn),
-                commanded_rotation_deg=commanded,
-                # what the hand turned and the slave never did (the segmenter's resolution aside)
-                lost_rotation_deg=abs(commanded - master_turn),
-            )
-        return figures
+        rot_seqs = np.asarray(rot["seq"])[rot_done] if rot["run"].size else np.array([])
+        twice += seqs.size - np.unique(seqs).size + rot_seqs.size - np.unique(rot_seqs).size
+        acked += int(np.union1d(seqs, rot_seqs).size)  # a combined step: one seq, both axes
+        lost += int(max(0, round(distance_mm / step_mm) - np.unique(seqs).size))
+        master_travel += float(np.sum(cols["cmd_mm"][done]))
+        if rot["run"].size:
+            master_turn += float(np.sum(rot["cmd_mm"][rot_done]))
+        if "combined" in cols:
+            combined += int(np.sum(cols["combined"][done] == 1))
+    slave_travel = after["translation_mm"] - before["translation_mm"]
+    link_before, link_after = _link_stats(before), _link_stats(after)
+    figures = {
+        "master_exit": max(codes),
+        "window": window,
+        "strokes": strokes,
+        "steps_queued": link_after["steps_queued"] - link_before["steps_queued"],
+        "queued_dropped": link_after["queued_dropped"] - link_before["queued_dropped"],
+        "cuts": proxy.stats.total_cuts,
+        "cuts_by_mode": dict(proxy.stats.cuts),
+        "combined_cuts": proxy.stats.combined_cuts,
+        "connections": proxy.stats.connections,
+        "steps_acked": acked,
+        "steps_executed": int(executed),
+        "executed_twice": int(twice + max(0, executed - acked)),
+        "lost_steps": lost,
+        "replayed": after["steps_replayed"] - before["steps_replayed"],
+        "master_travel_mm": master_travel,
+        "slave_travel_mm": slave_travel,
+        "travel_gap_mm": abs(slave_travel - master_travel),
+        "commanded_mm": distance_mm if strokes % 2 else 0.0,
+    }
+    if turn is not None:
+        slave_turn = after["rotation_deg"] - before["rotation_deg"]
+        commanded = strokes * turn.rotation_at(distance_mm)  # each stroke turns from its start
+        figures.update(
+            combined_steps=combined,
+            master_rotation_deg=master_turn,
+            slave_rotation_deg=slave_turn,
+            rotation_gap_deg=abs(slave_turn - master_turn),
+            commanded_rotation_deg=commanded,
+            # what the hand turned and the slave never did (the segmenter's resolution aside)
+            lost_rotation_deg=abs(commanded - master_turn),
+        )
+    return figures
 
 
 # -- kill -9 of the slave ----------------------------------------------------------------------
