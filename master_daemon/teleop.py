@@ -579,6 +579,7 @@ class Teleoperation:
         s = self.stats
         return {
             "steps_sent": s.steps_sent,
+            "combined_sent": s.combined_sent,
             "steps_done": s.steps_done,
             "steps_rejected": s.steps_rejected,
             "steps_fault": s.steps_fault,

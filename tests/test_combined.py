@@ -430,3 +430,24 @@ def test_loopback_with_a_rotate_on_advance_profile_moves_both_axes_at_once(tmp_p
     assert np.allclose(r["slave_before_mm"][1:], r["slave_after_mm"][:-1])
     assert r["slave_after_mm"][-1] == pytest.approx(30.0, abs=0.5)  # the drive's own error
     assert t["cmd_mm"].sum() == pytest.approx(30.0, abs=1e-3)
+
+
+def test_the_steering_hand_turns_the_collector_while_the_knob_travels() -> None:
+    from firmware_shims.motion.config import OperatorParams
+    from firmware_shims.world.operator_model import build_script
+
+    plain = build_script(OperatorParams(seed=2, targets_mm=[30.0]))
+    steer = build_script(OperatorParams(seed=2, targets_mm=[30.0], steer_prob=1.0))
+    assert plain.rotation.positions_mm == [0.0, 0.0]  # no steering asked: no rotation at all
+    knob, rot = steer.knob, steer.rotation
+    turning = [
+        (a, b)
+        for a, b, x0, x1 in zip(
+            rot.times_s, rot.times_s[1:], rot.positions_mm, rot.positions_mm[1:], strict=False
+        )
+        if x1 != x0 and b > a
+    ]
+    assert turning  # the collector turns ...
+    for a, b in turning:  # ... only while the knob moves (rotate-on-advance / -retract)
+        mid = (a + b) / 2
+        assert knob.position_at(mid + 1e-3) != knob.position_at(mid - 1e-3)
