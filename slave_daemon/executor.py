@@ -568,7 +568,8 @@ class StepExecutor:
         faults: dict[Axis, DriveFault] | None = None,
     ) -> MoveAck:
         """The combined step's ack: DONE when `reason` is NONE, else FAULT on `axis` (the other
-        axis's part DONE if it completed before the halt, FAULT/STOPPED if the halt cut it)."""
+        axis's part DONE if it completed before the halt, FAULT/STOPPED if the halt cut it,
+        REJECTED/FAULT_LATCHED if nothing was sent)."""
         status = AckStatus.DONE if reason is AckReason.NONE else AckStatus.FAULT
         self._count(status)
         faults = faults or {}
@@ -576,13 +577,15 @@ class StepExecutor:
         for part_axis, step in move.parts().items():
             plan = plans[part_axis]
             fault = faults.get(part_axis)
+            moved = part_axis in landed
             if part_axis is axis and status is AckStatus.FAULT:
                 part_status, part_reason = AckStatus.FAULT, reason
             elif fault is not None:
                 part_status, part_reason = AckStatus.FAULT, wire_reason(fault.reason)
+            elif not moved:  # the other axis faulted before anything was sent
+                part_status, part_reason = AckStatus.REJECTED, AckReason.FAULT_LATCHED
             else:
                 part_status, part_reason = AckStatus.DONE, AckReason.NONE
-            moved = part_axis in landed
             parts[part_axis] = self._ack(
                 step,
                 part_status,

@@ -301,6 +301,9 @@ async def test_a_following_error_on_one_axis_latches_and_halts_both() -> None:
     assert ack.reason is AckReason.FOLLOWING_ERROR
     assert (t.moves, r.moves) == (0, 0)  # predicted: nothing sent on either axis
     assert t.stops >= 1 and r.stops >= 1
+    # the translation never moved: its travel is refused, never counted as executed
+    assert ack.translation_status is AckStatus.REJECTED
+    assert ack.translation_reason is AckReason.FAULT_LATCHED
 
 
 # -- the master: segmentation into combined steps ---------------------------------------------
