@@ -454,3 +454,37 @@ def test_the_steering_hand_turns_the_collector_while_the_knob_travels() -> None:
     for a, b in turning:  # ... only while the knob moves (rotate-on-advance / -retract)
         mid = (a + b) / 2
         assert knob.position_at(mid + 1e-3) != knob.position_at(mid - 1e-3)
+
+
+async def test_a_combined_step_queued_at_window_2_is_checked_at_its_start() -> None:
+    from test_lookahead import Client, lookahead_server
+
+    server, drive, _comp = await lookahead_server()
+    rot = server.executor.axes[Axis.ROTATION].drive
+    assert isinstance(rot, CountingDrive)
+    c = Client()
+    hello = await c.connect(server.port)
+    assert isinstance(hello, HelloAck) and hello.window == 2
+    c.send(5.0, 20.0, 10.0)
+    c.writer.write(c.session.send_action(move(3.0, 10.0, x0=20.0)))  # queued behind it
+    acks: list = []
+    while len(acks) < 2:
+        acks += [f for f in await c.frames() if isinstance(f.message, StepAck | MoveAck)]
+    (s1, a1), (s2, a2) = [(f.seq, f.message) for f in acks]
+    assert (s1, s2) == (1, 2) and isinstance(a2, MoveAck) and a2.status is AckStatus.DONE
+    assert server.stats.steps_queued == 1 and (drive.moves, rot.moves) == (2, 1)
+    # started from where the step before it was measured to end
+    assert a2.translation_before_mm == pytest.approx(a1.slave_after_mu)
+    # a fault on the running step: the queued combined step finds it latched, neither axis moves
+    drive.fail_next = DriveFault(FaultReason.DRIVE_TIMEOUT, "no answer from device 1")
+    c.send(1.0, 24.0, 4.0)
+    c.writer.write(c.session.send_action(move(1.0, 5.0, x0=24.0, r0=10.0)))
+    acks = []
+    while len(acks) < 2:
+        acks += [f for f in await c.frames() if isinstance(f.message, StepAck | MoveAck)]
+    a3, a4 = (f.message for f in acks)
+    assert a3.status is AckStatus.FAULT
+    assert isinstance(a4, MoveAck) and a4.status is AckStatus.REJECTED
+    assert a4.reason is AckReason.FAULT_LATCHED and (drive.moves, rot.moves) == (3, 1)
+    c.close()
+    await server.close()
