@@ -201,7 +201,18 @@ class Step(Message):
     master_mu: PositionMu = 0.0  # the knob's own position (for the step log), not a command
 
 
-class StepAck(Message):
+class _AckTimes(Message):
+    """What every step's ack ends with: the slave's times, the force, why (in one line)."""
+
+    compensate_ms: DurationMs = 0.0
+    move_ms: DurationMs = 0.0
+    total_ms: DurationMs = 0.0
+    force_n: float | None = Field(default=None, ge=-1000.0, le=1000.0)
+    force_age_ms: float | None = Field(default=None, ge=0.0)
+    detail: Text = ""
+
+
+class StepAck(_AckTimes):
     """Slave → master, after the drive reported completion (or refused/faulted)."""
 
     TYPE: ClassVar[int] = 4
@@ -231,12 +242,6 @@ class StepAck(Message):
     target_mu: PositionMu
     slave_before_mu: PositionMu
     slave_after_mu: PositionMu
-    compensate_ms: DurationMs = 0.0
-    move_ms: DurationMs = 0.0
-    total_ms: DurationMs = 0.0
-    force_n: float | None = Field(default=None, ge=-1000.0, le=1000.0)
-    force_age_ms: float | None = Field(default=None, ge=0.0)
-    detail: Text = ""
 
 
 class Move(Message):
@@ -336,7 +341,7 @@ def _part_names(axis: Axis) -> dict[str, str]:
     }
 
 
-class MoveAck(Message):
+class MoveAck(_AckTimes):
     """Slave → master: the combined step's one acknowledgement, with each axis's result. The
     top-level `status`/`reason`/`axis` say how the step as a whole ended and which axis that
     concerns (REJECTED: nothing moved on either axis; FAULT: both axes halted, the fault latched
@@ -378,12 +383,6 @@ class MoveAck(Message):
     rotation_before_deg: PositionMu
     rotation_after_deg: PositionMu
     rotation_move_ms: DurationMs = 0.0
-    compensate_ms: DurationMs = 0.0
-    move_ms: DurationMs = 0.0
-    total_ms: DurationMs = 0.0
-    force_n: float | None = Field(default=None, ge=-1000.0, le=1000.0)
-    force_age_ms: float | None = Field(default=None, ge=0.0)
-    detail: Text = ""
 
     @classmethod
     def of(

@@ -8,6 +8,7 @@ import asyncio
 
 import numpy as np
 import pytest
+from strategies import hello_ack
 from test_slave_server import LIMITS, CountingDrive, RawClient, make_server
 
 from firmware_shims.clamp.sim import SimClamp
@@ -54,16 +55,9 @@ def move(dx: float = 2.0, dr: float = 10.0, x0: float = 15.0, r0: float = 0.0) -
     )
 
 
-# -- messages and the table -------------------------------------------------------------------
-def test_move_and_its_ack_round_trip_and_split_into_their_axes() -> None:
-    m = move()
-    dec = FrameDecoder()
-    dec.feed(encode_frame(m, session_id=7, seq=3))
-    frame = dec.next_frame()
-    assert frame is not None and frame.message == m and frame.seq == 3
-    assert Move.of(m.part(Axis.TRANSLATION), m.part(Axis.ROTATION)) == m
-    assert m.part(Axis.ROTATION).delta_mu == 10.0 and m.part(Axis.ROTATION).axis is Axis.ROTATION
-    parts = {
+def done_parts(m: Move) -> dict[Axis, StepAck]:
+    """Each part of `m` acknowledged as done where it was sent."""
+    return {
         axis: StepAck(
             axis=axis,
             status=AckStatus.DONE,
@@ -76,6 +70,18 @@ def test_move_and_its_ack_round_trip_and_split_into_their_axes() -> None:
         )
         for axis, step in m.parts().items()
     }
+
+
+# -- messages and the table -------------------------------------------------------------------
+def test_move_and_its_ack_round_trip_and_split_into_their_axes() -> None:
+    m = move()
+    dec = FrameDecoder()
+    dec.feed(encode_frame(m, session_id=7, seq=3))
+    frame = dec.next_frame()
+    assert frame is not None and frame.message == m and frame.seq == 3
+    assert Move.of(m.part(Axis.TRANSLATION), m.part(Axis.ROTATION)) == m
+    assert m.part(Axis.ROTATION).delta_mu == 10.0 and m.part(Axis.ROTATION).axis is Axis.ROTATION
+    parts = done_parts(m)
     ack = MoveAck.of(parts, status=AckStatus.DONE, move_ms=6.0)
     dec.feed(encode_frame(ack, session_id=7, seq=3))
     frame = dec.next_frame()
@@ -90,36 +96,14 @@ def test_a_move_is_one_action_one_ledger_entry_and_one_ack() -> None:
     slave = SlaveSession(StepLedger())
     (_hello,) = slave.receive_data(client.connect())
     slave.admit()
-    ack0 = HelloAck(
-        resumed=False,
-        last_executed_seq=0,
-        translation_mm=15,
-        translation_target_mm=15,
-        rotation_deg=0,
-        rotation_target_deg=0,
-        translation_min_mm=15,
-        translation_max_mm=135,
-        max_step_mm=10,
-        max_speed_mm_s=50,
-        link_timeout_ms=500,
-    )
+    ack0 = hello_ack()
     client.receive_data(slave.send(ack0))
     (event,) = slave.receive_data(client.send_action(move()))
     assert isinstance(event, ExecuteAction) and isinstance(event.action, Move)
     assert client.state is State.OUTSTANDING and slave.state is State.OUTSTANDING
     assert not client.can_send_action  # window 1: nothing behind it
     m = event.action
-    parts = {
-        axis: StepAck(
-            axis=axis,
-            status=AckStatus.DONE,
-            cmd_delta_mu=s.delta_mu,
-            target_mu=s.target_mu,
-            slave_before_mu=0,
-            slave_after_mu=0,
-        )
-        for axis, s in m.parts().items()
-    }
+    parts = done_parts(m)
     (acked,) = client.receive_data(
         slave.send(MoveAck.of(parts, status=AckStatus.DONE), seq=event.seq)
     )
@@ -393,36 +377,12 @@ async def test_a_scripted_master_sends_combined_steps_and_a_resend_never_moves_t
 
 
 def test_loopback_with_a_rotate_on_advance_profile_moves_both_axes_at_once(tmp_path) -> None:
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
+    from test_loopback import loopback
 
     from protocol.steplog import read_steplog
 
-    out = tmp_path / "steps.csv"
-    rcs = str(Path(sys.executable).with_name("rcs"))
-    proc = subprocess.run(
-        [
-            rcs,
-            "loopback",
-            "--json",
-            "--profile",
-            "rotate-advance",
-            "--distance-mm",
-            "30",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-    )
-    assert proc.returncode == 0, proc.stderr + proc.stdout
-    summary = json.loads(proc.stdout)
-    t = read_steplog(out)
-    r = read_steplog(out, axis="rotation")
+    summary, t = loopback(tmp_path, "--profile", "rotate-advance", "--distance-mm", "30")
+    r = read_steplog(tmp_path / "steps.csv", axis="rotation")
     assert summary["steps"] == t["run"].size == 6  # 30 mm in 5 mm steps
     assert summary["combined_steps"] >= 5 and (t["status"] == "DONE").all()
     assert (r["status"] == "DONE").all() and (r["unit"] == "deg").all()
