@@ -448,3 +448,25 @@ async def test_a_combined_step_queued_at_window_2_is_checked_at_its_start() -> N
     assert a4.reason is AckReason.FAULT_LATCHED and (drive.moves, rot.moves) == (3, 1)
     c.close()
     await server.close()
+
+
+async def test_rcs_tools_name_both_versions_when_the_slave_is_older() -> None:
+    from protocol.messages import Status, StatusRequest
+    from tools.client import ClientError, monitor_call
+
+    async def old_slave(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await reader.read(65536)
+        error = Error(reason=Reason.BAD_VERSION, detail=f"version {VERSION} (speak 2)")
+        writer.write(encode_frame(error, session_id=0, version=2))
+        await writer.drain()
+        writer.close()
+
+    server = await asyncio.start_server(old_slave, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    try:
+        with pytest.raises(ClientError) as info:
+            await monitor_call("127.0.0.1", port, StatusRequest(), Status, timeout_s=5.0)
+    finally:
+        server.close()
+    said = str(info.value)
+    assert "protocol version 2" in said and f"this tool {VERSION}" in said and "\n" not in said

@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass
 
 from protocol import ClientSession
-from protocol.errors import ProtocolError
+from protocol.errors import ProtocolError, VersionMismatch
 from protocol.messages import Error, HelloAck, Message, Role
 
 #: why a connection needs the admin role and how to get it
@@ -119,6 +119,11 @@ class Connection:
                 for event in self.session.receive_data(data):
                     await self._inbox.put(event.message)
             self._closed_why = f"the {t.daemon} at {t.where} closed the connection"
+        except VersionMismatch as exc:
+            self._closed_why = (
+                f"the {t.daemon} at {t.where} speaks protocol version {exc.peer_version}, this "
+                f"tool {exc.own_version} (run the same release on both)"
+            )
         except ProtocolError as exc:
             answered = " ".join(str(exc).split())
             if exc.reason.name in ("BAD_MAGIC", "BAD_VERSION"):
