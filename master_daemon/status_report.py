@@ -133,6 +133,7 @@ class MasterStatus:
             },
             "teleop": {
                 "steps_sent": stats.steps_sent,
+                "combined_sent": stats.combined_sent,  # both axes at once
                 "pending_mm": tr.pending_mu,
                 "in_flight_mm": tr.frame.in_flight_mu,  # sent, not yet acknowledged
                 "rtt_ms": self.recorder.last_rtt_ms,

@@ -62,7 +62,7 @@ UNITS = {Axis.TRANSLATION: "mm", Axis.ROTATION: "deg"}
 
 @dataclass
 class TeleopStats:
-    steps_sent: int = 0  # per axis: a combined step counts one on each
+    steps_sent: int = 0  # actions: a combined step counts once, as the slave counts it
     combined_sent: int = 0  # combined steps (both axes at once)
     steps_done: int = 0
     steps_rejected: int = 0
@@ -384,7 +384,7 @@ class Teleoperation:
         self._submit(link, action, planned, reached_s)
         for axis, p in planned.items():
             self.segmenters[axis].frame.dispatch(p.delta_mu)
-        self.stats.steps_sent += len(planned)
+        self.stats.steps_sent += 1
 
     # -- acknowledgements ----------------------------------------------------------------------
     def _on_step_ack(

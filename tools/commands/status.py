@@ -166,7 +166,8 @@ def master_lines(status: Status, extra: dict) -> list[str]:
         f"battery      {_mm(battery, 'V', 2)} {handle.get('battery') or ''}".rstrip(),
         f"force        {'no data' if status.force_n is None else f'{status.force_n:.3f} N'}"
         f"   indicator {_value(handle.get('force_dac'))}/255",
-        f"steps        sent {_value(teleop.get('steps_sent'))}  done {status.steps_done}  "
+        f"steps        sent {_value(teleop.get('steps_sent'))} "
+        f"({_value(teleop.get('combined_sent'))} combined)  done {status.steps_done}  "
         f"rejected {status.steps_rejected}  fault {status.steps_fault}",
         f"timing       round trip {_mm(teleop.get('rtt_ms'), 'ms', 1)} (mean "
         f"{_mm(teleop.get('rtt_mean_ms'), 'ms', 1)})   tracking lag "

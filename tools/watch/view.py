@@ -180,7 +180,8 @@ def master_panel(seen: Seen) -> RenderableType:
         )
     table.add_row(
         "steps",
-        f"sent {teleop.get('steps_sent', '-')}  done {m.steps_done}  "
+        f"sent {teleop.get('steps_sent', '-')} ({teleop.get('combined_sent', 0)} combined)  "
+        f"done {m.steps_done}  "
         f"rejected {m.steps_rejected}  fault {m.steps_fault}",
     )
     table.add_row(
