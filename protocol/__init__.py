@@ -2,7 +2,13 @@
 timers. No sockets and no asyncio here; the daemons own the I/O (`master_daemon.link`,
 `slave_daemon.server`, and `tools.client` for `rcs status/reset/stop`)."""
 
-from protocol.errors import LocalProtocolError, ProtocolError, Reason, RemoteProtocolError
+from protocol.errors import (
+    LocalProtocolError,
+    ProtocolError,
+    Reason,
+    RemoteProtocolError,
+    VersionMismatch,
+)
 from protocol.frame import FLAG_REPLAY, MAX_FRAME, Frame, FrameDecoder, encode_frame
 from protocol.messages import *  # noqa: F403
 from protocol.messages import MESSAGE_TYPES, Message
@@ -66,6 +72,7 @@ __all__ = [
     "State",
     "StepLedger",
     "Verdict",
+    "VersionMismatch",
     "encode_frame",
     "error_frame",
 ]
