@@ -1,13 +1,13 @@
 """`rcs bench tracking`: how far behind the hand the slave follows, beside the physical limit.
 
 Runs `rcs loopback` (both daemons, the register-level AZD-KD behind a pty with the 115200 8E1
-line timing emulated) in real time for the uniform, varying and operator profiles, and reads
-each step's tracking lag from the step log: from the master's position reaching the step's
-target to the slave's ack of it (`lag_ms`, master's clock). Beside it, per step, the physical
-limit: the drive's motion time for the step (trapezoid at the step's speed and the configured
-acceleration and deceleration) plus the wire time of the step's Modbus transactions with the
-silences RTU requires. Two limits are printed, because with one step outstanding a step cannot
-start before the previous one is done:
+line timing emulated) in real time for the uniform, varying, operator and rotate-advance
+profiles, and reads each step's tracking lag from the step log: from the master's position
+reaching the step's target to the slave's ack of it (`lag_ms`, master's clock). Beside it, per
+step, the physical limit: the drive's motion time for the step (trapezoid at the step's speed
+and the configured acceleration and deceleration) plus the wire time of the step's Modbus
+transactions with the silences RTU requires. Two limits are printed, because with one step
+outstanding a step cannot start before the previous one is done:
 
 - `floor`: motion + wire, the lag if the slave were idle when the hand got there;
 - `queued`: the same steps chained (each starts at the later of the hand reaching its target
