@@ -186,6 +186,7 @@ class StepExecutor:
         self.steps_done = 0
         self.steps_rejected = 0
         self.steps_fault = 0
+        self.combined_done = 0  # of steps_done: combined steps (both axes at once)
 
     @property
     def model_id(self) -> str:
@@ -218,6 +219,7 @@ class StepExecutor:
                 "done": self.steps_done,
                 "rejected": self.steps_rejected,
                 "fault": self.steps_fault,
+                "combined": self.combined_done,
             },
             "model_id": self.model_id,
         }
@@ -572,6 +574,7 @@ class StepExecutor:
         REJECTED/FAULT_LATCHED if nothing was sent)."""
         status = AckStatus.DONE if reason is AckReason.NONE else AckStatus.FAULT
         self._count(status)
+        self.combined_done += status is AckStatus.DONE
         faults = faults or {}
         parts: dict[Axis, StepAck] = {}
         for part_axis, step in move.parts().items():

@@ -210,6 +210,7 @@ async def test_both_drives_move_concurrently_and_one_ack_says_both() -> None:
     executor, t, r = await make_executor()
     ack = await executor.execute_move(move(dx=2.0, dr=10.0))
     assert ack.status is AckStatus.DONE and executor.steps_done == 1
+    assert executor.status()["steps"]["combined"] == 1
     assert (t.moves, r.moves) == (1, 1)
     assert ack.translation_after_mm == pytest.approx(17.0, abs=0.05)
     assert ack.rotation_after_deg == pytest.approx(10.0, abs=0.05)
