@@ -528,8 +528,9 @@ class StepExecutor:
                 move, plans, landed, wire_reason(fault.reason), axis, t0, move_ms, detail, faults
             )
         measured = {axis: out for axis, out in outcomes.items() if not isinstance(out, DriveFault)}
-        for axis, plan in plans.items():
-            latched = self._land(plan, measured[axis])
+        # every axis takes its new position first, then what the measurements say is checked
+        found = {axis: self._land(plan, measured[axis]) for axis, plan in plans.items()}
+        for axis, latched in found.items():
             if latched is not None:
                 reason, detail = latched
                 await self._latch(axis, reason, detail, hint=MOTION_FAULT_HINTS[reason])

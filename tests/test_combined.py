@@ -471,3 +471,26 @@ async def test_rcs_tools_name_both_versions_when_the_slave_is_older() -> None:
         server.close()
     said = str(info.value)
     assert "protocol version 2" in said and f"this tool {VERSION}" in said and "\n" not in said
+
+
+async def test_a_following_error_measured_after_the_move_latches_and_both_axes_land() -> None:
+    class Overshoot(RecordingDrive):
+        async def move_absolute(self, target_mu: float, speed_mu_s: float) -> MoveResult:
+            done = await super().move_absolute(target_mu, speed_mu_s)
+            return MoveResult(done.position_mu + 3.0, done.move_s)
+
+    executor, _t, r = await make_executor()
+    over = Overshoot(Axis.ROTATION, baseline_plant(0.0), clock=r.clock)
+    over.events = r.events
+    executor.axes[Axis.ROTATION] = AxisRunner(
+        over, AxisLimits(-360, 360, 90, 1, 360, following_error_mu=1.0), IdentityCompensator()
+    )
+    await executor.axes[Axis.ROTATION].sync(new_frame=True)
+    ack = await executor.execute_move(move(dx=2.0, dr=10.0))
+    assert ack.status is AckStatus.FAULT and ack.axis is Axis.ROTATION
+    assert ack.reason is AckReason.FOLLOWING_ERROR and "hint" in ack.detail
+    assert ack.translation_status is AckStatus.DONE  # it completed: its travel is executed
+    # both axes took their measured positions, the faulting one included
+    assert executor.axes[Axis.TRANSLATION].position_mu == pytest.approx(17.0, abs=0.05)
+    assert executor.axes[Axis.ROTATION].position_mu == pytest.approx(13.0, abs=0.05)
+    assert executor.fault is not None and executor.fault.axis is Axis.ROTATION
