@@ -479,18 +479,18 @@ async def test_a_following_error_measured_after_the_move_latches_and_both_axes_l
             done = await super().move_absolute(target_mu, speed_mu_s)
             return MoveResult(done.position_mu + 3.0, done.move_s)
 
-    executor, _t, r = await make_executor()
-    over = Overshoot(Axis.ROTATION, baseline_plant(0.0), clock=r.clock)
-    over.events = r.events
-    executor.axes[Axis.ROTATION] = AxisRunner(
-        over, AxisLimits(-360, 360, 90, 1, 360, following_error_mu=1.0), IdentityCompensator()
-    )
-    await executor.axes[Axis.ROTATION].sync(new_frame=True)
+    executor, t, _r = await make_executor()
+    over = Overshoot(Axis.TRANSLATION, baseline_plant(0.0), clock=t.clock, start_mu=15.0)
+    over.events = t.events
+    limits = AxisLimits(15.0, 135.0, 10.0, 0.5, 50.0, following_error_mu=1.0)
+    executor.axes[Axis.TRANSLATION] = AxisRunner(over, limits, IdentityCompensator())
+    await executor.axes[Axis.TRANSLATION].sync(new_frame=True)
     ack = await executor.execute_move(move(dx=2.0, dr=10.0))
-    assert ack.status is AckStatus.FAULT and ack.axis is Axis.ROTATION
+    assert ack.status is AckStatus.FAULT and ack.axis is Axis.TRANSLATION
     assert ack.reason is AckReason.FOLLOWING_ERROR and "hint" in ack.detail
-    assert ack.translation_status is AckStatus.DONE  # it completed: its travel is executed
-    # both axes took their measured positions, the faulting one included
-    assert executor.axes[Axis.TRANSLATION].position_mu == pytest.approx(17.0, abs=0.05)
-    assert executor.axes[Axis.ROTATION].position_mu == pytest.approx(13.0, abs=0.05)
-    assert executor.fault is not None and executor.fault.axis is Axis.ROTATION
+    assert ack.rotation_status is AckStatus.DONE  # it completed: its travel is executed
+    # both axes took their measured positions, the one that did not fault included
+    assert executor.axes[Axis.TRANSLATION].position_mu == pytest.approx(20.0, abs=0.05)
+    assert executor.axes[Axis.ROTATION].position_mu == pytest.approx(10.0, abs=0.05)
+    assert executor.axes[Axis.ROTATION].target_mu == pytest.approx(10.0)
+    assert executor.fault is not None and executor.fault.axis is Axis.TRANSLATION
