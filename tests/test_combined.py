@@ -494,3 +494,30 @@ async def test_a_following_error_measured_after_the_move_latches_and_both_axes_l
     assert executor.axes[Axis.ROTATION].position_mu == pytest.approx(10.0, abs=0.05)
     assert executor.axes[Axis.ROTATION].target_mu == pytest.approx(10.0)
     assert executor.fault is not None and executor.fault.axis is Axis.TRANSLATION
+
+
+async def test_the_deadman_halts_both_axes_of_a_combined_step() -> None:
+    server, drive = await make_server(link_timeout_s=0.15, time_scale=1.0)
+    rot = server.executor.axes[Axis.ROTATION].drive
+    assert isinstance(rot, CountingDrive)
+    c = RawClient()
+    await c.connect(server.port)
+    slow = move(dx=8.0, dr=60.0).model_copy(
+        update={"translation_v_mm_s": 2.0, "rotation_v_deg_s": 15.0}
+    )
+    c.writer.write(c.session.send_action(slow))  # 4 s of motion on both axes, then silence
+    with pytest.raises(ConnectionError):  # halted, the silent master closed
+        while True:
+            await c.frames(timeout=10.0)
+    c.session.connection_lost()
+    hello = await c.connect(server.port)
+    assert isinstance(hello, HelloAck) and hello.resumed and hello.fault
+    c.writer.write(c.session.resend_outstanding() or b"")
+    (frame,) = await c.frames()
+    ack = frame.message
+    assert frame.replay and isinstance(ack, MoveAck) and ack.status is AckStatus.FAULT
+    assert ack.translation_reason is ack.rotation_reason is AckReason.STOPPED
+    assert 15.0 < ack.translation_after_mm < 23.0 and 0.0 < ack.rotation_after_deg < 60.0
+    assert drive.stops >= 1 and rot.stops >= 1 and (drive.moves, rot.moves) == (1, 1)
+    c.close()
+    await server.close()
