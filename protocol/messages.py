@@ -244,6 +244,26 @@ class StepAck(_AckTimes):
     slave_after_mu: PositionMu
 
 
+#: a Step's fields that a Move carries per axis, and their names in the Move
+_STEP_PART = ("mode", "delta_mu", "target_mu", "master_v_mu_s", "master_mu")
+_MOVE_PART = {
+    Axis.TRANSLATION: (
+        "translation_mode",
+        "translation_delta_mm",
+        "translation_target_mm",
+        "translation_v_mm_s",
+        "master_translation_mm",
+    ),
+    Axis.ROTATION: (
+        "rotation_mode",
+        "rotation_delta_deg",
+        "rotation_target_deg",
+        "rotation_v_deg_s",
+        "master_rotation_deg",
+    ),
+}
+
+
 class Move(Message):
     """Master → slave: one combined step that moves both axes at once (rotate-on-advance,
     rotate-on-retract). ONE action: one sequence number, one ledger entry, one `MoveAck`; the
@@ -280,37 +300,19 @@ class Move(Message):
         """The combined step of two single-axis steps (one of each axis)."""
         if translation.axis is not Axis.TRANSLATION or rotation.axis is not Axis.ROTATION:
             raise ValueError("a Move is one translation step and one rotation step")
-        return cls(
-            translation_mode=translation.mode,
-            translation_delta_mm=translation.delta_mu,
-            translation_target_mm=translation.target_mu,
-            translation_v_mm_s=translation.master_v_mu_s,
-            master_translation_mm=translation.master_mu,
-            rotation_mode=rotation.mode,
-            rotation_delta_deg=rotation.delta_mu,
-            rotation_target_deg=rotation.target_mu,
-            rotation_v_deg_s=rotation.master_v_mu_s,
-            master_rotation_deg=rotation.master_mu,
-        )
+        fields: dict[str, Any] = {}
+        for step in (translation, rotation):
+            names = _MOVE_PART[step.axis]
+            fields.update(
+                {name: getattr(step, f) for f, name in zip(_STEP_PART, names, strict=True)}
+            )
+        return cls(**fields)
 
     def part(self, axis: Axis) -> Step:
         """One axis's part, as the single-axis step it stands for."""
-        if axis is Axis.TRANSLATION:
-            return Step(
-                axis=axis,
-                mode=self.translation_mode,
-                delta_mu=self.translation_delta_mm,
-                target_mu=self.translation_target_mm,
-                master_v_mu_s=self.translation_v_mm_s,
-                master_mu=self.master_translation_mm,
-            )
+        names = _MOVE_PART[axis]
         return Step(
-            axis=axis,
-            mode=self.rotation_mode,
-            delta_mu=self.rotation_delta_deg,
-            target_mu=self.rotation_target_deg,
-            master_v_mu_s=self.rotation_v_deg_s,
-            master_mu=self.master_rotation_deg,
+            axis=axis, **{f: getattr(self, name) for f, name in zip(_STEP_PART, names, strict=True)}
         )
 
     def parts(self) -> dict[Axis, Step]:
