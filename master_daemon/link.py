@@ -27,18 +27,16 @@ import structlog
 
 from firmware_shims.daemon.config import LinkConfig
 from master_daemon.config import ReconnectConfig
-from protocol.errors import ProtocolError, Reason, RemoteProtocolError
-from protocol.frame import Frame
+from protocol.errors import ProtocolError, Reason, RemoteProtocolError, VersionMismatch
+from protocol.frame import VERSION, Frame
 from protocol.messages import (
-    ClampAck,
     Error,
     Heartbeat,
     HeartbeatAck,
     HelloAck,
-    StepAck,
     Stop,
 )
-from protocol.session import Action, MasterSession, MasterState, error_frame
+from protocol.session import Action, ActionAck, MasterSession, MasterState, error_frame
 from protocol.timers import Deadman, HeartbeatSchedule, link_timeout_refusal
 
 log = structlog.get_logger("master")
@@ -184,6 +182,12 @@ class SlaveLink:
             self._up = True
             await peer.on_connected(ack)
             await self._serve(reader, writer, peer)
+        except VersionMismatch as exc:
+            raise SessionRefused(
+                f"refused the session with the slave at {link.host}:{link.port}: it speaks "
+                f"protocol version {exc.peer_version}, this master speaks {exc.own_version} "
+                "(run the same release on both)"
+            ) from exc
         except RemoteProtocolError as exc:
             # tell the slave why before closing, as it does for us; then reconnect
             self.stats.errors[exc.reason.name] = self.stats.errors.get(exc.reason.name, 0) + 1
@@ -207,6 +211,12 @@ class SlaveLink:
             for frame in self.session.receive_data(data):
                 self._watch.feed(time.monotonic())
                 if isinstance(frame.message, Error):
+                    if frame.message.reason is Reason.BAD_VERSION:  # a retry meets the same
+                        raise SessionRefused(
+                            f"refused the session with the slave at {self.config.host}:"
+                            f"{self.config.port}: {frame.message.detail} (this master speaks "
+                            f"protocol version {VERSION})"
+                        )
                     raise LinkDown(
                         f"slave refused us: {frame.message.reason.name} {frame.message.detail}"
                     )
@@ -276,7 +286,7 @@ class SlaveLink:
                 if isinstance(msg, HeartbeatAck):
                     self.stats.heartbeat_rtt_ms = (time.monotonic_ns() - msg.sent_ns) / 1e6
                     peer.on_heartbeat_ack(msg)
-                elif isinstance(msg, StepAck | ClampAck):
+                elif isinstance(msg, ActionAck):
                     if frame.replay:
                         self.stats.replays += 1
                     waiter = self._waiters.pop(frame.seq, None)

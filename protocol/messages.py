@@ -201,7 +201,18 @@ class Step(Message):
     master_mu: PositionMu = 0.0  # the knob's own position (for the step log), not a command
 
 
-class StepAck(Message):
+class _AckTimes(Message):
+    """What every step's ack ends with: the slave's times, the force, why (in one line)."""
+
+    compensate_ms: DurationMs = 0.0
+    move_ms: DurationMs = 0.0
+    total_ms: DurationMs = 0.0
+    force_n: float | None = Field(default=None, ge=-1000.0, le=1000.0)
+    force_age_ms: float | None = Field(default=None, ge=0.0)
+    detail: Text = ""
+
+
+class StepAck(_AckTimes):
     """Slave → master, after the drive reported completion (or refused/faulted)."""
 
     TYPE: ClassVar[int] = 4
@@ -231,12 +242,214 @@ class StepAck(Message):
     target_mu: PositionMu
     slave_before_mu: PositionMu
     slave_after_mu: PositionMu
-    compensate_ms: DurationMs = 0.0
-    move_ms: DurationMs = 0.0
-    total_ms: DurationMs = 0.0
-    force_n: float | None = Field(default=None, ge=-1000.0, le=1000.0)
-    force_age_ms: float | None = Field(default=None, ge=0.0)
-    detail: Text = ""
+
+
+#: a Step's fields that a Move carries per axis, and their names in the Move
+_STEP_PART = ("mode", "delta_mu", "target_mu", "master_v_mu_s", "master_mu")
+_MOVE_PART = {
+    Axis.TRANSLATION: (
+        "translation_mode",
+        "translation_delta_mm",
+        "translation_target_mm",
+        "translation_v_mm_s",
+        "master_translation_mm",
+    ),
+    Axis.ROTATION: (
+        "rotation_mode",
+        "rotation_delta_deg",
+        "rotation_target_deg",
+        "rotation_v_deg_s",
+        "master_rotation_deg",
+    ),
+}
+
+
+class Move(Message):
+    """Master → slave: one combined step that moves both axes at once (rotate-on-advance,
+    rotate-on-retract). ONE action: one sequence number, one ledger entry, one `MoveAck`; the
+    slave checks both parts before either moves (all-or-nothing), starts both drives within one
+    bus transaction of each other and acknowledges once both have completed. Each part is what a
+    single-axis `Step` of that axis would carry (`part`), in its own unit."""
+
+    TYPE: ClassVar[int] = 21
+    WIRE = (
+        ("translation_mode", "B"),
+        ("translation_delta_mm", "d"),
+        ("translation_target_mm", "d"),
+        ("translation_v_mm_s", "d"),
+        ("master_translation_mm", "d"),
+        ("rotation_mode", "B"),
+        ("rotation_delta_deg", "d"),
+        ("rotation_target_deg", "d"),
+        ("rotation_v_deg_s", "d"),
+        ("master_rotation_deg", "d"),
+    )
+    translation_mode: StepMode = StepMode.UNIFORM
+    translation_delta_mm: DeltaMu
+    translation_target_mm: PositionMu
+    translation_v_mm_s: VelocityMuS = 0.0
+    master_translation_mm: PositionMu = 0.0
+    rotation_mode: StepMode = StepMode.VARYING
+    rotation_delta_deg: DeltaMu
+    rotation_target_deg: PositionMu
+    rotation_v_deg_s: VelocityMuS = 0.0
+    master_rotation_deg: PositionMu = 0.0
+
+    @classmethod
+    def of(cls, translation: Step, rotation: Step) -> Move:
+        """The combined step of two single-axis steps (one of each axis)."""
+        if translation.axis is not Axis.TRANSLATION or rotation.axis is not Axis.ROTATION:
+            raise ValueError("a Move is one translation step and one rotation step")
+        fields: dict[str, Any] = {}
+        for step in (translation, rotation):
+            names = _MOVE_PART[step.axis]
+            fields.update(
+                {name: getattr(step, f) for f, name in zip(_STEP_PART, names, strict=True)}
+            )
+        return cls(**fields)
+
+    def part(self, axis: Axis) -> Step:
+        """One axis's part, as the single-axis step it stands for."""
+        names = _MOVE_PART[axis]
+        return Step(
+            axis=axis, **{f: getattr(self, name) for f, name in zip(_STEP_PART, names, strict=True)}
+        )
+
+    def parts(self) -> dict[Axis, Step]:
+        return {axis: self.part(axis) for axis in (Axis.TRANSLATION, Axis.ROTATION)}
+
+
+#: a part of a MoveAck: (status, reason, cmd, sent, target, before, after, move_ms) per axis
+_PART_WIRE = (
+    ("status", "B"),
+    ("reason", "B"),
+    ("cmd", "d"),
+    ("sent", "d"),
+    ("target", "d"),
+    ("before", "d"),
+    ("after", "d"),
+    ("move_ms", "d"),
+)
+_UNIT = {Axis.TRANSLATION: "mm", Axis.ROTATION: "deg"}
+
+
+def _part_names(axis: Axis) -> dict[str, str]:
+    """A part's fields by their generic name: `cmd` → `rotation_cmd_deg`, …"""
+    prefix, unit = axis.name.lower(), _UNIT[axis]
+    unitless = ("status", "reason", "move_ms")
+    return {
+        name: f"{prefix}_{name}" if name in unitless else f"{prefix}_{name}_{unit}"
+        for name, _code in _PART_WIRE
+    }
+
+
+class MoveAck(_AckTimes):
+    """Slave → master: the combined step's one acknowledgement, with each axis's result. The
+    top-level `status`/`reason`/`axis` say how the step as a whole ended and which axis that
+    concerns (REJECTED: nothing moved on either axis; FAULT: both axes halted, the fault latched
+    on `axis`); `move_ms` is the combined motion's time, from the first drive write to both
+    completions. `part(axis)` gives each axis's result as the `StepAck` of that axis."""
+
+    TYPE: ClassVar[int] = 22
+    WIRE = (
+        ("status", "B"),
+        ("reason", "B"),
+        ("axis", "B"),
+        ("alarm_code", "H"),
+        *((_part_names(Axis.TRANSLATION)[n], c) for n, c in _PART_WIRE),
+        *((_part_names(Axis.ROTATION)[n], c) for n, c in _PART_WIRE),
+        ("compensate_ms", "d"),
+        ("move_ms", "d"),
+        ("total_ms", "d"),
+        ("force_n", "o"),
+        ("force_age_ms", "o"),
+        ("detail", "s"),
+    )
+    status: AckStatus
+    reason: AckReason = AckReason.NONE
+    axis: Axis = Axis.TRANSLATION
+    alarm_code: int = Field(default=0, ge=0, le=0xFFFF)
+    translation_status: AckStatus
+    translation_reason: AckReason = AckReason.NONE
+    translation_cmd_mm: DeltaMu
+    translation_sent_mm: DeltaMu = 0.0
+    translation_target_mm: PositionMu
+    translation_before_mm: PositionMu
+    translation_after_mm: PositionMu
+    translation_move_ms: DurationMs = 0.0
+    rotation_status: AckStatus
+    rotation_reason: AckReason = AckReason.NONE
+    rotation_cmd_deg: DeltaMu
+    rotation_sent_deg: DeltaMu = 0.0
+    rotation_target_deg: PositionMu
+    rotation_before_deg: PositionMu
+    rotation_after_deg: PositionMu
+    rotation_move_ms: DurationMs = 0.0
+
+    @classmethod
+    def of(
+        cls,
+        parts: dict[Axis, StepAck],
+        *,
+        status: AckStatus,
+        reason: AckReason = AckReason.NONE,
+        axis: Axis = Axis.TRANSLATION,
+        move_ms: float = 0.0,
+        detail: str = "",
+    ) -> MoveAck:
+        """The ack of a combined step from its parts' acks (their alarm, compensation and
+        total times, force: taken from the parts)."""
+        fields: dict[str, Any] = {}
+        for part_axis, ack in parts.items():
+            names = _part_names(part_axis)
+            fields.update(
+                {
+                    names["status"]: ack.status,
+                    names["reason"]: ack.reason,
+                    names["cmd"]: ack.cmd_delta_mu,
+                    names["sent"]: ack.sent_delta_mu,
+                    names["target"]: ack.target_mu,
+                    names["before"]: ack.slave_before_mu,
+                    names["after"]: ack.slave_after_mu,
+                    names["move_ms"]: ack.move_ms,
+                }
+            )
+        first = parts[axis]
+        return cls(
+            status=status,
+            reason=reason,
+            axis=axis,
+            alarm_code=max(ack.alarm_code for ack in parts.values()),
+            compensate_ms=sum(ack.compensate_ms for ack in parts.values()),
+            move_ms=move_ms,
+            total_ms=max(ack.total_ms for ack in parts.values()),
+            force_n=first.force_n,
+            force_age_ms=first.force_age_ms,
+            detail=(detail or first.detail)[:500],
+            **fields,
+        )
+
+    def part(self, axis: Axis) -> StepAck:
+        """One axis's result, as the single-axis ack it stands for."""
+        names = _part_names(axis)
+        get = self.__getattribute__
+        return StepAck(
+            axis=axis,
+            status=get(names["status"]),
+            reason=get(names["reason"]),
+            alarm_code=self.alarm_code if axis is self.axis else 0,
+            cmd_delta_mu=get(names["cmd"]),
+            sent_delta_mu=get(names["sent"]),
+            target_mu=get(names["target"]),
+            slave_before_mu=get(names["before"]),
+            slave_after_mu=get(names["after"]),
+            compensate_ms=self.compensate_ms,
+            move_ms=get(names["move_ms"]),
+            total_ms=self.total_ms,
+            force_n=self.force_n,
+            force_age_ms=self.force_age_ms,
+            detail=self.detail,
+        )
 
 
 class Heartbeat(Message):
@@ -488,6 +701,8 @@ MESSAGE_TYPES: dict[int, type[Message]] = {
         ModelUploadAck,
         DriveCommand,
         DriveCommandAck,
+        Move,
+        MoveAck,
     )
 }
 
