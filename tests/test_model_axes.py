@@ -1,7 +1,8 @@
 """Each axis's compensator: the rotation's from `[compensation.rotation]` or the model store
 (a plant file's rotation section, in degrees), activated and rolled back without a restart, the
-translation's untouched; a model refused on the axis it was not made for; and, on a running
-slave with the example belt, the rotation's plant inversion against identity."""
+translation's untouched; a model refused on the axis it was not made for; and, with the
+example belt, the rotation's plant inversion against identity: in-process, on a running slave
+whose model is swapped over `rcs model`, and in `rcs loopback` (combined steps)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from processes import ENV, ROOT, rcs
+from processes import ENV, ROOT, rcs, rcs_loopback
 from test_model_store import cmd, one_line, upload, variant
 
 from firmware_shims.daemon.clock import ScaledClock
@@ -28,6 +29,7 @@ from protocol.messages import (
     StepAck,
     StepMode,
 )
+from protocol.steplog import read_steplog
 from slave_daemon.compensation import (
     CompensationConfig,
     IdentityCompensator,
@@ -320,3 +322,35 @@ def test_a_running_slave_swaps_the_rotation_model_and_rolls_it_back(tmp_path: Pa
     # its first step on
     assert identity_deg > 1.5 and plant_deg < 0.1 * identity_deg, (identity_deg, plant_deg)
     print(f"rotation per-step max error: identity {identity_deg:.3f} deg, plant {plant_deg:.3f}")
+
+
+def _loopback_step_max(tmp_path: Path, *sets: str) -> tuple[float, float]:
+    """`rcs loopback --profile rotate-advance` on the example belt (the register-level AZD-KD
+    simulator: 0.36° motor steps): the per-step max error of the rotation (deg) and of the
+    translation (mm), every step a combined one."""
+    tmp_path.mkdir()
+    slave_sets = [a for s in sets for a in ("--slave-set", s)]
+    rcs_loopback(tmp_path, "--profile", "rotate-advance", "--plant", str(BELT), *slave_sets)
+    out = []
+    for axis in ("rotation", "translation"):
+        c = read_steplog(tmp_path / "steps.csv", axis=axis)
+        assert len(c["cmd_mm"]) == 24 and c["combined"].all()
+        out.append(float(np.abs(c["slave_after_mm"] - c["slave_before_mm"] - c["cmd_mm"]).max()))
+    return out[0], out[1]
+
+
+@pytest.mark.timeout(120)
+def test_in_loopback_the_rotation_plant_compensator_beats_identity(tmp_path: Path) -> None:
+    identity_deg, identity_mm = _loopback_step_max(tmp_path / "identity")
+    plant_deg, plant_mm = _loopback_step_max(
+        tmp_path / "plant",
+        'compensation.rotation.kind="model"',
+        f'compensation.rotation.plant_file="{BELT}"',
+    )
+    print(
+        f"loopback rotate-advance, rotation per-step max: identity {identity_deg:.3f} deg, "
+        f"plant {plant_deg:.3f} deg; translation {identity_mm:.4f} / {plant_mm:.4f} mm"
+    )
+    # the measurement's own floor is one 0.36° motor step (the belt's plant has no grid)
+    assert identity_deg > 1.5 and plant_deg < 0.4 * identity_deg, (identity_deg, plant_deg)
+    assert max(identity_mm, plant_mm) <= 0.032  # the translation as before
