@@ -256,21 +256,7 @@ class ModelAdmin:
                     except StoreError as exc:
                         self._store_failed(exc, action=f"running the configured {slot.name} model")
 
-    # -- installing compensators --------------------------------------------------------------
-    @property
-    def runner(self) -> Any:
-        """The translation's runner."""
-        return self.slots[Axis.TRANSLATION].runner
-
-    @property
-    def active_stored(self) -> str:
-        return self.slots[Axis.TRANSLATION].active_stored
-
-    @property
-    def active_id(self) -> str:
-        """The translation's active model."""
-        return self.slots[Axis.TRANSLATION].active_id
-
+    # -- the axes' slots -----------------------------------------------------------------------
     def _slot(self, axis: Axis) -> AxisSlot:
         slot = self.slots.get(axis)
         if slot is None:
