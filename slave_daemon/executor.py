@@ -190,7 +190,7 @@ class StepExecutor:
 
     @property
     def model_id(self) -> str:
-        """The translation compensator's model (rotation is never compensated)."""
+        """The translation compensator's model (HelloAck's; each axis's is in `status()`)."""
         return self.axes[Axis.TRANSLATION].compensator.model_id
 
     def new_master_session(self) -> None:

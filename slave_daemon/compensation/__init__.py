@@ -28,12 +28,15 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
+import structlog
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from protocol.messages import Axis
 
 if TYPE_CHECKING:
     from firmware_shims.world.plant import PlantSpec
+
+log = structlog.get_logger("slave.compensation")
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,9 +182,16 @@ def _plant_compensator(config: CompensationConfig, axis: Axis) -> Compensator:
     except ValueError as exc:
         raise ValueError(f"rotation compensation plant file: {exc}") from exc
     comp = build(config, plant=stored.axis("rotation"))
+    section_id = comp.predictor.model_id
     comp.predictor.model_id = plant_id(stored)
     comp.model_id = "+".join(
         p for p in (comp.predictor.model_id, "fb" if comp.feedback else "") if p
+    )
+    log.info(
+        "rotation_compensator",
+        model_id=comp.model_id,
+        section_id=section_id,  # the id `compensator` logged: the section as a plant alone
+        max_correction_deg=config.max_correction_mm,
     )
     return comp
 
