@@ -303,6 +303,11 @@ def test_a_running_slave_swaps_the_rotation_model_and_rolls_it_back(tmp_path: Pa
     strokes = _strokes(11, 1, 20)[0]
     with stopping(slave):
         identity_deg, _ = _twists(port, list(strokes.steps_mm), list(strokes.v_mm_s))
+        # the uncompensated belt is judged in degrees by the rotation's watch
+        text = rcs("status", "--port", str(port)).stdout
+        assert "WARNING      the rotation model does not fit this robot" in text, text
+        assert "deg (limit 0.19 deg)" in text and "`rcs calibrate --axis rotation`" in text
+        assert "WARNING      the model" not in text  # the translation has not moved
         up = _model(sock, "upload", str(BELT), "--axis", "rotation")
         assert up["stored"], up
         rid = _artefact(BELT, "rotation")[1]
@@ -313,6 +318,8 @@ def test_a_running_slave_swaps_the_rotation_model_and_rolls_it_back(tmp_path: Pa
         status = json.loads(rcs("status", "--port", str(port), "--json").stdout)
         assert status["extra"]["compensation"]["rotation"]["active"] == rid
         assert status["extra"]["compensation"]["active"] == SHIPPED
+        text = rcs("status", "--port", str(port)).stdout
+        assert f"model        {SHIPPED}   rotation {rid}\n" in text, text
         back = _model(sock, "rollback", "--axis", "rotation")
         assert back["ok"] and back["active_model_id"] == ""
         listing = _model(sock, "list")

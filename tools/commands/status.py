@@ -103,24 +103,30 @@ def _value(v: object) -> str:
 def status_lines(status: Status, extra: dict) -> list[str]:
     """The status as a technician reads it: words, units, no raw JSON."""
     force = "no data" if status.force_n is None else f"{status.force_n:.3f} N"
+    compensation = extra.get("compensation") or {}
+    rotation = compensation.get("rotation") or {}  # the rotation's compensator, if reported
     lines = [
         f"state        {status.state}   master connected: {_yes(status.master_connected)}",
         f"translation  {status.translation_mm:.4f} mm   rotation {status.rotation_deg:.3f} deg",
         f"clamp        {'closed' if status.clamp_closed else 'OPEN'}   force {force}",
-        f"model        {status.model_id or '(none)'}",
+        f"model        {status.model_id or '(none)'}"
+        + (f"   rotation {rotation.get('active') or '(none)'}" if rotation else ""),
         f"steps        done {status.steps_done}  rejected {status.steps_rejected}  "
         f"fault {status.steps_fault}  replayed {status.steps_replayed}",
         f"link         frames rejected {status.frames_rejected}  deadman trips "
         f"{status.deadman_trips}  uptime {status.uptime_s:.0f} s",
     ]
-    watch = (extra.get("compensation") or {}).get("watch") or {}
-    if watch.get("state") == "no_fit":  # the slave's compensation watch
-        lines.append(
-            f"WARNING      the model does not fit this robot: measured − predicted "
-            f"{watch['mean_residual_mm']} mm (limit {watch['threshold_mm']} mm), "
-            f"{watch['bounded_fraction']:.0%} of steps at the correction bound; run "
-            "`rcs calibrate`"
-        )
+    for axis, u, watch, calibrate in (  # the slave's compensation watch of each axis
+        ("", "mm", compensation.get("watch") or {}, "rcs calibrate"),
+        ("rotation ", "deg", rotation.get("watch") or {}, "rcs calibrate --axis rotation"),
+    ):
+        if watch.get("state") == "no_fit":
+            lines.append(
+                f"WARNING      the {axis}model does not fit this robot: measured − predicted "
+                f"{watch[f'mean_residual_{u}']} {u} (limit {watch[f'threshold_{u}']} {u}), "
+                f"{watch['bounded_fraction']:.0%} of steps at the correction bound; run "
+                f"`{calibrate}`"
+            )
     if status.state == "fault":
         lines += [
             f"FAULT        {status.fault_reason.name} alarm {status.alarm_code:#x}: "
