@@ -1,9 +1,11 @@
 """What the slave reports: `Status` for monitors (`rcs status`, `rcs watch`), with the link's
-counters and each drive's report packed into its `extra_json`, and the `HelloAck` a peer gets
-at admission (positions, limits, the link timeout — the one deadman both ends use)."""
+counters, each drive's report and each axis's following error packed into its `extra_json`,
+and the `HelloAck` a peer gets at admission (positions, limits, the link timeout — the one
+deadman both ends use)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -77,7 +79,8 @@ class StatusReport:
                 **vars(self.stats),
                 "queued_seq": self.ledger.queued[0] if self.ledger.queued else None,
             },
-            "drives": {a.name.lower(): r.drive.status() for a, r in ex.axes.items()},
+            "drives": {a.name.lower(): _rounded(r.drive.status()) for a, r in ex.axes.items()},
+            "motion": _motion(ex),
             **self.extra(),
         }
         return Status(
@@ -122,3 +125,24 @@ class StatusReport:
             model_id=self.executor.model_id,
             window=window,
         )
+
+
+def _motion(ex: StepExecutor) -> dict[str, Any]:
+    """Each axis's following error (measured − the slave's commanded position; None before the
+    first measurement) and the combined steps done: what `rcs watch` shows per axis. Compact:
+    the Status frame's extra is bounded."""
+    out: dict[str, Any] = {}
+    for axis, unit in ((Axis.TRANSLATION, "mm"), (Axis.ROTATION, "deg")):
+        runner = ex.axes.get(axis)
+        if runner is not None:
+            error = runner.position_mu - runner.target_mu
+            out[f"following_error_{unit}"] = round(error, 4) if math.isfinite(error) else None
+    out["combined_done"] = ex.combined_done
+    return out
+
+
+def _rounded(value: Any) -> Any:
+    """A drive's report with its floats to 4 decimals (the frame's room is for the sections)."""
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    return round(value, 4) if isinstance(value, float) else value

@@ -1,6 +1,9 @@
-"""`rcs jog translation DISTANCE`, `rcs home AXIS`, `rcs zero AXIS [--at MM]`: move the slave's
-carriage by hand and find or set its reference, through the running slave daemon. A jog is a
-master's step (its soft limits, speed limits, deadman and clamp interlock apply); home and zero
+"""`rcs jog AXIS DISTANCE`, `rcs home AXIS`, `rcs zero AXIS [--at MM|DEG]`: move the slave's
+carriage (translation, mm) or the tool's pulley (rotation, degrees) by hand and find or set
+their reference, through the running slave daemon. A jog is a master's steps (the axis's soft
+limits, step and speed limits, the deadman; the clamp interlock on translation only: rotating
+the tool does not let it slip; a rotation jog past a soft limit stops at the last step inside
+it and says where). Home and zero
 are admin requests (the local admin socket or an admin certificate) that the slave refuses while
 a master is in control (they wait up to 5 s for the session of a master that just left to
 lapse). Home is a move too: refused with the tool clamp open, and when the home
@@ -16,6 +19,15 @@ import math
 import sys
 import time
 
+from protocol.messages import (
+    AckReason,
+    AckStatus,
+    Axis,
+    HeartbeatAck,
+    Step,
+    StepAck,
+    StepMode,
+)
 from tools.client import (
     AdminLink,
     ClientError,
@@ -26,6 +38,16 @@ from tools.client import (
 from tools.commands import add_json_options, emit_json
 
 JOG_SPEED_MM_S = 5.0
+JOG_SPEED_DEG_S = 30.0
+#: a rotation jog's largest step, deg (half the rotation's default max_step): a slave that
+#: allows less refuses it as too large, unexecuted, and the jog halves its steps
+ROTATION_STEP_DEG = 45.0
+ROTATION_STEP_MIN_DEG = 0.5
+#: a rotation jog ends within this of its goal: one of the AZ's 0.36° motor steps (the
+#: rotation's default gearing), a little more
+ROTATION_TOL_DEG = 0.4
+#: a rotation jog's steps at most (a jog across the default ±3600° is 160 steps of 45°)
+ROTATION_STEPS_MAX = 2000
 #: the slave refuses to re-reference a drive while a master's session may still resume (for a
 #: link timeout after that master left, e.g. right after `rcs jog`): home and zero wait it out
 SESSION_LIVE = "a master session is live"
@@ -52,9 +74,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="move the slave's carriage by hand, through the slave daemon",
         description=__doc__,
     )
-    p.add_argument("axis", choices=["translation"], help="the axis to move")
-    p.add_argument("distance_mm", type=finite_float, help="signed distance, mm (+ inserts)")
-    p.add_argument("--speed-mm-s", type=finite_float, default=JOG_SPEED_MM_S, help="jog speed")
+    p.add_argument("axis", choices=["translation", "rotation"], help="the axis to move")
+    p.add_argument(
+        "distance",
+        type=finite_float,
+        help="signed distance: mm for translation (+ inserts), degrees for rotation",
+    )
+    p.add_argument(
+        "--speed-mm-s", type=finite_float, default=JOG_SPEED_MM_S, help="translation jog speed"
+    )
+    p.add_argument(
+        "--speed-deg-s", type=finite_float, default=JOG_SPEED_DEG_S, help="rotation jog speed"
+    )
     add_target_options(p)
     add_json_options(p, "where the carriage went")
     p.set_defaults(func=run)
@@ -87,7 +118,7 @@ async def _jog(args: argparse.Namespace) -> dict[str, float]:
         hello = master.hello
         assert hello is not None
         start = master.position_mm
-        target = start + args.distance_mm
+        target = start + args.distance
         lo, hi = hello.translation_min_mm, hello.translation_max_mm
         if not lo <= target <= hi:
             raise ClientError(
@@ -103,15 +134,80 @@ async def _jog(args: argparse.Namespace) -> dict[str, float]:
         }
 
 
+async def _rotation_step(master: ScriptedMaster, delta_deg: float, v_deg_s: float) -> StepAck:
+    """One rotation step from the slave's commanded rotation (ScriptedMaster.step is the
+    translation's); the master's view of the rotation follows the ack."""
+    target_deg = master.rotation_commanded_deg + delta_deg
+    step = Step(
+        axis=Axis.ROTATION,
+        mode=StepMode.VARYING,
+        delta_mu=delta_deg,
+        target_mu=target_deg,
+        master_v_mu_s=math.copysign(v_deg_s, delta_deg),
+        master_mu=target_deg,
+    )
+    master.send_bytes(master.session.send_action(step))
+    while True:
+        msg = await master.receive((StepAck, HeartbeatAck), 60.0)
+        if isinstance(msg, StepAck):
+            master.rotation_deg = msg.slave_after_mu
+            if msg.status is AckStatus.DONE:
+                master.rotation_commanded_deg += msg.cmd_delta_mu
+            return msg
+
+
+async def _jog_rotation(args: argparse.Namespace) -> dict[str, float]:
+    """Steps towards the goal from where the slave measures the rotation, each at most
+    `ROTATION_STEP_DEG`, until within `ROTATION_TOL_DEG`, past it (never back: the belt's play
+    would make a reversal overshoot) or a step gets no nearer. The slave checks each step
+    against the rotation's limits; a refused step ends the jog where the rotation is, and says
+    so."""
+    async with ScriptedMaster(args_target(args)) as master:
+        start = master.rotation_deg
+        target = start + args.distance
+        step_deg = ROTATION_STEP_DEG
+        sign = math.copysign(1.0, args.distance)
+        for n in range(ROTATION_STEPS_MAX):
+            err = target - master.rotation_deg
+            if n and (abs(err) <= ROTATION_TOL_DEG or err * sign < 0):
+                break  # there, or past it: a correction back would only take up the play
+            ack = await _rotation_step(master, sign * min(step_deg, abs(err)), args.speed_deg_s)
+            if ack.status is AckStatus.DONE:
+                if abs(target - master.rotation_deg) > abs(err) - ROTATION_TOL_DEG / 4:
+                    break  # a step that got no nearer (stiction, the belt's play)
+                continue
+            if ack.reason is AckReason.STEP_TOO_LARGE and step_deg / 2 >= ROTATION_STEP_MIN_DEG:
+                step_deg /= 2
+                continue
+            moved = (
+                "nothing moved"
+                if abs(master.rotation_deg - start) <= ROTATION_TOL_DEG
+                else f"stopped at {master.rotation_deg:.3f} deg (from {start:.3f} deg)"
+            )
+            hint = " (lower --speed-deg-s)" if ack.reason is AckReason.SPEED_OUT_OF_RANGE else ""
+            raise ClientError(
+                f"the slave refused a rotation step: {ack.reason.name} {ack.detail}{hint}; {moved}"
+            )
+        return {
+            "from_deg": start,
+            "to_deg": master.rotation_deg,
+            "target_deg": target,
+            "speed_deg_s": args.speed_deg_s,
+        }
+
+
 def run(args: argparse.Namespace) -> int:
-    if not math.isfinite(args.distance_mm) or args.distance_mm == 0:
-        print("rcs jog: DISTANCE must be a non-zero number of mm", file=sys.stderr)
+    rotation = args.axis == "rotation"
+    unit = "deg" if rotation else "mm"
+    if not math.isfinite(args.distance) or args.distance == 0:
+        print(f"rcs jog: DISTANCE must be a non-zero number of {unit}", file=sys.stderr)
         return 2
-    if not args.speed_mm_s > 0:
-        print("rcs jog: --speed-mm-s must be above 0", file=sys.stderr)
+    speed_option = "--speed-deg-s" if rotation else "--speed-mm-s"
+    if not (args.speed_deg_s if rotation else args.speed_mm_s) > 0:
+        print(f"rcs jog: {speed_option} must be above 0", file=sys.stderr)
         return 2
     try:
-        moved = asyncio.run(_jog(args))
+        moved = asyncio.run(_jog_rotation(args) if rotation else _jog(args))
     except ClientError as exc:
         why = str(exc)
         if "BUSY" in why:
@@ -120,14 +216,15 @@ def run(args: argparse.Namespace) -> int:
         return 1
     if not emit_json(args, moved, "rcs jog"):
         print(
-            f"jogged translation {args.distance_mm:+.3f} mm at {moved['speed_mm_s']:g} mm/s: "
-            f"{moved['from_mm']:.3f} → {moved['to_mm']:.3f} mm (measured by the slave)"
+            f"jogged {args.axis} {args.distance:+.3f} {unit} at {moved[f'speed_{unit}_s']:g} "
+            f"{unit}/s: {moved[f'from_{unit}']:.3f} → {moved[f'to_{unit}']:.3f} {unit} "
+            "(measured by the slave)"
         )
     return 0
 
 
 async def _reference(args: argparse.Namespace) -> tuple[bool, str, float, float]:
-    from protocol.messages import Axis, DriveAction
+    from protocol.messages import DriveAction
 
     action = DriveAction.ZERO
     if args.command == "home":

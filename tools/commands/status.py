@@ -10,6 +10,7 @@ import sys
 from protocol.messages import Message, Reset, ResetAck, Role, Status, StatusRequest, Stop
 from tools.client import ClientError, MonitorClient, add_target_options, args_target, call, role_for
 from tools.commands import add_json_options, emit_json
+from tools.watch.compensation import axis_compensation
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -103,30 +104,23 @@ def _value(v: object) -> str:
 def status_lines(status: Status, extra: dict) -> list[str]:
     """The status as a technician reads it: words, units, no raw JSON."""
     force = "no data" if status.force_n is None else f"{status.force_n:.3f} N"
-    compensation = extra.get("compensation") or {}
-    rotation = compensation.get("rotation") or {}  # the rotation's compensator, if reported
+    axes = axis_compensation(extra, status.model_id)
+    motion = extra.get("motion") or {}
+    combined = f" ({motion['combined_done']} combined)" if "combined_done" in motion else ""
     lines = [
         f"state        {status.state}   master connected: {_yes(status.master_connected)}",
         f"translation  {status.translation_mm:.4f} mm   rotation {status.rotation_deg:.3f} deg",
         f"clamp        {'closed' if status.clamp_closed else 'OPEN'}   force {force}",
         f"model        {status.model_id or '(none)'}"
-        + (f"   rotation {rotation.get('active') or '(none)'}" if rotation else ""),
-        f"steps        done {status.steps_done}  rejected {status.steps_rejected}  "
+        + "".join(f"   {a.axis} {a.active or '(none)'}" for a in axes[1:]),
+        f"steps        done {status.steps_done}{combined}  rejected {status.steps_rejected}  "
         f"fault {status.steps_fault}  replayed {status.steps_replayed}",
+        f"following    translation {_mm(motion.get('following_error_mm'), digits=4)}   rotation "
+        f"{_mm(motion.get('following_error_deg'), 'deg')}   (measured − commanded)",
         f"link         frames rejected {status.frames_rejected}  deadman trips "
         f"{status.deadman_trips}  uptime {status.uptime_s:.0f} s",
     ]
-    for axis, u, watch, calibrate in (  # the slave's compensation watch of each axis
-        ("", "mm", compensation.get("watch") or {}, "rcs calibrate"),
-        ("rotation ", "deg", rotation.get("watch") or {}, "rcs calibrate --axis rotation"),
-    ):
-        if watch.get("state") == "no_fit":
-            lines.append(
-                f"WARNING      the {axis}model does not fit this robot: measured − predicted "
-                f"{watch[f'mean_residual_{u}']} {u} (limit {watch[f'threshold_{u}']} {u}), "
-                f"{watch['bounded_fraction']:.0%} of steps at the correction bound; run "
-                f"`{calibrate}`"
-            )
+    lines += [f"WARNING      {a.no_fit()}" for a in axes if a.no_fit()]
     if status.state == "fault":
         lines += [
             f"FAULT        {status.fault_reason.name} alarm {status.alarm_code:#x}: "
@@ -134,6 +128,8 @@ def status_lines(status: Status, extra: dict) -> list[str]:
             "             check the robot, then: rcs reset",
         ]
     for section, values in extra.items():
+        if section == "motion":  # on the steps and following lines above
+            continue
         if (
             isinstance(values, dict)
             and values

@@ -1,5 +1,7 @@
-"""`rcs watch`: a live terminal view of both daemons (positions, the last steps and their
-errors, round trip, tracking lag, force, clamp, clutch, battery, faults with hints, link state),
+"""`rcs watch`: a live terminal view of both daemons (both axes' positions and following
+errors, each axis's model and its compensation warning, the last steps and their errors,
+combined-step counts, round trip, tracking lag, force, clamp, clutch, battery, faults with
+hints, link state),
 redrawn in place. Plain terminal output (works over SSH, no mouse); `q` or Ctrl-C quits. Each
 daemon is polled over one persistent monitor connection, far below the slave's status rate
 limit; a daemon that does not answer gets a red line and is retried."""

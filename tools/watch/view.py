@@ -15,6 +15,7 @@ from rich.table import Table
 from rich.text import Text
 
 from protocol.messages import Status
+from tools.watch.compensation import axis_compensation
 
 
 @dataclass
@@ -73,6 +74,12 @@ def positions(slave: Seen, master: Seen) -> Table:
         table.add_row("master hand", "unreachable" if master.error else "...", "")
     if s is not None and not slave.error:
         table.add_row("slave", _f(s.translation_mm, "mm", 4), _f(s.rotation_deg, "deg"))
+        motion = slave.extra.get("motion") or {}
+        table.add_row(
+            "following error",
+            _f(motion.get("following_error_mm"), "mm", 4),
+            _f(motion.get("following_error_deg"), "deg"),
+        )
     else:
         table.add_row("slave", "unreachable" if slave.error else "...", "")
     if m is not None and s is not None and not (master.error or slave.error):
@@ -99,9 +106,10 @@ def slave_panel(seen: Seen) -> RenderableType:
     clamp = "closed" if s.clamp_closed else "OPEN"
     force = "no data" if s.force_n is None else f"{s.force_n:.3f} N"
     table.add_row("clamp / force", f"{clamp}   force {force}")
+    combined = (seen.extra.get("motion") or {}).get("combined_done", "-")
     table.add_row(
         "steps",
-        f"done {s.steps_done}  rejected {s.steps_rejected}  fault "
+        f"done {s.steps_done} ({combined} combined)  rejected {s.steps_rejected}  fault "
         f"{s.steps_fault}  replayed {s.steps_replayed}",
     )
     link = seen.extra.get("link") or {}
@@ -111,19 +119,17 @@ def slave_panel(seen: Seen) -> RenderableType:
         f"{s.deadman_trips}  monitors throttled "
         f"{link.get('status_throttled', '-')}",
     )
-    table.add_row("model", s.model_id or "(none)")
+    axes = axis_compensation(seen.extra, s.model_id)
+    table.add_row("model", "   ".join(f"{a.axis} {a.active or '(none)'}" for a in axes))
     if s.state == "fault":
         table.add_row(
             Text("FAULT", style="bold red"),
             Text(f"{s.fault_reason.name} alarm {s.alarm_code:#x}: {s.fault_detail}", style="red"),
         )
         table.add_row("hint", "check the robot, then: rcs reset")
-    watch = (seen.extra.get("compensation") or {}).get("watch") or {}
-    if watch.get("state") == "no_fit":
-        table.add_row(
-            Text("WARNING", style="yellow"),
-            "the model does not fit this robot: run `rcs calibrate`",
-        )
+    for a in axes:
+        if a.no_fit():
+            table.add_row(Text("WARNING", style="yellow"), Text(a.no_fit(), style="yellow"))
     return table
 
 
