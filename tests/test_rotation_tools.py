@@ -89,7 +89,8 @@ def test_zero_home_and_watch_the_rotation(tmp_path: Path) -> None:
     """`rcs zero rotation --at` makes the pulley's present angle the reference, a rotation jog
     turns away from it and `rcs home rotation` brings it back, the carriage untouched; `rcs
     watch --once` names the rotation's model (the example belt's plant inverted, on an ideal
-    robot: it over-corrects a little) beside the translation's, with both axes' following errors and the combined-step count."""
+    robot: it over-corrects a little) beside the translation's, with both axes' following
+    errors and the combined-step count."""
     sock = tmp_path / "slave.sock"
     with Harness(tmp_path) as h:
         _, port = h.slave(
@@ -120,9 +121,7 @@ def test_zero_home_and_watch_the_rotation(tmp_path: Path) -> None:
         assert rotation_model.startswith("plant-"), rotation_model
         assert first["extra"]["motion"]["combined_done"] == 0
         # no master running: --once draws the frame all the same and exits 1
-        out = rcs(
-            "watch", "--once", "--slave-port", str(port), "--master-port", "9", COLUMNS="200"
-        )
+        out = rcs("watch", "--once", "--slave-port", str(port), "--master-port", "9", COLUMNS="200")
         assert out.returncode == 1, out.stderr
         assert f"translation {first['model_id']}   rotation {rotation_model}" in out.stdout
         assert "following error" in out.stdout and "(0 combined)" in out.stdout
