@@ -41,7 +41,11 @@ def set_clamp(port: int, closed: bool) -> None:
 
 def test_jog_rotation_moves_the_rotation_only_within_its_limits(tmp_path: Path) -> None:
     with Harness(tmp_path) as h:
-        _, port = h.slave(_slave_sets("rotation.max_deg=100.0", time_scale=20.0))
+        # a slave allowing rotation steps of 20° at most: the jog's 45° are refused unexecuted
+        # and halved until they pass (11.25°)
+        _, port = h.slave(
+            _slave_sets("rotation.max_deg=100.0", "rotation.max_step_deg=20.0", time_scale=20.0)
+        )
         p = str(port)
         before = status(port)
         out = rcs("jog", "rotation", "60", "--port", p)
@@ -51,7 +55,9 @@ def test_jog_rotation_moves_the_rotation_only_within_its_limits(tmp_path: Path) 
         assert after["translation_mm"] == before["translation_mm"]  # the carriage stayed
         assert out.stdout.startswith("jogged rotation +60.000 deg at 30 deg/s: ")
         assert f"→ {after['rotation_deg']:.3f} deg" in out.stdout
-        # several steps (45° at most each), back past the start
+        assert after["steps_rejected"] - before["steps_rejected"] == 2  # 45°, then 22.5°
+        assert after["steps_done"] - before["steps_done"] >= 6  # 60° in steps of 11.25°
+        # several steps, back past the start
         out = rcs("jog", "rotation", "-130", "--speed-deg-s", "90", "--port", p, "--json")
         assert out.returncode == 0, out.stderr
         moved = json.loads(out.stdout)
@@ -64,8 +70,8 @@ def test_jog_rotation_moves_the_rotation_only_within_its_limits(tmp_path: Path) 
         assert "outside [-3600.0, 100.0]" in out.stderr and one_line(out.stderr)
         at = status(port)["rotation_deg"]
         assert f"stopped at {at:.3f} deg (from {moved['to_deg']:.3f} deg)" in out.stderr
-        assert 100.0 - 45.0 < at <= 100.0
-        out = rcs("jog", "rotation", "46", "--port", p)  # its first step already past it
+        assert 100.0 - 11.25 < at <= 100.0
+        out = rcs("jog", "rotation", "13", "--port", p)  # its first step already past it
         assert out.returncode == 1 and "nothing moved" in out.stderr and one_line(out.stderr)
         assert status(port)["rotation_deg"] == at
         # above the rotation's speed limit (360°/s): refused, nothing moved, the option named
@@ -78,9 +84,9 @@ def test_jog_rotation_moves_the_rotation_only_within_its_limits(tmp_path: Path) 
         assert status(port)["clamp_closed"] is False
         out = rcs("jog", "translation", "1", "--port", p)
         assert out.returncode == 1 and "CLAMP_OPEN" in out.stderr, out.stderr
-        out = rcs("jog", "rotation", "5", "--port", p)
+        out = rcs("jog", "rotation", "-5", "--port", p)
         assert out.returncode == 0, out.stderr
-        assert status(port)["rotation_deg"] == pytest.approx(at + 5.0, abs=0.7)
+        assert status(port)["rotation_deg"] == pytest.approx(at - 5.0, abs=0.7)
         assert status(port)["translation_mm"] == before["translation_mm"]
         set_clamp(port, closed=True)
 
@@ -119,7 +125,15 @@ def test_zero_home_and_watch_the_rotation(tmp_path: Path) -> None:
         first = json.loads(rcs("status", "--json", "--port", str(port)).stdout)
         rotation_model = first["extra"]["compensation"]["rotation"]["active"]
         assert rotation_model.startswith("plant-"), rotation_model
-        assert first["extra"]["motion"]["combined_done"] == 0
+        motion = first["extra"]["motion"]
+        assert motion["combined_done"] == 0 and set(motion) == {
+            "following_error_mm",
+            "following_error_deg",
+            "combined_done",
+        }
+        text = rcs("status", "--port", str(port)).stdout
+        assert f"rotation {motion['following_error_deg']:.3f} deg   (measured − commanded)" in text
+        assert f"model        {first['model_id']}   rotation {rotation_model}" in text
         # no master running: --once draws the frame all the same and exits 1
         out = rcs("watch", "--once", "--slave-port", str(port), "--master-port", "9", COLUMNS="200")
         assert out.returncode == 1, out.stderr
