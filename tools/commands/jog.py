@@ -3,13 +3,13 @@ carriage (translation, mm) or the tool's pulley (rotation, degrees) by hand and 
 their reference, through the running slave daemon. A jog is a master's steps (the axis's soft
 limits, step and speed limits, the deadman; the clamp interlock on translation only: rotating
 the tool does not let it slip; a rotation jog past a soft limit stops at the last step inside
-it and says where). Home and zero
-are admin requests (the local admin socket or an admin certificate) that the slave refuses while
-a master is in control (they wait up to 5 s for the session of a master that just left to
-lapse). Home is a move too: refused with the tool clamp open, and when the home
-lies outside the soft limits unless `--past-limits` (then it says it left them). With the slave
-stopped, `rcs drive jog|home|zero` talk to the drive directly (docs/slave-hardware.md: what the
-AZD-KD offers for homing and zeroing)."""
+it and says where). Home and zero are admin requests (the local admin socket or an admin
+certificate) that the slave refuses while a master is in control (they wait up to 5 s for the
+session of a master that just left to lapse). Home is a move too: the translation's refused
+with the tool clamp open, and either axis's when the home lies outside the soft limits unless
+`--past-limits` (then it says it left them). With the slave stopped, `rcs drive jog|home|zero`
+talk to the drive directly (docs/slave-hardware.md: what the AZD-KD offers for homing and
+zeroing)."""
 
 from __future__ import annotations
 
@@ -164,29 +164,35 @@ async def _jog_rotation(args: argparse.Namespace) -> dict[str, float]:
     so."""
     async with ScriptedMaster(args_target(args)) as master:
         start = master.rotation_deg
+        if not math.isfinite(start):
+            raise ClientError("the slave has no measured rotation yet (rcs status); nothing moved")
         target = start + args.distance
         step_deg = ROTATION_STEP_DEG
         sign = math.copysign(1.0, args.distance)
+        done_n = 0
         for n in range(ROTATION_STEPS_MAX):
             err = target - master.rotation_deg
             if n and (abs(err) <= ROTATION_TOL_DEG or err * sign < 0):
                 break  # there, or past it: a correction back would only take up the play
             ack = await _rotation_step(master, sign * min(step_deg, abs(err)), args.speed_deg_s)
             if ack.status is AckStatus.DONE:
+                done_n += 1
                 if abs(target - master.rotation_deg) > abs(err) - ROTATION_TOL_DEG / 4:
                     break  # a step that got no nearer (stiction, the belt's play)
                 continue
             if ack.reason is AckReason.STEP_TOO_LARGE and step_deg / 2 >= ROTATION_STEP_MIN_DEG:
                 step_deg /= 2
                 continue
+            refused = ack.status is AckStatus.REJECTED  # else FAULT: the drive may have moved
             moved = (
                 "nothing moved"
-                if abs(master.rotation_deg - start) <= ROTATION_TOL_DEG
+                if refused and not done_n
                 else f"stopped at {master.rotation_deg:.3f} deg (from {start:.3f} deg)"
             )
+            what = "refused" if refused else "faulted on"
             hint = " (lower --speed-deg-s)" if ack.reason is AckReason.SPEED_OUT_OF_RANGE else ""
             raise ClientError(
-                f"the slave refused a rotation step: {ack.reason.name} {ack.detail}{hint}; {moved}"
+                f"the slave {what} a rotation step: {ack.reason.name} {ack.detail}{hint}; {moved}"
             )
         return {
             "from_deg": start,
