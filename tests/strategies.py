@@ -9,8 +9,9 @@ import typing
 
 from hypothesis import strategies as st
 
-from protocol.messages import MESSAGE_TYPES, AckStatus, Axis, HelloAck, Message, Step, StepAck
+from protocol.messages import MESSAGE_TYPES, AckStatus, Axis, Message, Step, StepAck
 from protocol.session import SlaveSession, StepLedger
+from tools.chaos.fuzz import hello_ack
 
 
 def _bounds(metadata: list) -> dict[str, float]:
@@ -60,24 +61,6 @@ def message_strategy(cls: type[Message]) -> st.SearchStrategy[Message]:
 
 
 any_message = st.one_of([message_strategy(cls) for cls in MESSAGE_TYPES.values()])
-
-
-def hello_ack(**kw: object) -> HelloAck:
-    """The slave's answer to a Hello, for session tests (fields overridable by keyword)."""
-    base: dict[str, object] = dict(
-        resumed=False,
-        last_executed_seq=0,
-        translation_mm=15.0,
-        translation_target_mm=15.0,
-        rotation_deg=0.0,
-        rotation_target_deg=0.0,
-        translation_min_mm=15.0,
-        translation_max_mm=135.0,
-        max_step_mm=10.0,
-        max_speed_mm_s=50.0,
-        link_timeout_ms=500,
-    )
-    return HelloAck(**{**base, **kw})  # type: ignore[arg-type]
 
 
 def step(n: int) -> Step:

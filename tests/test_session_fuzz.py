@@ -8,7 +8,7 @@ import random
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from strategies import any_message, hello_ack
+from strategies import any_message
 
 from protocol import (
     ClientSession,
@@ -21,37 +21,10 @@ from protocol import (
     StepLedger,
     encode_frame,
 )
-from protocol.messages import (
-    AckStatus,
-    Clamp,
-    ClampAck,
-    Move,
-    MoveAck,
-    Role,
-    Step,
-    StepAck,
-)
+from protocol.messages import Clamp, Role, Step
+from tools.chaos.fuzz import done_ack, hello_ack
 
 HELLO_ID = 0x1D
-
-
-def _ack(action: Step | Move | Clamp) -> StepAck | MoveAck | ClampAck:
-    if isinstance(action, Clamp):
-        return ClampAck(closed=action.closed, status=AckStatus.DONE)
-    if isinstance(action, Move):
-        parts = {axis: _ack(step) for axis, step in action.parts().items()}
-        return MoveAck.of(
-            {a: ack for a, ack in parts.items() if isinstance(ack, StepAck)},
-            status=AckStatus.DONE,
-        )
-    return StepAck(
-        axis=action.axis,
-        status=AckStatus.DONE,
-        cmd_delta_mu=action.delta_mu,
-        target_mu=action.target_mu,
-        slave_before_mu=0.0,
-        slave_after_mu=0.0,
-    )
 
 
 # mostly well-formed actions with plausible numbers, so that some get through
@@ -106,7 +79,7 @@ def test_no_frame_sequence_escapes_the_table(role: Role, sequence) -> None:
                 assert role is Role.MASTER
                 assert which == "nonce" or hello_ok
                 assert event.seq == last + 1 and ledger.running == (event.seq, event.action)
-                slave.send(_ack(event.action), seq=event.seq)
+                slave.send(done_ack(event.action, at_mu=0.0), seq=event.seq)
                 assert ledger.last_executed_seq == event.seq
             elif isinstance(event, ReplayAck):
                 assert event.seq <= ledger.last_executed_seq

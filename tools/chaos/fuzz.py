@@ -90,8 +90,10 @@ def _rss_kib() -> int:
     return -1
 
 
-def _hello_ack() -> HelloAck:
-    return HelloAck(
+def hello_ack(**kw: Any) -> HelloAck:
+    """The fuzzed slave's answer to a Hello (a 15–135 mm stroke, at its start); any field
+    overridable by keyword, so that session tests answer with the same one."""
+    base: dict[str, Any] = dict(
         resumed=False,
         last_executed_seq=0,
         translation_mm=15.0,
@@ -104,6 +106,7 @@ def _hello_ack() -> HelloAck:
         max_speed_mm_s=50.0,
         link_timeout_ms=500,
     )
+    return HelloAck(**{**base, **kw})
 
 
 def _with_crc(head_and_payload: bytes) -> bytes:
@@ -184,11 +187,13 @@ def _case(rng: random.Random, kind: str, sid: int, nonce: int) -> bytes:
     )
 
 
-def _done(action: Action) -> ActionAck:
+def done_ack(action: Action, at_mu: float = 15.0) -> ActionAck:
+    """The executor's DONE answer to `action` (each step's drive at `at_mu` before and after):
+    what completes the ledger where no drive runs."""
     if isinstance(action, Clamp):
         return ClampAck(closed=action.closed, status=AckStatus.DONE)
     if isinstance(action, Move):
-        parts = {axis: _done(step) for axis, step in action.parts().items()}
+        parts = {axis: done_ack(step, at_mu) for axis, step in action.parts().items()}
         return MoveAck.of(
             {axis: ack for axis, ack in parts.items() if isinstance(ack, StepAck)},
             status=AckStatus.DONE,
@@ -198,8 +203,8 @@ def _done(action: Action) -> ActionAck:
         status=AckStatus.DONE,
         cmd_delta_mu=action.delta_mu,
         target_mu=action.target_mu,
-        slave_before_mu=15.0,
-        slave_after_mu=15.0,
+        slave_before_mu=at_mu,
+        slave_after_mu=at_mu,
     )
 
 
@@ -238,7 +243,7 @@ def fuzz(n_frames: int, seed: int = 0) -> FuzzResult:
                 encode_frame(Hello(role=Role.MASTER, software="fuzz"), session_id=sid)
             )
             session.admit()
-            session.send(_hello_ack())
+            session.send(hello_ack())
         except ProtocolError:  # a random id may collide with a retired one: fine
             result.refused += 1
             continue
@@ -260,7 +265,7 @@ def fuzz(n_frames: int, seed: int = 0) -> FuzzResult:
                             if isinstance(step, Step) and (why := _bad_value(step)):
                                 result.bad_executed.append(f"{kind}: {why}")
                         # the executor's answer completes the ledger, as the server's does
-                        session.send(_done(action), seq=ev.seq)
+                        session.send(done_ack(action), seq=ev.seq)
                 pending = b""
         except ProtocolError:
             result.refused += 1
