@@ -3,11 +3,11 @@ object it configures."""
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from firmware_shims.daemon.config import LinkConfig, with_axis_defaults
+from firmware_shims.daemon.config import AxisSections, LinkConfig
 from firmware_shims.motion.config import ProfileMotionConfig
 from firmware_shims.registry import MOTION, BackendConfig
 from master_daemon.segmenter import SegmenterConfig, rotation_segmenter, translation_segmenter
@@ -26,7 +26,7 @@ class ReconnectConfig(BaseModel):
     give_up_after_s: float | None = None
 
 
-class MasterConfig(BaseModel):
+class MasterConfig(AxisSections):
     model_config = ConfigDict(extra="forbid")
     link: LinkConfig = LinkConfig()
     reconnect: ReconnectConfig = ReconnectConfig()
@@ -44,16 +44,8 @@ class MasterConfig(BaseModel):
     combined_steps: bool = True
     log_format: Literal["json", "console"] = "json"
     log_level: str = "info"
-
-    @model_validator(mode="before")
-    @classmethod
-    def _axis_defaults(cls, data: Any) -> Any:
-        """A partial `[translation]`/`[rotation]` section keeps its axis' other defaults."""
-        return with_axis_defaults(
-            data,
-            SegmenterConfig,
-            {"translation": translation_segmenter, "rotation": rotation_segmenter},
-        )
+    AXIS_MODEL = SegmenterConfig
+    AXIS_DEFAULTS = (translation_segmenter, rotation_segmenter)
 
     @model_validator(mode="after")
     def _paper_steps(self) -> MasterConfig:

@@ -3,11 +3,11 @@ object it configures; this file composes them."""
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from firmware_shims.daemon.config import LinkConfig, machine_units, with_axis_defaults
+from firmware_shims.daemon.config import AxisSections, LinkConfig, machine_units
 from firmware_shims.registry import (
     CLAMP,
     DRIVE,
@@ -88,7 +88,7 @@ def rotation_limits() -> AxisLimitsConfig:
     )
 
 
-class SlaveConfig(BaseModel):
+class SlaveConfig(AxisSections):
     model_config = ConfigDict(extra="forbid")
     link: LinkConfig = LinkConfig()
     time_scale: float = Field(default=1.0, gt=0.0, le=1000.0)  # simulated backends only
@@ -105,13 +105,8 @@ class SlaveConfig(BaseModel):
     max_monitors: int = Field(default=4, ge=0, le=32)
     log_format: Literal["json", "console"] = "json"
     log_level: str = "info"
-
-    @model_validator(mode="before")
-    @classmethod
-    def _axis_defaults(cls, data: Any) -> Any:
-        return with_axis_defaults(
-            data, AxisLimitsConfig, {"translation": translation_limits, "rotation": rotation_limits}
-        )
+    AXIS_MODEL = AxisLimitsConfig
+    AXIS_DEFAULTS = (translation_limits, rotation_limits)
 
     @model_validator(mode="after")
     def _nothing_simulated_that_guards_real_drives(self) -> SlaveConfig:

@@ -8,9 +8,9 @@ import os
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
-from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from protocol.timers import MAX_LINK_TIMEOUT_S
 
@@ -162,6 +162,22 @@ def with_axis_defaults(
         if axis in data:
             data[axis] = over_axis_defaults(model, make(), data[axis])
     return data
+
+
+class AxisSections(BaseModel):
+    """A daemon's configuration with per-axis sections (`translation`, `rotation`) of
+    `AXIS_MODEL`: a partial section keeps its axis' other defaults (`AXIS_DEFAULTS`, the
+    translation's and the rotation's)."""
+
+    AXIS_MODEL: ClassVar[type[BaseModel]]
+    AXIS_DEFAULTS: ClassVar[tuple[Callable[[], BaseModel], Callable[[], BaseModel]]]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _axis_defaults(cls, data: Any) -> Any:
+        translation, rotation = cls.AXIS_DEFAULTS
+        defaults = {"translation": translation, "rotation": rotation}
+        return with_axis_defaults(data, cls.AXIS_MODEL, defaults)
 
 
 def over_axis_defaults(model: type[BaseModel], defaults: BaseModel, section: Any) -> Any:
