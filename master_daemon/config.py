@@ -28,6 +28,8 @@ class ReconnectConfig(BaseModel):
 
 class MasterConfig(AxisSections):
     model_config = ConfigDict(extra="forbid")
+    AXIS_MODEL = SegmenterConfig
+    AXIS_DEFAULTS = (translation_segmenter, rotation_segmenter)
     link: LinkConfig = LinkConfig()
     reconnect: ReconnectConfig = ReconnectConfig()
     time_scale: float = Field(default=1.0, gt=0.0, le=1000.0)  # simulated backends only
@@ -44,8 +46,6 @@ class MasterConfig(AxisSections):
     combined_steps: bool = True
     log_format: Literal["json", "console"] = "json"
     log_level: str = "info"
-    AXIS_MODEL = SegmenterConfig
-    AXIS_DEFAULTS = (translation_segmenter, rotation_segmenter)
 
     @model_validator(mode="after")
     def _paper_steps(self) -> MasterConfig:

@@ -90,6 +90,8 @@ def rotation_limits() -> AxisLimitsConfig:
 
 class SlaveConfig(AxisSections):
     model_config = ConfigDict(extra="forbid")
+    AXIS_MODEL = AxisLimitsConfig
+    AXIS_DEFAULTS = (translation_limits, rotation_limits)
     link: LinkConfig = LinkConfig()
     time_scale: float = Field(default=1.0, gt=0.0, le=1000.0)  # simulated backends only
     translation: AxisLimitsConfig = Field(default_factory=translation_limits)
@@ -105,8 +107,6 @@ class SlaveConfig(AxisSections):
     max_monitors: int = Field(default=4, ge=0, le=32)
     log_format: Literal["json", "console"] = "json"
     log_level: str = "info"
-    AXIS_MODEL = AxisLimitsConfig
-    AXIS_DEFAULTS = (translation_limits, rotation_limits)
 
     @model_validator(mode="after")
     def _nothing_simulated_that_guards_real_drives(self) -> SlaveConfig:
