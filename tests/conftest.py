@@ -11,6 +11,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 # a configured Pi); tests that check the default path set RCS_CONFIG_DIR themselves
 os.environ["RCS_CONFIG_DIR"] = ""
 
+import asyncio  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
 
 import pytest  # noqa: E402
@@ -18,6 +19,7 @@ from hypothesis import HealthCheck, settings  # noqa: E402
 
 from firmware_shims.daemon.clock import Clock  # noqa: E402
 from firmware_shims.daemon.logs import configure_logging  # noqa: E402
+from firmware_shims.motion import KnobSample, MotionSource  # noqa: E402
 
 settings.register_profile(
     "ci",
@@ -63,3 +65,20 @@ class ManualClock(Clock):
 
     def now(self) -> float:
         return self.t
+
+
+def drain(source: MotionSource, clock: ManualClock, dt_s: float = 0.002) -> list[KnobSample]:
+    """Every sample of a scripted motion source until it has finished, the clock moved `dt_s`
+    before each read and the loop given a turn after it (the ADC task runs, as in the daemon)."""
+
+    async def main() -> list[KnobSample]:
+        await source.open()
+        out = []
+        while not source.finished:
+            clock.t += dt_s
+            out.append(await source.read())
+            await asyncio.sleep(0)
+        await source.close()
+        return out
+
+    return asyncio.run(main())

@@ -6,7 +6,7 @@ from __future__ import annotations
 import asyncio
 
 import numpy as np
-from conftest import ManualClock
+from conftest import ManualClock, drain
 
 from firmware_shims.adc.pcf8591 import AnalogMonitor, Pcf8591
 from firmware_shims.adc.sim import SimI2cBus, SimPcf8591
@@ -248,17 +248,7 @@ def test_sim_hardware_handle_follows_the_operator_through_the_clutch() -> None:
     handle, sims = build_sim_handle(cfg, clock)
     assert sims.script.clutch  # 150 mm on a 120 mm handle needs a re-grip
 
-    async def main() -> list:
-        await handle.open()
-        out = []
-        while not handle.finished:
-            clock.t += 0.002
-            out.append(await handle.read())
-            await asyncio.sleep(0)  # let the ADC task run, as the daemon's loop does
-        await handle.close()
-        return out
-
-    samples = asyncio.run(main())
+    samples = drain(handle, clock)
     x = np.array([s.translation_mm for s in samples])
     assert abs((x[-1] - x[0]) - sims.script.effective_travel_mm) <= 2 / CPM
     assert np.max(np.abs(np.diff(x))) < 1.0  # no jump at the clutch

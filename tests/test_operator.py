@@ -3,11 +3,9 @@ reversals), clutch re-grips when the handle runs out, and the no-hardware motion
 
 from __future__ import annotations
 
-import asyncio
-
 import numpy as np
 import pytest
-from conftest import ManualClock
+from conftest import ManualClock, drain
 
 from firmware_shims.motion.config import OperatorMotionConfig, OperatorParams
 from firmware_shims.motion.sim import OperatorMotionSource
@@ -67,15 +65,7 @@ def test_motion_source_applies_the_clutch() -> None:
     )
     assert isinstance(src, OperatorMotionSource)
 
-    async def main() -> list:
-        await src.open()
-        out = []
-        while not src.finished:
-            clock.t += 0.002
-            out.append(await src.read())
-        return out
-
-    samples = asyncio.run(main())
+    samples = drain(src, clock)
     x = np.array([s.translation_mm for s in samples])
     assert x[-1] - x[0] == pytest.approx(200.0, abs=1e-6)
     assert np.max(np.abs(np.diff(x))) < 0.5
