@@ -204,6 +204,14 @@ class Step(Message):
 class _AckTimes(Message):
     """What every step's ack ends with: the slave's times, the force, why (in one line)."""
 
+    WIRE_TAIL: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("compensate_ms", "d"),
+        ("move_ms", "d"),
+        ("total_ms", "d"),
+        ("force_n", "o"),
+        ("force_age_ms", "o"),
+        ("detail", "s"),
+    )
     compensate_ms: DurationMs = 0.0
     move_ms: DurationMs = 0.0
     total_ms: DurationMs = 0.0
@@ -226,12 +234,7 @@ class StepAck(_AckTimes):
         ("target_mu", "d"),
         ("slave_before_mu", "d"),
         ("slave_after_mu", "d"),
-        ("compensate_ms", "d"),
-        ("move_ms", "d"),
-        ("total_ms", "d"),
-        ("force_n", "o"),
-        ("force_age_ms", "o"),
-        ("detail", "s"),
+        *_AckTimes.WIRE_TAIL,
     )
     axis: Axis
     status: AckStatus
@@ -358,12 +361,7 @@ class MoveAck(_AckTimes):
         ("alarm_code", "H"),
         *((_part_names(Axis.TRANSLATION)[n], c) for n, c in _PART_WIRE),
         *((_part_names(Axis.ROTATION)[n], c) for n, c in _PART_WIRE),
-        ("compensate_ms", "d"),
-        ("move_ms", "d"),
-        ("total_ms", "d"),
-        ("force_n", "o"),
-        ("force_age_ms", "o"),
-        ("detail", "s"),
+        *_AckTimes.WIRE_TAIL,
     )
     status: AckStatus
     reason: AckReason = AckReason.NONE

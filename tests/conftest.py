@@ -13,6 +13,7 @@ os.environ["RCS_CONFIG_DIR"] = ""
 
 import asyncio  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
+from typing import TYPE_CHECKING, Any  # noqa: E402
 
 import pytest  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
@@ -20,6 +21,11 @@ from hypothesis import HealthCheck, settings  # noqa: E402
 from firmware_shims.daemon.clock import Clock  # noqa: E402
 from firmware_shims.daemon.logs import configure_logging  # noqa: E402
 from firmware_shims.motion import KnobSample, MotionSource  # noqa: E402
+
+if TYPE_CHECKING:
+    from firmware_shims.drive import Drive
+    from protocol.messages import Axis
+    from slave_daemon.executor import AxisLimits, StepExecutor
 
 settings.register_profile(
     "ci",
@@ -82,3 +88,20 @@ def drain(source: MotionSource, clock: ManualClock, dt_s: float = 0.002) -> list
         return out
 
     return asyncio.run(main())
+
+
+async def started_executor(
+    drive_config: Any, clock: Clock, limits: dict[Axis, AxisLimits]
+) -> tuple[StepExecutor, dict[Axis, Drive]]:
+    """An executor over the drives `drive_config` builds, each axis `limits` names under its
+    limits and uncompensated, the clamp simulated; started (the caller closes it)."""
+    from firmware_shims.clamp.sim import SimClamp
+    from firmware_shims.registry import DRIVE
+    from slave_daemon.compensation import IdentityCompensator
+    from slave_daemon.executor import AxisRunner, StepExecutor
+
+    drives = DRIVE.build(drive_config, clock)
+    runners = {a: AxisRunner(drives[a], lim, IdentityCompensator()) for a, lim in limits.items()}
+    executor = StepExecutor(runners, SimClamp(clock))
+    await executor.start()
+    return executor, drives

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import pytest
+from conftest import started_executor
 
-from firmware_shims.clamp.sim import SimClamp
 from firmware_shims.daemon.clock import ScaledClock
 from firmware_shims.drive import DriveFault, FaultReason
 from firmware_shims.drive.azd_kd import registers as R
@@ -22,8 +22,7 @@ from firmware_shims.drive.azd_kd.drive import AzdKdDrive
 from firmware_shims.drive.azd_kd.sim import Fault, SimAzdKdServer
 from firmware_shims.registry import DRIVE
 from protocol.messages import AckReason, AckStatus, Axis, Step, StepAck
-from slave_daemon.compensation import IdentityCompensator
-from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
+from slave_daemon.executor import AxisLimits, StepExecutor
 
 pytestmark = pytest.mark.timeout(30)
 TIME_SCALE = 20.0
@@ -55,14 +54,11 @@ def run(
     async def main() -> None:
         cfg = AzdKdSimConfig(**{"sigma_mm": 0.0, **config})
         clock = ScaledClock(TIME_SCALE)
-        drives = DRIVE.build(cfg, clock)
         limits = {
             Axis.TRANSLATION: AxisLimits(15.0, 135.0, 10.0, 0.5, 50.0),
             Axis.ROTATION: AxisLimits(-3600.0, 3600.0, 90.0, 1.0, 360.0),
         }
-        runners = {a: AxisRunner(drives[a], limits[a], IdentityCompensator()) for a in axes}
-        executor = StepExecutor(runners, SimClamp(clock))
-        await executor.start()
+        executor, drives = await started_executor(cfg, clock, {a: limits[a] for a in axes})
         try:
             server = drives[Axis.TRANSLATION].bus.line.server  # type: ignore[attr-defined]
             await body(Rig(executor, drives, server))  # type: ignore[arg-type]

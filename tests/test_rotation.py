@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import started_executor
 from drive_twins import expected_positions
 
 from firmware_shims.world.plant import (
@@ -176,27 +177,21 @@ def test_both_simulated_drives_move_the_rotation_by_its_section() -> None:
     line, the line's turnaround between them) follow the plant file's rotation section: the
     same motion as its simulator fed the same steps (the AZD-KD's to its 0.36° motor steps),
     far from the ideal rotation."""
-    from firmware_shims.clamp.sim import SimClamp
     from firmware_shims.daemon.clock import ScaledClock
     from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
     from firmware_shims.drive.config import SimDriveConfig
-    from firmware_shims.registry import DRIVE
     from protocol.messages import Step
-    from slave_daemon.compensation import IdentityCompensator
-    from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
+    from slave_daemon.executor import AxisLimits
 
     moves = [(20.0, 60.0), (25.0, 150.0), (-12.0, -40.0), (30.0, 200.0), (-18.0, -120.0)]
 
     async def drive(cfg: Any) -> tuple[list[float], list[float]]:
         clock = ScaledClock(5.0)  # slow enough that a loaded machine's pause is no timeout
-        drives = DRIVE.build(cfg, clock)
         limits = {
             Axis.TRANSLATION: AxisLimits(15.0, 135.0, 10.0, 0.5, 50.0),
             Axis.ROTATION: AxisLimits(-720.0, 720.0, 90.0, 1.0, 720.0),
         }
-        runners = {a: AxisRunner(drives[a], limits[a], IdentityCompensator()) for a in Axis}
-        ex = StepExecutor(runners, SimClamp(clock))
-        await ex.start()
+        ex, _ = await started_executor(cfg, clock, limits)
         target, after, translation = 0.0, [], []
         try:
             for d, v in moves:

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import started_executor
 from drive_twins import expected_positions
 
 from firmware_shims.world.plant import PlantSpec, load_plant
@@ -171,25 +172,19 @@ def test_the_world_oracle_reaches_the_floor_with_library_effects(kind: str) -> N
 def test_both_simulated_drives_run_the_one_world_simulator(tmp_path: Path) -> None:
     """SimDrive and the register-level AZD-KD simulator hold a `WorldSimulator`; each carriage
     is where that simulator, fed the steps its drive executed, puts it."""
-    from firmware_shims.clamp.sim import SimClamp
     from firmware_shims.daemon.clock import ScaledClock
     from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
     from firmware_shims.drive.config import SimDriveConfig
-    from firmware_shims.registry import DRIVE
     from protocol.messages import Axis, Step
-    from slave_daemon.compensation import IdentityCompensator
-    from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
+    from slave_daemon.executor import AxisLimits
 
     spec = world(*KINDS, sigma_mm=0.004, effects=LIBRARY)
     moves = [(3.0, 20.0), (4.5, 8.0), (-2.0, -14.0), (3.3, 30.0), (-4.0, -5.0)]
 
     async def drive(cfg: Any) -> tuple[list[float], Any]:
         clock = ScaledClock(50.0)
-        drives = DRIVE.build(cfg, clock)
-        limits = AxisLimits(15.0, 135.0, 10.0, 0.5, 50.0)
-        runner = AxisRunner(drives[Axis.TRANSLATION], limits, IdentityCompensator())
-        ex = StepExecutor({Axis.TRANSLATION: runner}, SimClamp(clock))
-        await ex.start()
+        limits = {Axis.TRANSLATION: AxisLimits(15.0, 135.0, 10.0, 0.5, 50.0)}
+        ex, drives = await started_executor(cfg, clock, limits)
         target, after = 50.0, []
         try:
             for d, v in moves:
