@@ -9,9 +9,9 @@ import typing
 
 from hypothesis import strategies as st
 
-from protocol.messages import MESSAGE_TYPES, AckStatus, Axis, Message, Step, StepAck
+from protocol.messages import MESSAGE_TYPES, Axis, Message, Step, StepAck
 from protocol.session import SlaveSession, StepLedger
-from tools.chaos.fuzz import hello_ack
+from tools.chaos.fuzz import done_ack, hello_ack
 
 
 def _bounds(metadata: list) -> dict[str, float]:
@@ -70,15 +70,9 @@ def step(n: int) -> Step:
 
 def ack_for(s: Step) -> StepAck:
     """The slave's DONE answer to `s`, as if the drive had moved exactly as asked."""
-    return StepAck(
-        axis=s.axis,
-        status=AckStatus.DONE,
-        cmd_delta_mu=s.delta_mu,
-        sent_delta_mu=s.delta_mu,
-        target_mu=s.target_mu,
-        slave_before_mu=s.target_mu - 1,
-        slave_after_mu=s.target_mu,
-    )
+    ack = done_ack(s, as_asked=True)
+    assert isinstance(ack, StepAck)
+    return ack
 
 
 async def answer_hello(

@@ -8,7 +8,7 @@ import asyncio
 
 import numpy as np
 import pytest
-from strategies import hello_ack
+from strategies import ack_for, hello_ack
 from test_slave_server import LIMITS, CountingDrive, RawClient, make_server
 
 from firmware_shims.clamp.sim import SimClamp
@@ -56,20 +56,8 @@ def move(dx: float = 2.0, dr: float = 10.0, x0: float = 15.0, r0: float = 0.0) -
 
 
 def done_parts(m: Move) -> dict[Axis, StepAck]:
-    """Each part of `m` acknowledged as done where it was sent."""
-    return {
-        axis: StepAck(
-            axis=axis,
-            status=AckStatus.DONE,
-            cmd_delta_mu=step.delta_mu,
-            sent_delta_mu=step.delta_mu,
-            target_mu=step.target_mu,
-            slave_before_mu=0.0,
-            slave_after_mu=step.delta_mu,
-            move_ms=5.0,
-        )
-        for axis, step in m.parts().items()
-    }
+    """Each part of `m` acknowledged as done, moved as asked."""
+    return {axis: ack_for(step) for axis, step in m.parts().items()}
 
 
 # -- messages and the table -------------------------------------------------------------------

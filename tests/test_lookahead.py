@@ -46,14 +46,7 @@ def hello_ack(window: int = 1) -> HelloAck:
 
 
 def done_ack(seq: int) -> StepAck:
-    return StepAck(
-        axis=Axis.TRANSLATION,
-        status=AckStatus.DONE,
-        cmd_delta_mu=1.0,
-        target_mu=15.0 + seq,
-        slave_before_mu=14.0 + seq,
-        slave_after_mu=15.0 + seq,
-    )
+    return strategies.ack_for(step(seq))
 
 
 def pair(asked: int, granted: int, ledger: StepLedger | None = None):

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from strategies import hello_ack
+from strategies import ack_for, hello_ack, step
 
 from protocol import (
     MAY_SEND,
@@ -25,7 +25,6 @@ from protocol import (
 )
 from protocol.messages import (
     AckStatus,
-    Axis,
     Clamp,
     ClampAck,
     DriveCommand,
@@ -54,15 +53,8 @@ SID = 0x5EED
 SAMPLES: dict[type[Message], Message] = {
     Hello: Hello(),
     HelloAck: hello_ack(),
-    Step: Step(axis=Axis.TRANSLATION, delta_mu=1.0, target_mu=16.0, master_v_mu_s=5.0),
-    StepAck: StepAck(
-        axis=Axis.TRANSLATION,
-        status=AckStatus.DONE,
-        cmd_delta_mu=1.0,
-        target_mu=16.0,
-        slave_before_mu=15.0,
-        slave_after_mu=16.0,
-    ),
+    Step: step(1),
+    StepAck: ack_for(step(1)),
     Heartbeat: Heartbeat(sent_ns=7),
     HeartbeatAck: HeartbeatAck(sent_ns=7),
     Stop: Stop(reason="test"),

@@ -187,24 +187,28 @@ def _case(rng: random.Random, kind: str, sid: int, nonce: int) -> bytes:
     )
 
 
-def done_ack(action: Action, at_mu: float = 15.0) -> ActionAck:
-    """The executor's DONE answer to `action` (each step's drive at `at_mu` before and after):
-    what completes the ledger where no drive runs."""
+def done_ack(action: Action, at_mu: float = 15.0, *, as_asked: bool = False) -> ActionAck:
+    """The executor's DONE answer to `action`, for where no drive runs: each step's drive at
+    `at_mu` before and after, or (`as_asked`) moved exactly as asked, onto its target."""
     if isinstance(action, Clamp):
         return ClampAck(closed=action.closed, status=AckStatus.DONE)
     if isinstance(action, Move):
-        parts = {axis: done_ack(step, at_mu) for axis, step in action.parts().items()}
+        parts = {
+            axis: done_ack(step, at_mu, as_asked=as_asked) for axis, step in action.parts().items()
+        }
         return MoveAck.of(
             {axis: ack for axis, ack in parts.items() if isinstance(ack, StepAck)},
             status=AckStatus.DONE,
         )
+    sent = action.delta_mu if as_asked else 0.0
     return StepAck(
         axis=action.axis,
         status=AckStatus.DONE,
         cmd_delta_mu=action.delta_mu,
+        sent_delta_mu=sent,
         target_mu=action.target_mu,
-        slave_before_mu=at_mu,
-        slave_after_mu=at_mu,
+        slave_before_mu=action.target_mu - sent if as_asked else at_mu,
+        slave_after_mu=action.target_mu if as_asked else at_mu,
     )
 
 
