@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from test_model_store import cmd, make_admin, one_line, upload
-from test_slave_server import RawClient, make_server
+from test_slave_server import RawClient, make_server, serving
 
 from firmware_shims.daemon.config import TlsConfig
 from firmware_shims.daemon.tls import (
@@ -139,8 +139,7 @@ async def _settled(server: SlaveServer, timeout_s: float = 5.0) -> None:
 
 @pytest.mark.parametrize("violation", ["second_step", "garbage", "pipelined"])
 async def test_a_step_and_a_violation_in_one_write_never_wedge_the_slave(violation: str) -> None:
-    server, _ = await make_server()
-    try:
+    async with serving(make_server()) as (server, _):
         start = pos(server)
         if violation == "pipelined":  # Hello, Step, Step: all before the HelloAck
             client = RawClient(0x5150)
@@ -182,13 +181,10 @@ async def test_a_step_and_a_violation_in_one_write_never_wedge_the_slave(violati
         assert isinstance(replay, StepAck) and replay.status is AckStatus.DONE
         assert server.executor.steps_done == 1  # answered from the ledger: nothing moved
         resumed.close()
-    finally:
-        await server.close()
 
 
 async def test_a_step_behind_a_status_flood_is_failed_and_acknowledged_never_left_running() -> None:
-    server, drive = await make_server()
-    try:
+    async with serving(make_server()) as (server, drive):
         start = pos(server)
         client, _ = await _master(server.port)
         flood = b"".join(client.session.send(StatusRequest()) for _ in range(120))
@@ -200,13 +196,10 @@ async def test_a_step_behind_a_status_flood_is_failed_and_acknowledged_never_lef
         assert errors and errors[-1].reason is Reason.RATE_LIMITED
         await _settled(server)
         assert server.stats.actions_abandoned == 1 and drive.moves == 0
-    finally:
-        await server.close()
 
 
 async def test_the_watchdog_fails_an_action_nothing_executes() -> None:
-    server, drive = await make_server(link_timeout_s=0.2)
-    try:
+    async with serving(make_server(link_timeout_s=0.2)) as (server, drive):
         server.ledger.begin(0x77)
         server.ledger.start(1, step(1.0, pos(server) + 1.0))  # started, then lost
         t0 = time.monotonic()
@@ -215,8 +208,6 @@ async def test_the_watchdog_fails_an_action_nothing_executes() -> None:
         assert server.ledger.running is None and server.stats.watchdog_failed == 1
         cached = server.ledger.cached_ack(1)
         assert cached is not None and cached.status is AckStatus.REJECTED and drive.moves == 0
-    finally:
-        await server.close()
 
 
 # ---- Stop always gets through --------------------------------------------------------------
@@ -266,9 +257,8 @@ async def test_stop_reset_and_status_answer_under_monitor_and_admin_floods() -> 
 
 
 async def test_an_admin_past_every_slot_gets_stop_and_status_only() -> None:
-    server, _ = await make_server()
-    server.max_local = 0  # every admin-socket slot taken
-    try:
+    async with serving(make_server()) as (server, _):
+        server.max_local = 0  # every admin-socket slot taken
         admin = await _admin(str(server.admin_socket), 0x400)
         assert isinstance(await admin.request(StatusRequest(), Status), Status)
         ack = await admin.request(
@@ -276,28 +266,22 @@ async def test_an_admin_past_every_slot_gets_stop_and_status_only() -> None:
         )
         assert not ack.ok and "slot" in ack.detail
         admin.close()
-    finally:
-        await server.close()
 
 
 async def test_idle_admin_and_monitor_connections_time_out() -> None:
-    server, _ = await make_server()
-    server.admin_idle_s = server.monitor_idle_s = 0.3
-    try:
+    async with serving(make_server()) as (server, _):
+        server.admin_idle_s = server.monitor_idle_s = 0.3
         mon = RawClient(0x500)
         assert isinstance(await mon.connect(server.port, Role.MONITOR), HelloAck)
         admin = await _admin(str(server.admin_socket), 0x501)
         for conn in (mon, admin):
             assert await asyncio.wait_for(conn.reader.read(), 3.0) == b""  # closed
         assert server.stats.idle_closed == 2 and not server.monitors and not server.local
-    finally:
-        await server.close()
 
 
 # ---- no re-referencing while a master session may resume ------------------------------------
 async def test_zero_during_a_master_outage_is_refused_until_the_session_lapses() -> None:
-    server, _ = await make_server(link_timeout_s=0.4)
-    try:
+    async with serving(make_server(link_timeout_s=0.4)) as (server, _):
         client, _ = await _master(server.port)
         await client.step(1.0, pos(server) + 1.0)
         client.writer.transport.abort()  # the link goes down; the session may resume
@@ -317,13 +301,10 @@ async def test_zero_during_a_master_outage_is_refused_until_the_session_lapses()
         assert code != 0 and "cannot be zeroed" in said, text
         left = server._master_left_at
         assert left is not None and time.monotonic() >= left + server.deadman.timeout_s
-    finally:
-        await server.close()
 
 
 async def test_a_new_master_is_held_while_the_previous_session_may_resume() -> None:
-    server, _ = await make_server(link_timeout_s=0.4)
-    try:
+    async with serving(make_server(link_timeout_s=0.4)) as (server, _):
         first, _ = await _master(server.port)
         first.close()
         while server.master is not None:
@@ -335,8 +316,6 @@ async def test_a_new_master_is_held_while_the_previous_session_may_resume() -> N
         assert time.monotonic() >= left + server.deadman.timeout_s  # only once it lapsed
         assert server.stats.hellos_held >= 1
         second.close()
-    finally:
-        await server.close()
 
 
 # ---- certificates ----------------------------------------------------------------------------

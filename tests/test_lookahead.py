@@ -10,7 +10,7 @@ import asyncio
 
 import pytest
 import strategies
-from test_slave_server import CountingDrive, RawClient, make_server
+from test_slave_server import CountingDrive, RawClient, make_server, serving
 
 from firmware_shims.clamp.sim import SimClamp
 from firmware_shims.drive import DriveFault, FaultReason
@@ -228,62 +228,52 @@ async def until(cond, timeout_s: float = 20.0) -> None:
 
 
 async def test_the_queued_step_starts_on_completion_from_the_measured_position() -> None:
-    server, drive, comp = await lookahead_server()
-    c = Client()
-    hello = await c.connect(server.port)
-    assert isinstance(hello, HelloAck) and hello.window == 2
-    c.send(5.0, 20.0, 10.0)
-    c.send(3.0, 23.0, 10.0)  # arrives while step 1 moves (0.5 s of simulated motion)
-    (s1, a1, _), (s2, a2, _) = await c.acks(2)
-    assert (s1, s2) == (1, 2) and a1.status is a2.status is AckStatus.DONE
-    assert server.stats.steps_queued == 1 and drive.moves == 2
-    # compensated from where step 1 was measured to end, not from where the carriage was when
-    # step 2 arrived (15.0)
-    assert comp.positions == [15.0, pytest.approx(a1.slave_after_mu)]
-    assert a2.slave_before_mu == pytest.approx(a1.slave_after_mu) and a1.slave_after_mu > 19.0
-    c.close()
-    await server.close()
+    async with serving(lookahead_server(), Client()) as (server, drive, comp, c):
+        hello = c.hello
+        assert isinstance(hello, HelloAck) and hello.window == 2
+        c.send(5.0, 20.0, 10.0)
+        c.send(3.0, 23.0, 10.0)  # arrives while step 1 moves (0.5 s of simulated motion)
+        (s1, a1, _), (s2, a2, _) = await c.acks(2)
+        assert (s1, s2) == (1, 2) and a1.status is a2.status is AckStatus.DONE
+        assert server.stats.steps_queued == 1 and drive.moves == 2
+        # compensated from where step 1 was measured to end, not from where the carriage was when
+        # step 2 arrived (15.0)
+        assert comp.positions == [15.0, pytest.approx(a1.slave_after_mu)]
+        assert a2.slave_before_mu == pytest.approx(a1.slave_after_mu) and a1.slave_after_mu > 19.0
 
 
 async def test_a_slave_limited_to_window_1_grants_1() -> None:
-    server, _drive, _ = await lookahead_server(max_window=1)
-    c = Client()
-    hello = await c.connect(server.port)
-    assert isinstance(hello, HelloAck) and hello.window == 1
-    assert (await c.step(1.0, 16.0)).status is AckStatus.DONE
-    c.close()
-    await server.close()
+    async with serving(lookahead_server(max_window=1), Client()) as (_server, _drive, _, c):
+        hello = c.hello
+        assert isinstance(hello, HelloAck) and hello.window == 1
+        assert (await c.step(1.0, 16.0)).status is AckStatus.DONE
 
 
 async def test_the_interlocks_are_checked_again_when_the_queued_step_starts() -> None:
-    server, drive, _ = await lookahead_server(time_scale=1.0)
-    c = Client()
-    await c.connect(server.port)
-    beat = c.keep_alive()
-    c.send(1.0, 16.0, 2.0)  # 0.5 s
-    c.send(1.0, 17.0, 2.0)  # ... queued behind it: refused when its turn comes
-    await until(lambda: server.ledger.queued is not None)
-    clamp = server.executor.clamp
-    assert isinstance(clamp, SimClamp)
-    clamp.travel_s = 0.0  # the simulated clamp opens at once
-    await clamp.set_closed(False)  # the clamp opens while step 1 moves ...
-    assert server.ledger.running is not None and server.ledger.running[0] == 1
-    (_, a1, _), (_, a2, _) = await c.acks(2)
-    assert a1.status is AckStatus.DONE
-    assert a2.status is AckStatus.REJECTED and a2.reason is AckReason.CLAMP_OPEN
-    assert drive.moves == 1
-    await server.executor.clamp.set_closed(True)
-    # a drive fault on the running step: the queued one finds it latched and never moves
-    drive.fail_next = drive_timeout()
-    c.send(1.0, 17.0, 4.0)
-    c.send(1.0, 18.0, 4.0)
-    (_, a3, _), (_, a4, _) = await c.acks(2)
-    assert a3.status is AckStatus.FAULT
-    assert a4.status is AckStatus.REJECTED and a4.reason is AckReason.FAULT_LATCHED
-    assert drive.moves == 2  # the failed attempt of step 3, nothing for step 4
-    beat.cancel()
-    c.close()
-    await server.close()
+    async with serving(lookahead_server(time_scale=1.0), Client()) as (server, drive, _, c):
+        beat = c.keep_alive()
+        c.send(1.0, 16.0, 2.0)  # 0.5 s
+        c.send(1.0, 17.0, 2.0)  # ... queued behind it: refused when its turn comes
+        await until(lambda: server.ledger.queued is not None)
+        clamp = server.executor.clamp
+        assert isinstance(clamp, SimClamp)
+        clamp.travel_s = 0.0  # the simulated clamp opens at once
+        await clamp.set_closed(False)  # the clamp opens while step 1 moves ...
+        assert server.ledger.running is not None and server.ledger.running[0] == 1
+        (_, a1, _), (_, a2, _) = await c.acks(2)
+        assert a1.status is AckStatus.DONE
+        assert a2.status is AckStatus.REJECTED and a2.reason is AckReason.CLAMP_OPEN
+        assert drive.moves == 1
+        await server.executor.clamp.set_closed(True)
+        # a drive fault on the running step: the queued one finds it latched and never moves
+        drive.fail_next = drive_timeout()
+        c.send(1.0, 17.0, 4.0)
+        c.send(1.0, 18.0, 4.0)
+        (_, a3, _), (_, a4, _) = await c.acks(2)
+        assert a3.status is AckStatus.FAULT
+        assert a4.status is AckStatus.REJECTED and a4.reason is AckReason.FAULT_LATCHED
+        assert drive.moves == 2  # the failed attempt of step 3, nothing for step 4
+        beat.cancel()
 
 
 def drive_timeout() -> DriveFault:
@@ -291,87 +281,73 @@ def drive_timeout() -> DriveFault:
 
 
 async def test_a_queued_step_behind_a_refused_one_is_refused_unstarted() -> None:
-    server, drive, _ = await lookahead_server()
-    c = Client()
-    await c.connect(server.port)
-    c.send(-5.0, 10.0, 10.0)  # below the 15 mm soft limit: refused
-    c.send(3.0, 13.0, 10.0)  # planned from where the refused one would have ended
-    (_, a1, _), (_, a2, _) = await c.acks(2)
-    assert a1.reason is AckReason.OUT_OF_LIMITS
-    assert a2.status is AckStatus.REJECTED and a2.reason is AckReason.PREVIOUS_REFUSED
-    assert drive.moves == 0
-    c.close()
-    await server.close()
+    async with serving(lookahead_server(), Client()) as (_server, drive, _, c):
+        c.send(-5.0, 10.0, 10.0)  # below the 15 mm soft limit: refused
+        c.send(3.0, 13.0, 10.0)  # planned from where the refused one would have ended
+        (_, a1, _), (_, a2, _) = await c.acks(2)
+        assert a1.reason is AckReason.OUT_OF_LIMITS
+        assert a2.status is AckStatus.REJECTED and a2.reason is AckReason.PREVIOUS_REFUSED
+        assert drive.moves == 0
 
 
 async def test_a_stop_refuses_the_queued_step_before_it_starts() -> None:
-    server, drive, _ = await lookahead_server(time_scale=1.0)
-    c = Client()
-    await c.connect(server.port)
-    c.send(10.0, 25.0, 5.0)  # 2 s
-    c.send(10.0, 35.0, 5.0)
-    await until(lambda: server.ledger.queued is not None)
-    c.writer.write(c.session.send(Stop(reason="operator")))
-    (_, a1, _), (_, a2, _) = await c.acks(2)
-    assert a1.status is AckStatus.FAULT and a1.reason is AckReason.STOPPED
-    assert a2.status is AckStatus.REJECTED and a2.reason is AckReason.STOPPED
-    assert drive.moves == 1 and a2.slave_after_mu == pytest.approx(a1.slave_after_mu)
-    c.close()
-    await server.close()
+    async with serving(lookahead_server(time_scale=1.0), Client()) as (server, drive, _, c):
+        c.send(10.0, 25.0, 5.0)  # 2 s
+        c.send(10.0, 35.0, 5.0)
+        await until(lambda: server.ledger.queued is not None)
+        c.writer.write(c.session.send(Stop(reason="operator")))
+        (_, a1, _), (_, a2, _) = await c.acks(2)
+        assert a1.status is AckStatus.FAULT and a1.reason is AckReason.STOPPED
+        assert a2.status is AckStatus.REJECTED and a2.reason is AckReason.STOPPED
+        assert drive.moves == 1 and a2.slave_after_mu == pytest.approx(a1.slave_after_mu)
 
 
 @pytest.mark.parametrize("how", ["close", "reset"])
 async def test_a_disconnect_drops_the_queued_step_and_its_resend_runs_it_once(how: str) -> None:
     # (a long deadman: step 1 must end by itself, however loaded the machine)
-    server, drive, _ = await lookahead_server(link_timeout_s=5.0, time_scale=5.0)
-    c = Client(0x99)
-    await c.connect(server.port)
-    c.send(4.0, 19.0, 10.0)  # 0.4 s simulated, 80 ms here
-    c.send(2.0, 21.0, 10.0)
-    await until(lambda: server.ledger.queued is not None)
-    if how == "reset":  # as a killed master's kernel, or a pulled cable's RST
-        c.writer.transport.abort()
-    else:
-        c.writer.close()
-    await until(lambda: server.ledger.running is None)
-    assert drive.moves == 1 and server.ledger.queued is None
-    assert server.stats.queued_dropped == 1
-    assert server.executor.axes[Axis.TRANSLATION].position_mu == pytest.approx(19.0, abs=0.05)
-    c.session.connection_lost()
-    hello = await c.connect(server.port)
-    assert isinstance(hello, HelloAck) and hello.resumed and hello.last_executed_seq == 1
-    c.writer.write(c.session.resend_outstanding() or b"")
-    (s1, _a1, replay1), (s2, a2, replay2) = await c.acks(2)
-    assert (s1, replay1, s2, replay2) == (1, True, 2, False)
-    assert a2.status is AckStatus.DONE and drive.moves == 2
-    assert a2.slave_after_mu == pytest.approx(21.0, abs=0.05)
-    c.close()
-    await server.close()
+    started = lookahead_server(link_timeout_s=5.0, time_scale=5.0)
+    async with serving(started, Client(0x99)) as (server, drive, _, c):
+        c.send(4.0, 19.0, 10.0)  # 0.4 s simulated, 80 ms here
+        c.send(2.0, 21.0, 10.0)
+        await until(lambda: server.ledger.queued is not None)
+        if how == "reset":  # as a killed master's kernel, or a pulled cable's RST
+            c.writer.transport.abort()
+        else:
+            c.writer.close()
+        await until(lambda: server.ledger.running is None)
+        assert drive.moves == 1 and server.ledger.queued is None
+        assert server.stats.queued_dropped == 1
+        assert server.executor.axes[Axis.TRANSLATION].position_mu == pytest.approx(19.0, abs=0.05)
+        c.session.connection_lost()
+        hello = await c.connect(server.port)
+        assert isinstance(hello, HelloAck) and hello.resumed and hello.last_executed_seq == 1
+        c.writer.write(c.session.resend_outstanding() or b"")
+        (s1, _a1, replay1), (s2, a2, replay2) = await c.acks(2)
+        assert (s1, replay1, s2, replay2) == (1, True, 2, False)
+        assert a2.status is AckStatus.DONE and drive.moves == 2
+        assert a2.slave_after_mu == pytest.approx(21.0, abs=0.05)
 
 
 async def test_the_deadman_drops_the_queued_step_it_never_starts() -> None:
-    server, drive, _ = await lookahead_server(link_timeout_s=0.2, time_scale=1.0)
-    c = Client(0x55)
-    await c.connect(server.port)
-    c.send(10.0, 25.0, 2.0)  # a 5 s move, then silence
-    c.send(10.0, 35.0, 2.0)
-    with pytest.raises(ConnectionError):  # halted, then the silent master is closed
-        while True:
-            await c.frames(timeout=10.0)
-    await until(lambda: server.ledger.running is None)
-    assert server.stats.deadman_trips == 1 and server.stats.queued_dropped == 1
-    assert drive.moves == 1
-    stopped_at = server.executor.axes[Axis.TRANSLATION].position_mu
-    assert 15.0 < stopped_at < 25.0  # at most the step that had started, and not all of it
-    # back again: the resend is answered from the ledger (the fault) and the dropped step, new
-    # to the slave, is refused on the latched fault: still nothing more moves
-    c.session.connection_lost()
-    hello = await c.connect(server.port)
-    assert isinstance(hello, HelloAck) and hello.resumed and hello.fault
-    c.writer.write(c.session.resend_outstanding() or b"")
-    (_, a1, replay1), (_, a2, replay2) = await c.acks(2)
-    assert replay1 and a1.reason is AckReason.STOPPED
-    assert not replay2 and a2.reason is AckReason.FAULT_LATCHED
-    assert drive.moves == 1
-    c.close()
-    await server.close()
+    started = lookahead_server(link_timeout_s=0.2, time_scale=1.0)
+    async with serving(started, Client(0x55)) as (server, drive, _, c):
+        c.send(10.0, 25.0, 2.0)  # a 5 s move, then silence
+        c.send(10.0, 35.0, 2.0)
+        with pytest.raises(ConnectionError):  # halted, then the silent master is closed
+            while True:
+                await c.frames(timeout=10.0)
+        await until(lambda: server.ledger.running is None)
+        assert server.stats.deadman_trips == 1 and server.stats.queued_dropped == 1
+        assert drive.moves == 1
+        stopped_at = server.executor.axes[Axis.TRANSLATION].position_mu
+        assert 15.0 < stopped_at < 25.0  # at most the step that had started, and not all of it
+        # back again: the resend is answered from the ledger (the fault) and the dropped step, new
+        # to the slave, is refused on the latched fault: still nothing more moves
+        c.session.connection_lost()
+        hello = await c.connect(server.port)
+        assert isinstance(hello, HelloAck) and hello.resumed and hello.fault
+        c.writer.write(c.session.resend_outstanding() or b"")
+        (_, a1, replay1), (_, a2, replay2) = await c.acks(2)
+        assert replay1 and a1.reason is AckReason.STOPPED
+        assert not replay2 and a2.reason is AckReason.FAULT_LATCHED
+        assert drive.moves == 1

@@ -4,8 +4,10 @@ replay across a reconnect, status, stop and reset."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import tempfile
+from collections.abc import AsyncIterator, Awaitable
 from pathlib import Path
 
 import pytest
@@ -89,6 +91,28 @@ async def admin_reset(server: SlaveServer) -> ResetAck:
     return ack
 
 
+@contextlib.asynccontextmanager
+async def serving(
+    started: Awaitable[tuple[SlaveServer, ...]], client: RawClient | None = None
+) -> AsyncIterator[tuple]:
+    """The server `started` gives (with whatever it gives beside it, `make_server`'s drive) for
+    the test's body, closed however the body ends; with `client`, that client connected to it
+    first, and its connection closed too. Yields what `started` gave, then the client."""
+    got = await started
+    server = got[0]
+    try:
+        if client is None:
+            yield got
+            return
+        await client.connect(server.port)
+        try:
+            yield (*got, client)
+        finally:
+            client.close()
+    finally:
+        await server.close()
+
+
 class RawClient:
     """A master (or monitor) built from the sans-IO session and a real socket."""
 
@@ -100,7 +124,8 @@ class RawClient:
         if role is not None:  # a monitor or an admin: the session speaks for that role
             self.session = MasterSession(self.session.session_id, role=role)
         self.writer.write(self.session.connect())
-        return (await self.frames())[0].message
+        self.hello = (await self.frames())[0].message
+        return self.hello
 
     async def frames(self, timeout: float = 5.0):
         while True:
@@ -131,32 +156,25 @@ class RawClient:
 
 
 async def test_step_executes_and_acks_with_the_measured_position() -> None:
-    server, drive = await make_server()
-    c = RawClient()
-    hello = await c.connect(server.port)
-    assert isinstance(hello, HelloAck) and hello.translation_mm == 15.0
-    ack = await c.step(5.0, 20.0)
-    assert ack.status is AckStatus.DONE
-    assert ack.slave_before_mu == 15.0 and ack.slave_after_mu == pytest.approx(20.0)
-    assert ack.sent_delta_mu == 5.0 and drive.moves == 1
-    c.close()
-    await server.close()
+    async with serving(make_server(), RawClient()) as (_server, drive, c):
+        hello = c.hello
+        assert isinstance(hello, HelloAck) and hello.translation_mm == 15.0
+        ack = await c.step(5.0, 20.0)
+        assert ack.status is AckStatus.DONE
+        assert ack.slave_before_mu == 15.0 and ack.slave_after_mu == pytest.approx(20.0)
+        assert ack.sent_delta_mu == 5.0 and drive.moves == 1
 
 
 async def test_second_master_is_refused_and_the_first_is_untouched() -> None:
-    server, _drive = await make_server()
-    first = RawClient(1)
-    await first.connect(server.port)
-    second = RawClient(2)
-    reply = await second.connect(server.port)
-    assert isinstance(reply, Error) and reply.reason is Reason.BUSY
-    with pytest.raises(ConnectionError):
-        await second.frames(timeout=2.0)
-    ack = await first.step(2.0, 17.0)
-    assert ack.status is AckStatus.DONE
-    assert server.stats.refused_busy == 1
-    first.close()
-    await server.close()
+    async with serving(make_server(), RawClient(1)) as (server, _drive, first):
+        second = RawClient(2)
+        reply = await second.connect(server.port)
+        assert isinstance(reply, Error) and reply.reason is Reason.BUSY
+        with pytest.raises(ConnectionError):
+            await second.frames(timeout=2.0)
+        ack = await first.step(2.0, 17.0)
+        assert ack.status is AckStatus.DONE
+        assert server.stats.refused_busy == 1
 
 
 async def test_monitor_reads_status_while_a_master_is_connected() -> None:
@@ -196,113 +214,90 @@ async def test_malformed_frame_gets_error_and_close_and_server_goes_on(garbage: 
 
 
 async def test_step_out_of_range_is_rejected_and_nothing_moves() -> None:
-    server, drive = await make_server()
-    c = RawClient()
-    await c.connect(server.port)
-    ack = await c.step(-5.0, 10.0)  # below the 15 mm soft limit
-    assert ack.status is AckStatus.REJECTED and ack.reason is AckReason.OUT_OF_LIMITS
-    ack = await c.step(1.0, 16.0, v=400.0)  # absurd speed
-    assert ack.reason is AckReason.SPEED_OUT_OF_RANGE
-    assert drive.moves == 0
-    c.close()
-    await server.close()
+    async with serving(make_server(), RawClient()) as (_server, drive, c):
+        ack = await c.step(-5.0, 10.0)  # below the 15 mm soft limit
+        assert ack.status is AckStatus.REJECTED and ack.reason is AckReason.OUT_OF_LIMITS
+        ack = await c.step(1.0, 16.0, v=400.0)  # absurd speed
+        assert ack.reason is AckReason.SPEED_OUT_OF_RANGE
+        assert drive.moves == 0
 
 
 async def test_deadman_halts_the_drive_when_the_master_falls_silent() -> None:
-    server, drive = await make_server(link_timeout_s=0.2)
-    c = RawClient()
-    await c.connect(server.port)
-    stops_before = drive.stops
-    for _ in range(5):  # heartbeats keep it alive
-        await c.request(Heartbeat(sent_ns=1), HeartbeatAck)
-        await asyncio.sleep(0.05)
-    assert drive.stops == stops_before
-    await asyncio.sleep(0.4)  # silence
-    assert drive.stops > stops_before and server.stats.deadman_trips == 1
-    c.close()
-    await server.close()
+    async with serving(make_server(link_timeout_s=0.2), RawClient()) as (server, drive, c):
+        stops_before = drive.stops
+        for _ in range(5):  # heartbeats keep it alive
+            await c.request(Heartbeat(sent_ns=1), HeartbeatAck)
+            await asyncio.sleep(0.05)
+        assert drive.stops == stops_before
+        await asyncio.sleep(0.4)  # silence
+        assert drive.stops > stops_before and server.stats.deadman_trips == 1
 
 
 async def test_deadman_stops_a_move_in_progress_and_latches_a_fault() -> None:
-    server, _drive = await make_server(link_timeout_s=0.15, time_scale=1.0)
-    c = RawClient()
-    await c.connect(server.port)
-    s = Step(axis=Axis.TRANSLATION, delta_mu=10.0, target_mu=25.0, master_v_mu_s=2.0)
-    c.writer.write(c.session.send_action(s))  # a 5 s move, then silence
-    # the deadman halts the move, then closes and forgets the silent master ...
-    with pytest.raises(ConnectionError):
-        while True:
-            await c.frames(timeout=10.0)
-    assert server.master is None and server.stats.silent_masters_closed == 1
-    # ... so the same master, coming back, is admitted at once and its resend is answered from
-    # the ledger: the fault, never a second move
-    moves = _drive.moves
-    c.session.connection_lost()
-    hello = await c.connect(server.port)
-    assert isinstance(hello, HelloAck) and hello.resumed and hello.fault
-    c.writer.write(c.session.resend_outstanding())
-    (frame,) = await c.frames()
-    ack = frame.message
-    assert frame.replay and isinstance(ack, StepAck)
-    assert ack.status is AckStatus.FAULT and ack.reason is AckReason.STOPPED
-    assert 15.0 < ack.slave_after_mu < 25.0  # stopped part-way
-    assert _drive.moves == moves
-    rs = await admin_reset(server)  # clearing a latched fault needs the admin role
-    assert rs.ok
-    c.close()
-    await server.close()
+    started = make_server(link_timeout_s=0.15, time_scale=1.0)
+    async with serving(started, RawClient()) as (server, _drive, c):
+        s = Step(axis=Axis.TRANSLATION, delta_mu=10.0, target_mu=25.0, master_v_mu_s=2.0)
+        c.writer.write(c.session.send_action(s))  # a 5 s move, then silence
+        # the deadman halts the move, then closes and forgets the silent master ...
+        with pytest.raises(ConnectionError):
+            while True:
+                await c.frames(timeout=10.0)
+        assert server.master is None and server.stats.silent_masters_closed == 1
+        # ... so the same master, coming back, is admitted at once and its resend is answered from
+        # the ledger: the fault, never a second move
+        moves = _drive.moves
+        c.session.connection_lost()
+        hello = await c.connect(server.port)
+        assert isinstance(hello, HelloAck) and hello.resumed and hello.fault
+        c.writer.write(c.session.resend_outstanding())
+        (frame,) = await c.frames()
+        ack = frame.message
+        assert frame.replay and isinstance(ack, StepAck)
+        assert ack.status is AckStatus.FAULT and ack.reason is AckReason.STOPPED
+        assert 15.0 < ack.slave_after_mu < 25.0  # stopped part-way
+        assert _drive.moves == moves
+        rs = await admin_reset(server)  # clearing a latched fault needs the admin role
+        assert rs.ok
 
 
 async def test_replay_after_reconnect_never_moves_twice() -> None:
-    server, drive = await make_server()
-    c = RawClient(7)
-    await c.connect(server.port)
-    await c.step(1.0, 16.0)
-    s = Step(axis=Axis.TRANSLATION, delta_mu=2.0, target_mu=18.0, master_v_mu_s=10.0)
-    c.writer.write(c.session.send_action(s))
-    await asyncio.sleep(0.3)  # executed; pretend the ack is lost with the connection
-    c.writer.close()
-    c.session.connection_lost()
-    hello = await c.connect(server.port)
-    assert isinstance(hello, HelloAck) and hello.resumed and hello.last_executed_seq == 2
-    c.writer.write(c.session.resend_outstanding())
-    (frame,) = await c.frames()
-    assert frame.replay and isinstance(frame.message, StepAck)
-    assert frame.message.slave_after_mu == pytest.approx(18.0)
-    assert drive.moves == 2 and server.stats.steps_replayed == 1
-    c.close()
-    await server.close()
+    async with serving(make_server(), RawClient(7)) as (server, drive, c):
+        await c.step(1.0, 16.0)
+        s = Step(axis=Axis.TRANSLATION, delta_mu=2.0, target_mu=18.0, master_v_mu_s=10.0)
+        c.writer.write(c.session.send_action(s))
+        await asyncio.sleep(0.3)  # executed; pretend the ack is lost with the connection
+        c.writer.close()
+        c.session.connection_lost()
+        hello = await c.connect(server.port)
+        assert isinstance(hello, HelloAck) and hello.resumed and hello.last_executed_seq == 2
+        c.writer.write(c.session.resend_outstanding())
+        (frame,) = await c.frames()
+        assert frame.replay and isinstance(frame.message, StepAck)
+        assert frame.message.slave_after_mu == pytest.approx(18.0)
+        assert drive.moves == 2 and server.stats.steps_replayed == 1
 
 
 async def test_drive_fault_is_latched_until_reset() -> None:
-    server, drive = await make_server()
-    c = RawClient()
-    await c.connect(server.port)
-    drive.fail_next = DriveFault(
-        FaultReason.DRIVE_TIMEOUT, "no answer from device 1", hint="check RS485 wiring"
-    )
-    ack = await c.step(1.0, 16.0)
-    assert ack.status is AckStatus.FAULT and ack.reason is AckReason.DRIVE_TIMEOUT
-    assert "RS485" in ack.detail
-    ack = await c.step(1.0, 16.0)
-    assert ack.status is AckStatus.REJECTED and ack.reason is AckReason.FAULT_LATCHED
-    status = await c.request(StatusRequest(), Status)
-    assert status.state == "fault" and status.fault_reason is AckReason.DRIVE_TIMEOUT
-    assert (await admin_reset(server)).ok  # the admin role, on the local admin socket
-    ack = await c.step(1.0, 16.0)
-    assert ack.status is AckStatus.DONE
-    c.close()
-    await server.close()
+    async with serving(make_server(), RawClient()) as (server, drive, c):
+        drive.fail_next = DriveFault(
+            FaultReason.DRIVE_TIMEOUT, "no answer from device 1", hint="check RS485 wiring"
+        )
+        ack = await c.step(1.0, 16.0)
+        assert ack.status is AckStatus.FAULT and ack.reason is AckReason.DRIVE_TIMEOUT
+        assert "RS485" in ack.detail
+        ack = await c.step(1.0, 16.0)
+        assert ack.status is AckStatus.REJECTED and ack.reason is AckReason.FAULT_LATCHED
+        status = await c.request(StatusRequest(), Status)
+        assert status.state == "fault" and status.fault_reason is AckReason.DRIVE_TIMEOUT
+        assert (await admin_reset(server)).ok  # the admin role, on the local admin socket
+        ack = await c.step(1.0, 16.0)
+        assert ack.status is AckStatus.DONE
 
 
 async def test_stop_halts_the_drives() -> None:
-    server, drive = await make_server()
-    c = RawClient()
-    await c.connect(server.port)
-    before = drive.stops
-    c.writer.write(c.session.send(Stop(reason="operator")))
-    await c.request(Heartbeat(sent_ns=1), HeartbeatAck)
-    assert drive.stops == before + 1
-    assert not math.isnan(server.executor.axes[Axis.TRANSLATION].position_mu)
-    c.close()
-    await server.close()
+    async with serving(make_server(), RawClient()) as (server, drive, c):
+        before = drive.stops
+        c.writer.write(c.session.send(Stop(reason="operator")))
+        await c.request(Heartbeat(sent_ns=1), HeartbeatAck)
+        assert drive.stops == before + 1
+        assert not math.isnan(server.executor.axes[Axis.TRANSLATION].position_mu)
