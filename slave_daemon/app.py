@@ -4,13 +4,12 @@ The only place that knows which backend implements which boundary."""
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import signal
 
 import structlog
 
 from firmware_shims.daemon.clock import make_clock
 from firmware_shims.daemon.systemd import notify, watchdog_loop
+from firmware_shims.daemon.tasks import stop_on_signals
 from firmware_shims.daemon.tls import require_tls_off_loopback, server_ssl_context
 from firmware_shims.drive import DriveFault
 from firmware_shims.registry import CLAMP, DRIVE, FORCE, POSITION_SENSOR, Kind, backends_of
@@ -131,11 +130,7 @@ class SlaveApp:
                 f.write(f"{port}\n")
             os.replace(tmp, ready_file)
         notify(f"READY=1\nSTATUS=listening on {self.config.link.host}:{port}")
-        stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            with contextlib.suppress(NotImplementedError):
-                loop.add_signal_handler(sig, stop.set)
+        stop = stop_on_signals()
         watchdog = asyncio.create_task(watchdog_loop())
         await stop.wait()
         log.info("shutting_down")

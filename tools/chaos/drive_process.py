@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import json
-import signal
 from pathlib import Path
 
 from firmware_shims.daemon.clock import make_clock
 from firmware_shims.daemon.logs import configure_logging
+from firmware_shims.daemon.tasks import stop_on_signals
 from firmware_shims.drive.azd_kd.config import AzdKdSimConfig
 from firmware_shims.drive.azd_kd.sim import SimLine, sim_axes
 
@@ -22,11 +21,7 @@ async def serve(args: argparse.Namespace) -> None:
     cfg = AzdKdSimConfig(sigma_mm=args.sigma_mm)
     line = SimLine(sim_axes(cfg), make_clock(args.time_scale), links=(args.link, None))
     await line.open()
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        with contextlib.suppress(NotImplementedError):
-            loop.add_signal_handler(sig, stop.set)
+    stop = stop_on_signals()
     await stop.wait()
     server = line.server
     drivers = {}
