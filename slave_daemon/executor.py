@@ -760,12 +760,7 @@ class StepExecutor:
 
     async def execute_clamp(self, clamp: Clamp) -> ClampAck:
         if self.fault is not None:
-            return ClampAck(
-                closed=self.clamp.closed,
-                status=AckStatus.REJECTED,
-                reason=AckReason.FAULT_LATCHED,
-                detail=self.fault.detail[:500],
-            )
+            return self._clamp_ack(AckStatus.REJECTED, AckReason.FAULT_LATCHED, self.fault.detail)
         try:
             await self.clamp.set_closed(clamp.closed)
         except ClampFault as exc:
@@ -781,14 +776,15 @@ class StepExecutor:
                 action="halt every axis",
             )
             await self.halt("clamp fault")
-            return ClampAck(
-                closed=self.clamp.closed,
-                status=AckStatus.FAULT,
-                reason=AckReason.CLAMP_FAULT,
-                detail=exc.detail[:500],
-            )
+            return self._clamp_ack(AckStatus.FAULT, AckReason.CLAMP_FAULT, exc.detail)
         log.info("clamp", closed=self.clamp.closed)
-        return ClampAck(closed=self.clamp.closed, status=AckStatus.DONE)
+        return self._clamp_ack(AckStatus.DONE)
+
+    def _clamp_ack(
+        self, status: AckStatus, reason: AckReason = AckReason.NONE, detail: str = ""
+    ) -> ClampAck:
+        """The clamp's answer, with where it is now (it may not be where it was asked to be)."""
+        return ClampAck(closed=self.clamp.closed, status=status, reason=reason, detail=detail[:500])
 
     def internal_error_ack(
         self, action: Step | Move | Clamp, detail: str
@@ -809,12 +805,7 @@ class StepExecutor:
             self._count(AckStatus.FAULT)
             return MoveAck.of(parts, status=AckStatus.FAULT, reason=AckReason.INTERNAL)
         if isinstance(action, Clamp):
-            return ClampAck(
-                closed=self.clamp.closed,
-                status=AckStatus.FAULT,
-                reason=AckReason.INTERNAL,
-                detail=detail[:500],
-            )
+            return self._clamp_ack(AckStatus.FAULT, AckReason.INTERNAL, detail)
         return self._ack(
             action, AckStatus.FAULT, AckReason.INTERNAL, self.axes.get(action.axis), detail=detail
         )

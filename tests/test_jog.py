@@ -4,27 +4,16 @@ while a master is in control is refused."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from processes import rcs
 
 from tools.chaos.harness import Harness
 from tools.chaos.scenarios import _master_sets, _slave_sets, status
 
 pytestmark = pytest.mark.timeout(120)
-
-
-def rcs(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "tools", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
 
 
 def test_jog_moves_the_carriage_through_the_slave_within_its_limits(tmp_path: Path) -> None:
