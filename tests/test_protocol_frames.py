@@ -8,7 +8,7 @@ import zlib
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-from strategies import any_message, message_strategy
+from strategies import ack_for, any_message, message_strategy
 
 from protocol import FrameDecoder, ProtocolError, Reason, encode_frame
 from protocol.frame import CRC, HEADER, HEADER_SIZE, MAGIC, MAX_FRAME, MAX_PAYLOAD, VERSION
@@ -146,15 +146,7 @@ def test_garbage_fails_fast_before_a_whole_header() -> None:
 
 
 def test_oversized_message_is_refused_at_encode() -> None:
-    ack = StepAck(
-        axis=Axis.TRANSLATION,
-        status=0,
-        cmd_delta_mu=1,
-        target_mu=1,
-        slave_before_mu=0,
-        slave_after_mu=1,
-        detail="x" * 512,
-    )
+    ack = StepAck(**{**ack_for(STEP).model_dump(), "detail": "x" * 512})
     assert len(encode_frame(ack, session_id=1)) < HEADER_SIZE + MAX_PAYLOAD + 4
     with pytest.raises(ValueError):
         encode_frame(ack, session_id=2**32)  # header field out of range
