@@ -9,8 +9,9 @@ import typing
 
 from hypothesis import strategies as st
 
-from protocol.messages import MESSAGE_TYPES, AckStatus, Axis, HelloAck, Message, Step, StepAck
+from protocol.messages import MESSAGE_TYPES, Axis, Message, Step, StepAck
 from protocol.session import SlaveSession, StepLedger
+from tools.chaos.fuzz import done_ack, hello_ack
 
 
 def _bounds(metadata: list) -> dict[str, float]:
@@ -62,24 +63,6 @@ def message_strategy(cls: type[Message]) -> st.SearchStrategy[Message]:
 any_message = st.one_of([message_strategy(cls) for cls in MESSAGE_TYPES.values()])
 
 
-def hello_ack(**kw: object) -> HelloAck:
-    """The slave's answer to a Hello, for session tests (fields overridable by keyword)."""
-    base: dict[str, object] = dict(
-        resumed=False,
-        last_executed_seq=0,
-        translation_mm=15.0,
-        translation_target_mm=15.0,
-        rotation_deg=0.0,
-        rotation_target_deg=0.0,
-        translation_min_mm=15.0,
-        translation_max_mm=135.0,
-        max_step_mm=10.0,
-        max_speed_mm_s=50.0,
-        link_timeout_ms=500,
-    )
-    return HelloAck(**{**base, **kw})  # type: ignore[arg-type]
-
-
 def step(n: int) -> Step:
     """The n-th of a run of 1 mm translation steps from 15 mm, for session tests."""
     return Step(axis=Axis.TRANSLATION, delta_mu=1.0, target_mu=15.0 + n, master_v_mu_s=5.0)
@@ -87,15 +70,9 @@ def step(n: int) -> Step:
 
 def ack_for(s: Step) -> StepAck:
     """The slave's DONE answer to `s`, as if the drive had moved exactly as asked."""
-    return StepAck(
-        axis=s.axis,
-        status=AckStatus.DONE,
-        cmd_delta_mu=s.delta_mu,
-        sent_delta_mu=s.delta_mu,
-        target_mu=s.target_mu,
-        slave_before_mu=s.target_mu - 1,
-        slave_after_mu=s.target_mu,
-    )
+    ack = done_ack(s, as_asked=True)
+    assert isinstance(ack, StepAck)
+    return ack
 
 
 async def answer_hello(
