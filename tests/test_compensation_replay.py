@@ -1,0 +1,212 @@
+"""The compensators' fast paths send the same steps as before, to 1e-9 mm.
+
+A recorded sequence of a few hundred steps (varying sizes and speeds, both directions, pauses,
+new sessions, moves the compensator did not see) is replayed step by step — each step's
+context, then the recorded sent step and measured displacement observed — through:
+
+* the plant-only inversion (`model`) of a plant with every library effect, and the oracle of a
+  simulated world (the noise-free world simulator): against the sent steps saved in
+  `data/compensation_replay.json`, recorded with the code as it was before the fast paths
+  (the plant's prediction is float64 numpy, the same on any machine to far below 1e-9 mm);
+* all three and the combined compensator (the reference plant plus the shipped model as its
+  learned residual): against the same compensator predicting through its batched path only
+  (1-element arrays; onnxruntime's dynamic-batch session), what every prediction was before.
+
+Regenerate the saved file (only after a deliberate change of behaviour) with
+`python tests/test_compensation_replay.py`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from firmware_shims.world.plant import PlantSpec, default_plant
+from protocol.messages import Axis
+from slave_daemon.compensation import StepContext
+from slave_daemon.compensation.compensators import (
+    OnnxPredictor,
+    PhysicsPredictor,
+    PredictiveCompensator,
+    Predictor,
+)
+from slave_daemon.compensation.onnx import DEFAULT_MODEL
+
+DATA = Path(__file__).with_name("data") / "compensation_replay.json"
+TOL_MM = 1e-9
+STEPS_N = 300
+#: every library effect (the predictor follows ar1 too)
+ALL_EFFECTS = PlantSpec.model_validate(
+    {
+        "sigma_mm": 0.005,
+        "effects": [
+            {"name": "quantisation", "step_mm": 0.006, "phase_mm": 0.002},
+            {"name": "scale", "ratio": -0.03},
+            {"name": "drift", "ratio_per_m": -0.1},
+            {"name": "stiction", "loss_mm": 0.1},
+            {"name": "depth_friction", "entry_mm": 15.0, "loss_mm_per_mm": 0.0008},
+            {"name": "step_saturation", "knee_mm": 2.0, "slope": 0.1},
+            {"name": "velocity_lag", "knee_mm_s": 8.0, "slope_s": 0.01},
+            {"name": "backlash", "gap_mm": 0.2},
+            {"name": "periodic", "amplitude_mm": 0.03, "period_mm": 6.0, "phase_rad": 0.4},
+            {"name": "carry_over", "fraction": 0.1},
+            {"name": "ar1", "phi": 0.3},
+        ],
+    }
+)
+#: a simulated world: library effects plus every deterministic world-only kind
+WORLD = PlantSpec.model_validate(
+    {
+        "sigma_mm": 0.005,
+        "effects": [
+            {"name": "stiction", "loss_mm": 0.05},
+            {"name": "backlash", "gap_mm": 0.1},
+            {"name": "periodic", "amplitude_mm": 0.03, "period_mm": 6.0},
+        ],
+        "world": [
+            {"kind": "speed_limit", "max_mm_s": 20.0, "dwell_s": 0.05},
+            {"kind": "direction_lead", "forward_ratio": -0.02, "backward_ratio": 0.015},
+            {"kind": "warmup_drift", "ratio": -0.01, "length_m": 0.5},
+            {"kind": "accel_slip", "knee_mm_s2": 50.0, "loss_mm_per_mm_s2": 0.0005},
+            {"kind": "dahl_hysteresis", "width_mm": 0.08, "length_mm": 0.5},
+        ],
+    }
+)
+PLANTS = {"all-effects": ALL_EFFECTS, "world": WORLD}
+
+
+def compensator(case: str) -> PredictiveCompensator:
+    if case == "combined":
+        predictor = PhysicsPredictor(default_plant(), residual=OnnxPredictor(DEFAULT_MODEL))
+    else:
+        predictor = PhysicsPredictor(PLANTS[case])
+    return PredictiveCompensator(predictor, rule="inverse", feedback=True, max_correction_mm=1.0)
+
+
+def robot(case: str) -> Any:
+    return (default_plant() if case == "combined" else PLANTS[case]).simulator(11)
+
+
+def commands(seed: int = 3) -> list[tuple[float, float, str]]:
+    """(commanded step mm, signed master speed mm/s, event) per step: runs of 5–40 steps of
+    0.02–10 mm at 1–30 mm/s, each way, with pauses; an event ("session", "unseen") before
+    some runs."""
+    rng = np.random.default_rng(seed)
+    out: list[tuple[float, float, str]] = []
+    sign = 1.0
+    while len(out) < STEPS_N:
+        event = str(rng.choice(["", "", "session", "unseen"]))
+        for k in range(int(rng.integers(5, 40))):
+            size = float(rng.choice([rng.uniform(0.02, 0.5), rng.uniform(1, 5), rng.uniform(1, 10)]))
+            v = sign * float(rng.uniform(1, 30))
+            cmd = 0.0 if rng.random() < 0.05 else sign * size
+            out.append((cmd, v, event if k == 0 else ""))
+        sign = -sign
+    return out[:STEPS_N]
+
+
+def record(case: str) -> list[list[float]]:
+    """The closed loop on the noisy robot: per step the context's fields, the sent step, the
+    measured displacement and whether a new session started."""
+    comp, sim = compensator(case), robot(case)
+    sim.reset(60.0)
+    master = drive = 60.0
+    rows = []
+    for cmd, v, event in commands():
+        if event == "unseen":  # a jog: the drive moves without the compensator
+            sim.step(0.7, 5.0)
+            drive += 0.7
+        if event:
+            comp.reset()
+            master = sim.position_mm
+        ctx = StepContext(Axis.TRANSLATION, cmd, master + cmd, v, sim.position_mm, drive, 2.0)
+        sent = comp.compensate(ctx)
+        d = sim.step(sent, math.copysign(abs(v), sent) if sent else 0.0)
+        comp.observe(ctx, sent, d)
+        rows.append([cmd, master + cmd, v, ctx.slave_position_mu, drive, sent, d, float(bool(event))])
+        master += cmd
+        drive += sent
+    return rows
+
+
+class BatchedPath(Predictor):
+    """A predictor seen only through `predict` (candidate arrays): the path before the scalar
+    fast paths."""
+
+    def __init__(self, inner: Predictor) -> None:
+        self.inner = inner
+
+    def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
+        return self.inner.predict(ctx, u_mm)
+
+    def applies(self, ctx: StepContext, u_mm: float) -> bool:
+        return self.inner.applies(ctx, u_mm)
+
+    def observe(self, ctx: StepContext, sent_mm: float, measured_mm: float) -> None:
+        self.inner.observe(ctx, sent_mm, measured_mm)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+
+def replay(comp: PredictiveCompensator, rows: list[list[float]]) -> tuple[np.ndarray, int]:
+    """The sent step of each recorded context, and how many steps needed the bracketing."""
+    bracketed = [0]
+    inner = comp._bracket
+
+    def counting(*args: Any) -> float:
+        bracketed[0] += 1
+        return inner(*args)
+
+    comp._bracket = counting  # type: ignore[method-assign]
+    sent = []
+    for cmd, target, v, pos, drive, was_sent, d, new_session in rows:
+        if new_session:
+            comp.reset()
+        ctx = StepContext(Axis.TRANSLATION, cmd, target, v, pos, drive, 2.0)
+        sent.append(comp.compensate(ctx))
+        comp.observe(ctx, was_sent, d)
+    return np.array(sent), bracketed[0]
+
+
+@pytest.fixture(scope="module")
+def saved() -> dict[str, list[list[float]]]:
+    return json.loads(DATA.read_text(encoding="utf-8"))
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("case", sorted(PLANTS))
+def test_the_inversion_sends_what_it_sent_before(saved, case: str) -> None:
+    rows = saved[case]
+    assert len(rows) == STEPS_N
+    got, bracketed = replay(compensator(case), rows)
+    want = np.array([r[5] for r in rows])
+    assert np.max(np.abs(got - want)) <= TOL_MM
+    assert bracketed >= 5  # the bracketing search is part of what was replayed
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("case", [*sorted(PLANTS), "combined"])
+def test_the_fast_path_sends_what_the_batched_path_sends(saved, case: str) -> None:
+    rows = saved[case]
+    fast, _ = replay(compensator(case), rows)
+    ref = compensator(case)
+    ref.predictor = BatchedPath(ref.predictor)
+    batched, bracketed = replay(ref, rows)
+    assert np.max(np.abs(fast - batched)) <= TOL_MM
+    assert np.count_nonzero(fast != np.array([r[0] for r in rows])) > STEPS_N // 2
+    if case != "combined":
+        assert bracketed >= 5
+
+
+if __name__ == "__main__":
+    DATA.parent.mkdir(exist_ok=True)
+    data = {case: record(case) for case in [*sorted(PLANTS), "combined"]}
+    DATA.write_text(json.dumps(data) + "\n", encoding="utf-8")
+    print(f"wrote {DATA}", file=sys.stderr)
