@@ -103,7 +103,8 @@ def commands(seed: int = 3) -> list[tuple[float, float, str]]:
     while len(out) < STEPS_N:
         event = str(rng.choice(["", "", "session", "unseen"]))
         for k in range(int(rng.integers(5, 40))):
-            size = float(rng.choice([rng.uniform(0.02, 0.5), rng.uniform(1, 5), rng.uniform(1, 10)]))
+            sizes = [rng.uniform(0.02, 0.5), rng.uniform(1, 5), rng.uniform(1, 10)]
+            size = float(rng.choice(sizes))
             v = sign * float(rng.uniform(1, 30))
             cmd = 0.0 if rng.random() < 0.05 else sign * size
             out.append((cmd, v, event if k == 0 else ""))
@@ -129,7 +130,8 @@ def record(case: str) -> list[list[float]]:
         sent = comp.compensate(ctx)
         d = sim.step(sent, math.copysign(abs(v), sent) if sent else 0.0)
         comp.observe(ctx, sent, d)
-        rows.append([cmd, master + cmd, v, ctx.slave_position_mu, drive, sent, d, float(bool(event))])
+        pos = ctx.slave_position_mu
+        rows.append([cmd, master + cmd, v, pos, drive, sent, d, float(bool(event))])
         master += cmd
         drive += sent
     return rows

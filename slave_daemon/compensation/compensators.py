@@ -28,6 +28,11 @@ class Predictor(abc.ABC):
     @abc.abstractmethod
     def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray: ...
 
+    def predict_one(self, ctx: StepContext, u_mm: float) -> float:
+        """`predict` of one candidate (what the inversion's iterations ask, several times a
+        step): predictors override it with a path that builds no arrays, same numbers."""
+        return float(self.predict(ctx, np.array([u_mm]))[0])
+
     def applies(self, ctx: StepContext, u_mm: float) -> bool:
         return True
 
@@ -44,6 +49,9 @@ class IdentityPredictor(Predictor):
     def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
         return np.asarray(u_mm, dtype=float)
 
+    def predict_one(self, ctx: StepContext, u_mm: float) -> float:
+        return float(u_mm)
+
 
 class OnnxPredictor(Predictor):
     def __init__(self, path: str | Path) -> None:
@@ -56,6 +64,10 @@ class OnnxPredictor(Predictor):
 
     def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
         return self.model.predict(self.window.windows(np.asarray(u_mm), ctx.master_v_mu_s))
+
+    def predict_one(self, ctx: StepContext, u_mm: float) -> float:
+        self.window.fill(self.model.window_one[0], u_mm, ctx.master_v_mu_s)
+        return self.model.predict_one()
 
     def applies(self, ctx: StepContext, u_mm: float) -> bool:
         if self.model.in_domain(u_mm, ctx.master_v_mu_s):
@@ -99,6 +111,14 @@ class PhysicsPredictor(Predictor):
         if self.residual is not None and self._learned_on:
             u = np.asarray(u_mm, dtype=float)
             p = p + np.where(u != 0, self.residual.predict(ctx, u) - u, 0.0)
+        return p
+
+    def predict_one(self, ctx: StepContext, u_mm: float) -> float:
+        p = self.plant.predict_one(
+            ctx.drive_command_mu, u_mm, ctx.master_v_mu_s, ctx.slave_position_mu
+        )
+        if self.residual is not None and self._learned_on and u_mm != 0:
+            p = p + (self.residual.predict_one(ctx, u_mm) - u_mm)
         return p
 
     def applies(self, ctx: StepContext, u_mm: float) -> bool:
@@ -183,7 +203,7 @@ class PredictiveCompensator(Compensator):
         like lost motion below the stiction, or bends back, like a cyclic error on top of it),
         a bracketing search over every step the bound allows."""
         p = self.predictor
-        p0 = float(p.predict(ctx, np.array([desired]))[0])
+        p0 = p.predict_one(ctx, desired)
         u1 = desired + (desired - p0)  # the paper's rule
         if self.rule == "paper":
             return u1
@@ -192,7 +212,7 @@ class PredictiveCompensator(Compensator):
             return u0
         best_u, best_e = u0, abs(p0 - desired)
         for _ in range(self.iterations_n):
-            p1 = float(p.predict(ctx, np.array([u1]))[0])
+            p1 = p.predict_one(ctx, u1)
             if abs(p1 - desired) < best_e:
                 best_u, best_e = u1, abs(p1 - desired)
             if best_e < self.tol_mm:
@@ -227,7 +247,7 @@ class PredictiveCompensator(Compensator):
             # the interval's linear interpolation, if it beats the grid's best point
             t = fa / (fa - fb) if fa != fb else 0.5
             u_t = float(grid[k] + t * (grid[k + 1] - grid[k]))
-            e_t = abs(float(self.predictor.predict(ctx, np.array([u_t]))[0]) - desired)
+            e_t = abs(self.predictor.predict_one(ctx, u_t) - desired)
             if e_t < best_e:
                 best_u, best_e = u_t, e_t
         return best_u

@@ -79,6 +79,12 @@ class FeatureWindow:
         rows = [*self._history, (u_mm, v_mm_s, self._ratio)]
         return np.asarray(rows, dtype=np.float32)[None, :, :]
 
+    def fill(self, out: np.ndarray, u_mm: float, v_mm_s: float) -> None:
+        """Write `window(u_mm, v_mm_s)[0]` into `out` (a model's bound input buffer): the
+        per-step path, without building an array."""
+        out[:-1] = self._history
+        out[-1] = (u_mm, v_mm_s, self._ratio)
+
     def windows(self, u_mm: np.ndarray, v_mm_s: float) -> np.ndarray:
         """(k, WINDOW_N, 3): the same history with k candidate steps (one batched inference)."""
         base = self.window(0.0, v_mm_s)

@@ -17,12 +17,17 @@ displacement in mm: the feature and target scaling are nodes of the graph, never
 Loading refuses, with the path and the reason, anything that does not match what the slave
 computes: a missing or unreadable file, another format, a wrong id, other features or window.
 onnxruntime runs with one intra-op thread (the Pi has four cores and the drive loop needs one)
-and full graph optimisation. The slave needs onnxruntime only (not the `onnx` package, which
-would cost another ~17 MiB): metadata and the content check work on the file's bytes.
+and full graph optimisation. One window at a time (the slave's per-step predictions) runs on a
+second session of the same graph with the batch fixed at 1, whose input and output are numpy
+buffers bound once (`window_one`, `predict_one`): about half the cost of a `run` call, the same
+numbers (tests/test_compensation_replay.py). The slave needs onnxruntime only (not the `onnx`
+package, which would cost another ~17 MiB): metadata and the content check work on the file's
+bytes.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -88,12 +93,25 @@ OUTPUT_SPEC = {
 }
 
 
+def _session(data: bytes, fixed_dims: dict[str, int] | None = None) -> Any:
+    """An onnxruntime session on one thread with full graph optimisation (`fixed_dims`: free
+    dimensions fixed to a size, which lets it fold the graph's shape arithmetic)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3  # its own errors are raised to us; no stderr chatter
+    for name, size in (fixed_dims or {}).items():
+        opts.add_free_dimension_override_by_name(name, size)
+    return ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
+
+
 class OnnxModel:
     """A loaded, checked artefact: `predict(windows)` → predicted displacements (mm)."""
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
-        import onnxruntime as ort
-
         self.path = Path(path)
         if not self.path.is_file():
             raise self._error("no such file")
@@ -101,15 +119,8 @@ class OnnxModel:
             data = self.path.read_bytes()
         except OSError as exc:
             raise self._error(f"cannot read it: {exc.strerror}") from exc
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = 1
-        opts.inter_op_num_threads = 1
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.log_severity_level = 3  # its own errors are raised to us; no stderr chatter
         try:
-            self.session = ort.InferenceSession(
-                data, sess_options=opts, providers=["CPUExecutionProvider"]
-            )
+            self.session = _session(data)
         except Exception as exc:  # onnxruntime raises its own exception types
             raise self._error(
                 f"not a valid ONNX model ({type(exc).__name__}: {str(exc)[:200]})"
@@ -136,10 +147,17 @@ class OnnxModel:
             )
         domain = self.input_spec.get("domain") or {}
         self.domain = {k: (float(v[0]), float(v[1])) for k, v in domain.items()}
+        try:
+            self._bind_one(data, inputs[0].shape[0])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise self._error(f"cannot run it one window at a time ({type(exc).__name__})") from exc
         # one inference proves the graph runs and returns one value per window
         probe = self.predict(np.asarray([[REST_ROW] * WINDOW_N] * 2, dtype=np.float32))
         if probe.shape != (2,) or not np.all(np.isfinite(probe)):
             raise self._error(f"graph output has shape {probe.shape} (or is not finite)")
+        self.window_one[0] = REST_ROW
+        if self.predict_one() != probe[0]:
+            raise self._error("its one-window session disagrees with the batched one")
 
     def _error(self, reason: str) -> ValueError:
         return ValueError(f"compensation model {self.path}: {reason}")
@@ -175,9 +193,36 @@ class OnnxModel:
                     f"input spec {key}={spec.get(key)!r}, the slave computes {want[key]!r}"
                 )
 
+    def _bind_one(self, data: bytes, batch_dim: object) -> None:
+        import onnxruntime as ort
+
+        fixed = {batch_dim: 1} if isinstance(batch_dim, str) else {}
+        self._session_one = _session(data, fixed)
+        #: the one-window input `predict_one` reads: write the window into it first
+        self.window_one = np.zeros((1, WINDOW_N, len(FEATURES)), dtype=np.float32)
+        self._y_one = np.zeros(1, dtype=np.float32)
+        # the OrtValues share the arrays' memory (kept here so they outlive the binding)
+        self._bound = (
+            ort.OrtValue.ortvalue_from_numpy(self.window_one),
+            ort.OrtValue.ortvalue_from_numpy(self._y_one),
+        )
+        io = self._session_one.io_binding()
+        io.bind_ortvalue_input(INPUT_NAME, self._bound[0])
+        io.bind_ortvalue_output(self.session.get_outputs()[0].name, self._bound[1])
+        try:  # the binding's own run: the public wrapper's WebGPU-capture checks cost ~3 µs
+            run = self._session_one._sess.run_with_iobinding
+            self._run_one = functools.partial(run, io._iobinding, ort.RunOptions())
+        except AttributeError:  # another onnxruntime's internals: its public call
+            self._run_one = functools.partial(self._session_one.run_with_iobinding, io)
+
     def predict(self, windows: np.ndarray) -> np.ndarray:
         out = self.session.run(None, {INPUT_NAME: np.ascontiguousarray(windows, np.float32)})[0]
         return np.asarray(out, dtype=float).reshape(-1)
+
+    def predict_one(self) -> float:
+        """The prediction (mm) for the window in `window_one`: `predict` of that one window."""
+        self._run_one()
+        return float(self._y_one[0])
 
     def in_domain(self, u_mm: float, v_mm_s: float) -> bool:
         """Whether a step lies inside what the model was trained on (a learned model says

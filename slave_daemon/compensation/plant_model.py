@@ -61,6 +61,15 @@ class PlantPredictor:
         u = np.asarray(u_mm, dtype=float)
         return np.where(u != 0, self._sim.preview(u, v_mm_s) + self._phi * self._e_mm, 0.0)
 
+    def predict_one(
+        self, drive_command_mm: float, u_mm: float, v_mm_s: float, position_mm: float = math.nan
+    ) -> float:
+        """`predict` of one candidate, on floats (the inversion's iterations)."""
+        self._sync(drive_command_mm, position_mm)
+        if not u_mm:
+            return 0.0
+        return float(self._sim.preview(float(u_mm), v_mm_s)) + self._phi * self._e_mm
+
     def observe(
         self,
         drive_command_mm: float,

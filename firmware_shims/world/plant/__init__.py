@@ -21,10 +21,11 @@ makes the scale grow with step size and speed.
 from __future__ import annotations
 
 import json
+import math
 import os
 from importlib import resources
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, overload
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -60,7 +61,7 @@ from firmware_shims.world.plant.vector import (
     RunLayout,
     deterministic_response,
     deterministic_responses,
-    per_step,
+    step_effects,
 )
 
 E = TypeVar("E", bound=PlantEffect)
@@ -229,23 +230,19 @@ class PlantSimulator:
                 self._z += shift
             self._seen_command = self.command_mm
 
-    def _trial(
-        self, u_mm: np.ndarray, v_mm_s: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def _trial(self, u: Any, v_mm_s: Any) -> tuple[Any, Any, Any | None]:
         """Motion of each candidate step from the present state before carry-over (nothing
-        changes), with the per-step effects' output and the play's output after it."""
-        u = np.asarray(u_mm, dtype=float)
-        x = np.full_like(u, self.command_mm)
+        changes), with the per-step effects' output and the play's output after it. `u` and
+        `v_mm_s` are float arrays, or floats for one step (the state broadcasts)."""
+        x = self.command_mm
         u_in = self._q(x + u) - self._q(x)
-        du = per_step(
-            u_in, np.asarray(v_mm_s, dtype=float), self._steps, x, np.full_like(u, self.travel_mm)
-        )
-        y0 = np.full_like(u, self._y)
+        du = step_effects(u_in, v_mm_s, self._steps, x, self.travel_mm)
+        y0 = self._y
         bl = self._backlash
-        z1: np.ndarray | None = None
+        z1: Any | None = None
         if bl is not None and bl.active:
             # engaged in this move's direction when not engaged yet
-            z0 = bl.engaged_mm(y0, u) if self._z is None else np.full_like(u, self._z)
+            z0 = bl.engaged_mm(y0, u) if self._z is None else self._z
             y1 = y0 + du
             z1 = bl.follow_mm(z0, y1)
             det = self._s(z1) - self._s(z0)
@@ -254,14 +251,23 @@ class PlantSimulator:
             det = self._s(y1) - self._s(y0)
         return det, y1, z1
 
-    def preview(self, u_mm: np.ndarray, v_mm_s: float) -> np.ndarray:
+    @overload
+    def preview(self, u_mm: float, v_mm_s: float) -> float: ...
+    @overload
+    def preview(self, u_mm: np.ndarray, v_mm_s: float) -> np.ndarray: ...
+    def preview(self, u_mm: np.ndarray | float, v_mm_s: float) -> np.ndarray | float:
         """Noise-free displacement for each candidate step `u_mm` at speed |`v_mm_s`| (signed
-        like each step), without taking it: what an inversion searches over."""
+        like each step), without taking it: what an inversion searches over. One candidate
+        as a float is predicted on floats (an inversion's iterations: no array overhead)."""
         self._absorb_rewrite()
-        u = np.asarray(u_mm, dtype=float)
-        det = self._trial(u, np.copysign(abs(v_mm_s), u))[0]
+        one = isinstance(u_mm, float)
+        u: Any = float(u_mm) if one else np.asarray(u_mm, dtype=float)
+        v = math.copysign(abs(v_mm_s), u) if one else np.copysign(abs(v_mm_s), u)
+        det = self._trial(u, v)[0]
         if self._carry is not None:
             det = self._carry.landed_mm(det, self._pending)
+        if one:
+            return float(det) if u != 0 else 0.0
         return np.where(u != 0, det, 0.0)
 
     def step(self, u_mm: float, v_mm_s: float) -> float:
@@ -270,16 +276,16 @@ class PlantSimulator:
         if not u_mm:
             self._e *= self._phi  # a zero step carries no innovation: the ar1 error decays
             return 0.0
-        det_a, y1, z1 = self._trial(np.array([u_mm]), np.array([v_mm_s]))
-        det = float(det_a[0])
+        det_s, y1, z1 = self._trial(float(u_mm), float(v_mm_s))
+        det = float(det_s)
         if self._carry is not None:
             det, self._pending = (
                 self._carry.landed_mm(det, self._pending),
                 self._carry.pending_mm(det),
             )
-        self._y = float(y1[0])
+        self._y = float(y1)
         if z1 is not None:
-            self._z = float(z1[0])
+            self._z = float(z1)
         scale = float(noise_scale(self.spec, u_mm, v_mm_s)) if self.noise else 0.0
         eta = float(sample_innovations(self.rng, self.spec, None, scale)) if scale else 0.0
         self._e = self._phi * self._e + eta

@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -107,10 +108,19 @@ def per_step(
 
     `x_mm` is the commanded position before each step, `travel_mm` the session's travel
     before it (the effects that use them say so); both default to 0."""
-    det = np.asarray(u_mm, dtype=float)
+    steps = at_stage(effects, Stage.STEP)
+    return step_effects(np.asarray(u_mm, dtype=float), np.asarray(v_mm_s), steps, x_mm, travel_mm)
+
+
+def step_effects(
+    det: Any, v_mm_s: Any, steps: Sequence[PlantEffect], x_mm: Any = None, travel_mm: Any = None
+) -> Any:
+    """`per_step` on effects already selected and ordered (`at_stage(..., Stage.STEP)`), for
+    arrays or plain floats alike (the simulator's one-candidate path: the same arithmetic
+    without numpy's per-array cost)."""
     s = np.sign(det)
-    inp = StepInputs(np.asarray(v_mm_s), x_mm, travel_mm)
-    for e in at_stage(effects, Stage.STEP):
+    inp = StepInputs(v_mm_s, x_mm, travel_mm)
+    for e in steps:
         det = e.apply(det, s, inp)
     return det
 
