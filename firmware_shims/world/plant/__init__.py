@@ -234,15 +234,15 @@ class PlantSimulator:
         """Motion of each candidate step from the present state before carry-over (nothing
         changes), with the per-step effects' output and the play's output after it. `u` and
         `v_mm_s` are float arrays, or floats for one step (the state broadcasts)."""
-        x = self.command_mm
+        x: Any = self.command_mm
         u_in = self._q(x + u) - self._q(x)
         du = step_effects(u_in, v_mm_s, self._steps, x, self.travel_mm)
-        y0 = self._y
+        y0: Any = self._y
         bl = self._backlash
         z1: Any | None = None
         if bl is not None and bl.active:
             # engaged in this move's direction when not engaged yet
-            z0 = bl.engaged_mm(y0, u) if self._z is None else self._z
+            z0: Any = bl.engaged_mm(y0, u) if self._z is None else self._z
             y1 = y0 + du
             z1 = bl.follow_mm(z0, y1)
             det = self._s(z1) - self._s(z0)
