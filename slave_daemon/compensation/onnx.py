@@ -94,8 +94,9 @@ OUTPUT_SPEC = {
 
 
 def _session(data: bytes, fixed_dims: dict[str, int] | None = None) -> Any:
-    """An onnxruntime session on one thread with full graph optimisation (`fixed_dims`: free
-    dimensions fixed to a size, which lets it fold the graph's shape arithmetic)."""
+    """An onnxruntime session on one thread with full graph optimisation. `fixed_dims`: free
+    dimensions fixed to a size, which lets it fold the graph's shape arithmetic; its few fixed
+    buffers are then allocated without the memory arena (measured ~1.5 µs a run faster)."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
@@ -105,6 +106,7 @@ def _session(data: bytes, fixed_dims: dict[str, int] | None = None) -> Any:
     opts.log_severity_level = 3  # its own errors are raised to us; no stderr chatter
     for name, size in (fixed_dims or {}).items():
         opts.add_free_dimension_override_by_name(name, size)
+        opts.enable_cpu_mem_arena = False
     return ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
 
 

@@ -1,11 +1,15 @@
 """onnxruntime single-step inference as the slave runs it (one window, batch 1, one thread),
-the whole compensation per step (window + inversion), and the slave's resident memory with the
-model loaded (measured in a fresh process that imports the slave daemon and builds it)."""
+the whole compensation per step (window + inversion; the combined compensator — a plant plus a
+learned residual — on one repeated step and over a recorded sequence of varied steps), and the
+slave's resident memory with the model loaded (measured in a fresh process that imports the
+slave daemon and builds it)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import subprocess
 import sys
 import time
@@ -17,8 +21,13 @@ import numpy as np
 from tools.bench import BenchResult, percentiles
 
 NAME = "inference"
-DESCRIPTION = "onnxruntime single-step inference p50/p99 and slave RSS with the model loaded"
+DESCRIPTION = (
+    "onnxruntime single-step inference and per-step compensate() p50/p99 (the combined "
+    "compensator included), slave RSS with the model loaded"
+)
 TARGET_P99_US = 100.0
+#: steps in the recorded sequence the last row replays
+SEQUENCE_N = 300
 
 _RSS_CODE = """
 import json, sys
@@ -62,25 +71,35 @@ def _time(fn, n: int) -> list[float]:
 
 
 def run(args: argparse.Namespace) -> BenchResult:
+    from firmware_shims.daemon.logs import configure_logging
+    from firmware_shims.world.plant import default_plant
     from protocol.messages import Axis
     from slave_daemon.compensation import CompensationConfig, StepContext, build_compensator
+    from slave_daemon.compensation.compensators import PhysicsPredictor, PredictiveCompensator
     from slave_daemon.compensation.features import FeatureWindow
     from slave_daemon.compensation.onnx import DEFAULT_MODEL, OnnxModel
 
     for option, given in (("--model", args.model), ("--combined", args.combined)):
         if given and not Path(given).is_file():  # before any timing starts
             raise SystemExit(f"rcs bench inference: {option} {given}: no such file")
+    configure_logging("console", "warning")  # as quiet as the slave's: no debug line is timed
+    load_before = os.getloadavg()
     path = args.model or str(DEFAULT_MODEL)
     model = OnnxModel(path)
     win = FeatureWindow()
     for _ in range(3):
         win.push(4.0, 10.0, 3.9)
     x = win.window(4.0, 10.0)
+    model.window_one[...] = x
     rows = [
         {
             "what": "onnxruntime run, 1 window",
             **percentiles(_time(lambda: model.predict(x), args.n)),
-        }
+        },
+        {
+            "what": "onnxruntime one-window session (bound buffers: the per-step path)",
+            **percentiles(_time(model.predict_one, args.n)),
+        },
     ]
     ctx = StepContext(Axis.TRANSLATION, 4.0, 60.0, 10.0, 56.0, 56.0)
     for kind in ("paper", "inverse"):
@@ -92,15 +111,31 @@ def run(args: argparse.Namespace) -> BenchResult:
             }
         )
     combined, combined_what = _combined(args.combined, path)
-    one = np.array([4.0])
+    plant = getattr(combined.predictor, "plant", None)  # None: a learned model alone
+    spec = plant.spec if plant is not None else default_plant()
+    plant_only = PredictiveCompensator(
+        PhysicsPredictor(spec),
+        rule="inverse",
+        feedback=True,
+        max_correction_mm=1.0,
+    )
     rows += [
         {
             "what": f"plant + learned residual, 1 prediction ({combined_what})",
-            **percentiles(_time(lambda: combined.predictor.predict(ctx, one), args.n)),
+            **percentiles(_time(lambda: combined.predictor.predict_one(ctx, 4.0), args.n)),
         },
         {
             "what": "compensate() plant + learned residual, inverse+feedback",
             **percentiles(_time(lambda: combined.compensate(ctx), args.n)),
+        },
+        {
+            "what": "compensate() its plant alone (kind model), inverse+feedback",
+            **percentiles(_time(lambda: plant_only.compensate(ctx), args.n)),
+        },
+        {
+            "what": f"compensate() plant + learned residual, {SEQUENCE_N} varied steps "
+            "(bracketing included)",
+            **percentiles(_sequence(combined, spec, args.n)),
         },
     ]
     for r in rows:
@@ -116,15 +151,22 @@ def run(args: argparse.Namespace) -> BenchResult:
         )
         rss[kind] = json.loads(proc.stdout.strip().splitlines()[-1])
     p99 = float(rows[0]["p99"])  # type: ignore[arg-type]
+    combined_p99 = float(rows[5]["p99"])  # type: ignore[arg-type]
+    load = [round(a, 2) for a in (*load_before, *os.getloadavg())]
     figures = {
         "model_id": model.model_id,
         "inference_p50_us": rows[0]["p50"],
         "inference_p99_us": p99,
-        "compensate_inverse_p99_us": rows[2]["p99"],
-        "combined_prediction_p99_us": rows[3]["p99"],
-        "compensate_combined_p99_us": rows[4]["p99"],
+        "inference_one_window_p99_us": rows[1]["p99"],
+        "compensate_inverse_p99_us": rows[3]["p99"],
+        "combined_prediction_p99_us": rows[4]["p99"],
+        "compensate_combined_p50_us": rows[5]["p50"],
+        "compensate_combined_p99_us": combined_p99,
+        "compensate_plant_p99_us": rows[6]["p99"],
+        "compensate_combined_sequence_p99_us": rows[7]["p99"],
         "target_p99_us": TARGET_P99_US,
         "meets_target": bool(p99 <= TARGET_P99_US),
+        "load_average_before_after": load,
         "rss_python_mib": round(rss["none"]["python_mib"], 1),
         "rss_slave_no_model_mib": round(rss["none"]["slave_with_model_mib"], 1),
         "rss_slave_with_model_mib": round(rss["inverse"]["slave_with_model_mib"], 1),
@@ -133,6 +175,8 @@ def run(args: argparse.Namespace) -> BenchResult:
     notes = [
         f"model {model.model_id}; times in µs; target p99 ≤ {TARGET_P99_US:.0f} µs "
         f"({'met' if figures['meets_target'] else 'NOT met'})",
+        f"load average (1, 5, 15 min) before {load[:3]}, after {load[3:]} on "
+        f"{os.cpu_count()} CPUs: p99 on a shared machine is an upper bound",
         f"slave RSS: bare python {figures['rss_python_mib']} MiB, slave without a model "
         f"{figures['rss_slave_no_model_mib']} MiB, with the model loaded "
         f"{figures['rss_slave_with_model_mib']} MiB (torch loaded: {figures['torch_in_slave']})",
@@ -142,11 +186,49 @@ def run(args: argparse.Namespace) -> BenchResult:
         .with_target("inference p99", p99, TARGET_P99_US, unit=" µs")
         .with_target(
             "plant + learned residual, one prediction p99",
-            float(rows[3]["p99"]),  # type: ignore[arg-type]
+            float(rows[4]["p99"]),  # type: ignore[arg-type]
             TARGET_P99_US,
             unit=" µs",
         )
+        .with_target(
+            "plant + learned residual, compensate() p99", combined_p99, TARGET_P99_US, unit=" µs"
+        )
     )
+
+
+def _sequence(comp: Any, spec: Any, n: int) -> list[float]:
+    """Per-step compensate() times over a recorded sequence of varied steps (0.02–10 mm,
+    1–30 mm/s, both ways, pauses): the contexts of one closed loop on the plant `spec`,
+    replayed (each step observed as recorded) until `n` steps are timed."""
+    from protocol.messages import Axis
+    from slave_daemon.compensation import StepContext
+
+    rng = np.random.default_rng(5)
+    sim = spec.simulator(5)
+    sim.reset(60.0)
+    master = drive = 60.0
+    steps = []
+    for i in range(SEQUENCE_N):
+        sign = 1.0 if (i // 25) % 2 == 0 else -1.0
+        size = float(rng.choice([rng.uniform(0.02, 0.5), rng.uniform(1, 5), rng.uniform(1, 10)]))
+        cmd = 0.0 if rng.random() < 0.05 else sign * size
+        v = sign * float(rng.uniform(1, 30))
+        ctx = StepContext(Axis.TRANSLATION, cmd, master + cmd, v, sim.position_mm, drive, 2.0)
+        sent = comp.compensate(ctx)
+        d = sim.step(sent, math.copysign(abs(v), sent) if sent else 0.0)
+        comp.observe(ctx, sent, d)
+        steps.append((ctx, sent, d))
+        master += cmd
+        drive += sent
+    out: list[float] = []
+    while len(out) < n:
+        comp.reset()
+        for ctx, sent, d in steps:
+            t0 = time.perf_counter_ns()
+            comp.compensate(ctx)
+            out.append((time.perf_counter_ns() - t0) / 1e3)
+            comp.observe(ctx, sent, d)
+    return out[:n]
 
 
 def _combined(artefact: str | None, shipped: str) -> tuple[Any, str]:
