@@ -207,6 +207,23 @@ def test_the_fast_path_sends_what_the_batched_path_sends(saved, case: str) -> No
         assert bracketed >= 5
 
 
+@pytest.mark.timeout(60)
+def test_the_one_window_session_predicts_what_the_batched_one_does() -> None:
+    """Bit for bit, on windows the slave builds (a history of steps, then each candidate)."""
+    rng = np.random.default_rng(7)
+    pred = OnnxPredictor(DEFAULT_MODEL)
+    for _ in range(50):
+        u = float(rng.uniform(-11, 11))
+        ctx = StepContext(Axis.TRANSLATION, u, 0.0, float(rng.uniform(-30, 30)), 0.0, 0.0)
+        candidates = u + rng.uniform(-1, 1, 4)
+        batched = pred.predict(ctx, candidates)
+        assert [pred.predict_one(ctx, float(c)) for c in candidates] == batched.tolist()
+        # the bound input holds the last candidate's window, as the batched path builds it
+        window = pred.window.window(float(candidates[-1]), ctx.master_v_mu_s)
+        assert np.array_equal(pred.model.window_one, window)
+        pred.observe(ctx, u, u * float(rng.uniform(0.8, 1.1)))
+
+
 if __name__ == "__main__":
     DATA.parent.mkdir(exist_ok=True)
     data = {case: record(case) for case in [*sorted(PLANTS), "combined"]}

@@ -61,12 +61,13 @@ class OnnxPredictor(Predictor):
         self.model_id = self.model.model_id
         self.window = FeatureWindow()
         self.out_of_domain_n = 0
+        self._input = self.model.window_one[0]  # the one-window session's bound input
 
     def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
         return self.model.predict(self.window.windows(np.asarray(u_mm), ctx.master_v_mu_s))
 
     def predict_one(self, ctx: StepContext, u_mm: float) -> float:
-        self.window.fill(self.model.window_one[0], u_mm, ctx.master_v_mu_s)
+        self.window.fill(self._input, u_mm, ctx.master_v_mu_s)
         return self.model.predict_one()
 
     def applies(self, ctx: StepContext, u_mm: float) -> bool:
