@@ -214,8 +214,13 @@ class PlantEffect(PhysicalEffect):
         raise NotImplementedError
 
 
+def _ramp(y: Any) -> Any:
+    """max(0, y), on floats without numpy's per-call cost."""
+    return max(y, 0.0) if isinstance(y, float) else np.maximum(0.0, y)
+
+
 def _strength_loss(det: np.ndarray, sign: np.ndarray, loss: np.ndarray | float) -> np.ndarray:
-    return sign * np.maximum(0.0, np.abs(det) - loss)
+    return sign * _ramp(abs(det) - loss)
 
 
 def _knee_starts(
@@ -324,7 +329,7 @@ class DepthFriction(PlantEffect):
 
     def apply(self, det: np.ndarray, sign: np.ndarray, inp: StepInputs) -> np.ndarray:
         x = np.zeros_like(det) if inp.x_mm is None else inp.x_mm
-        return _strength_loss(det, sign, self.loss_mm_per_mm * np.maximum(0.0, x - self.entry_mm))
+        return _strength_loss(det, sign, self.loss_mm_per_mm * _ramp(x - self.entry_mm))
 
     @classmethod
     def search(cls, r: Span) -> dict[str, Search]:
@@ -364,8 +369,8 @@ class StepSaturation(PlantEffect):
     natural_zero: ClassVar[frozenset[str]] = frozenset({"slope"})
 
     def apply(self, det: np.ndarray, sign: np.ndarray, inp: StepInputs) -> np.ndarray:
-        a = np.abs(det)
-        return sign * (a - self.slope * np.maximum(0.0, a - self.knee_mm))
+        a = abs(det)
+        return sign * (a - self.slope * _ramp(a - self.knee_mm))
 
     @classmethod
     def search(cls, r: Span) -> dict[str, Search]:
@@ -392,7 +397,7 @@ class VelocityLag(PlantEffect):
     natural_zero: ClassVar[frozenset[str]] = frozenset({"slope_s"})
 
     def apply(self, det: np.ndarray, sign: np.ndarray, inp: StepInputs) -> np.ndarray:
-        lag = self.slope_s * np.maximum(0.0, np.abs(inp.v_mm_s) - self.knee_mm_s)
+        lag = self.slope_s * _ramp(abs(inp.v_mm_s) - self.knee_mm_s)
         return _strength_loss(det, sign, lag)
 
     @classmethod

@@ -12,6 +12,7 @@ cumulative position) as the simulator does when it is not reset between runs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -118,7 +119,7 @@ def step_effects(
     """`per_step` on effects already selected and ordered (`at_stage(..., Stage.STEP)`), for
     arrays or plain floats alike (the simulator's one-candidate path: the same arithmetic
     without numpy's per-array cost)."""
-    s = np.sign(det)
+    s: Any = (math.copysign(1.0, det) if det else 0.0) if isinstance(det, float) else np.sign(det)
     inp = StepInputs(v_mm_s, x_mm, travel_mm)
     for e in steps:
         det = e.apply(det, s, inp)
