@@ -61,7 +61,7 @@ class OnnxPredictor(Predictor):
         self.model_id = self.model.model_id
         self.window = FeatureWindow()
         self.out_of_domain_n = 0
-        self._input = self.model.window_one[0]  # the one-window session's bound input
+        self._input = self.model.window_one.data.cast("B")  # its bound input, as bytes
 
     def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
         return self.model.predict(self.window.windows(np.asarray(u_mm), ctx.master_v_mu_s))

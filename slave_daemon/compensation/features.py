@@ -18,6 +18,9 @@ done here: it lives inside the exported model.
 
 from __future__ import annotations
 
+import struct
+from itertools import chain
+
 import numpy as np
 
 FEATURES = ("displacement_mm", "master_v_mm_s", "velocity_ratio")
@@ -25,6 +28,8 @@ FEATURE_VERSION = 1
 WINDOW_N = 3
 RATIO_CLIP = (0.0, 4.0)
 REST_ROW = (0.0, 0.0, 1.0)
+#: one window as the graph reads it: WINDOW_N rows of the features, float32, native order
+_WINDOW_F32 = struct.Struct(f"={WINDOW_N * len(FEATURES)}f")
 
 
 def velocity_ratio(u_mm: np.ndarray | float, d_mm: np.ndarray | float) -> np.ndarray:
@@ -72,6 +77,7 @@ class FeatureWindow:
 
     def reset(self) -> None:
         self._history = [REST_ROW] * (WINDOW_N - 1)
+        self._flat = tuple(chain.from_iterable(self._history))
         self._ratio = 1.0
 
     def window(self, u_mm: float, v_mm_s: float) -> np.ndarray:
@@ -79,11 +85,10 @@ class FeatureWindow:
         rows = [*self._history, (u_mm, v_mm_s, self._ratio)]
         return np.asarray(rows, dtype=np.float32)[None, :, :]
 
-    def fill(self, out: np.ndarray, u_mm: float, v_mm_s: float) -> None:
-        """Write `window(u_mm, v_mm_s)[0]` into `out` (a model's bound input buffer): the
-        per-step path, without building an array."""
-        out[:-1] = self._history
-        out[-1] = (u_mm, v_mm_s, self._ratio)
+    def fill(self, out: memoryview, u_mm: float, v_mm_s: float) -> None:
+        """Write `window(u_mm, v_mm_s)` into `out`, the bytes of a model's bound float32 input
+        (the per-step path: packed as numpy would cast it, without a numpy call)."""
+        _WINDOW_F32.pack_into(out, 0, *self._flat, u_mm, v_mm_s, self._ratio)
 
     def windows(self, u_mm: np.ndarray, v_mm_s: float) -> np.ndarray:
         """(k, WINDOW_N, 3): the same history with k candidate steps (one batched inference)."""
@@ -95,4 +100,5 @@ class FeatureWindow:
     def push(self, u_mm: float, v_mm_s: float, d_mm: float) -> None:
         """A step was executed: `u_mm` sent, the slave moved `d_mm`."""
         self._history = [*self._history[1:], (u_mm, v_mm_s, self._ratio)]
+        self._flat = tuple(chain.from_iterable(self._history))
         self._ratio = float(velocity_ratio(u_mm, d_mm))
