@@ -103,7 +103,6 @@ def validate_compensator(comp: Compensator, model_id: str) -> None:
     bound = getattr(comp, "max_correction_mm", None)
     if solve is None or bound is None:
         return  # no model (identity, feedback only): nothing to run
-    import numpy as np
 
     from protocol.messages import Axis
     from slave_daemon.compensation import StepContext
@@ -121,7 +120,7 @@ def validate_compensator(comp: Compensator, model_id: str) -> None:
                 v = math.copysign(speed, cmd)
                 ctx = StepContext(Axis.TRANSLATION, cmd, at + cmd, v, at, at)
                 if predictor is not None:
-                    predicted.append(float(predictor.predict(ctx, np.array([cmd]))[0]))
+                    predicted.append(float(predictor.predict_one(ctx, cmd)))
                 corrections.append(float(solve(ctx, cmd)) - cmd)
                 commands.append(cmd)
     except Exception as exc:  # a model that cannot even run is refused, not crashed on

@@ -131,7 +131,7 @@ class WatchedCompensator(Compensator):
         if predictor is None or not sent_mm:
             return sent_mm  # no model: the robot is expected to do what it is told
         try:
-            return float(predictor.predict(ctx, np.array([sent_mm]))[0])
+            return float(predictor.predict_one(ctx, sent_mm))
         except Exception:  # the watch must never break a step
             return sent_mm
 
