@@ -3,8 +3,9 @@ life.
 
 A noise-free copy of the plant simulator (with a simulated robot's world-only physics, if its
 plant file has any: then it is that world's oracle) follows every executed step, so backlash
-and periodic state stay in step with the drive; candidate steps are predicted all at once from
-its state (`PlantSimulator.preview`). The state is the drive's, not the session's: it carries
+and periodic state stay in step with the drive; candidate steps are predicted from its state
+(`PlantSimulator.preview`: a grid at once, or one candidate on floats, `predict_one`, as the
+inversion's iterations ask). The state is the drive's, not the session's: it carries
 across master sessions (the carriage does), and is anchored afresh — the play's output and the
 cyclic error's argument at the measured carriage position — whenever the drive's command is
 not where this copy left it (the first step, moves it did not see, a stop part-way). With an
