@@ -19,10 +19,10 @@ computes: a missing or unreadable file, another format, a wrong id, other featur
 onnxruntime runs with one intra-op thread (the Pi has four cores and the drive loop needs one)
 and full graph optimisation. One window at a time (the slave's per-step predictions) runs on a
 second session of the same graph with the batch fixed at 1, whose input and output are numpy
-buffers bound once (`window_one`, `predict_one`): about half the cost of a `run` call, the same
-numbers (tests/test_compensation_replay.py). The slave needs onnxruntime only (not the `onnx`
-package, which would cost another ~17 MiB): metadata and the content check work on the file's
-bytes.
+buffers bound once (`window_one`, `predict_one`): about a third of the cost of a `run` call,
+the same numbers (tests/test_compensation_replay.py). The slave needs onnxruntime only (not
+the `onnx` package, which would cost another ~17 MiB): metadata and the content check work on
+the file's bytes.
 """
 
 from __future__ import annotations
@@ -106,6 +106,7 @@ def _session(data: bytes, fixed_dims: dict[str, int] | None = None) -> Any:
     opts.log_severity_level = 3  # its own errors are raised to us; no stderr chatter
     for name, size in (fixed_dims or {}).items():
         opts.add_free_dimension_override_by_name(name, size)
+    if fixed_dims:
         opts.enable_cpu_mem_arena = False
     return ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
 
