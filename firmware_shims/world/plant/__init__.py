@@ -48,6 +48,7 @@ from firmware_shims.world.plant.effects import (
     Scale,
     Spread,
     Stage,
+    StepInputs,
     StepSaturation,
     Stiction,
     VelocityLag,
@@ -195,6 +196,7 @@ class PlantSimulator:
         self._carry = carry if carry is not None and carry.fraction else None
         self._phi = spec.phi
         self.travel_mm = 0.0  # session travel Σ|u| (drift)
+        self._inp: StepInputs | None = None  # the last one-candidate inputs (`_inputs`)
         self.reset(0.0)
 
     def reset(self, start_mm: float) -> None:
@@ -214,6 +216,17 @@ class PlantSimulator:
         self._z: float | None = None  # backlash output, engaged on the first move
         self._e = 0.0  # last per-step error (ar1 state)
         self._pending = 0.0  # motion of the last step still to land (carry-over)
+
+    def _inputs(self, v_mm_s: Any, x_mm: Any) -> StepInputs:
+        """What the per-step effects read, kept while one candidate after another is predicted
+        at the same speed, position and travel (an inversion's iterations: building the frozen
+        dataclass anew cost ≈ 2.5 µs a prediction beside the GRU)."""
+        key: tuple[Any, Any, Any] = (v_mm_s, x_mm, self.travel_mm)
+        if not isinstance(v_mm_s, float):
+            return StepInputs(*key)
+        if self._inp is None or (self._inp.v_mm_s, self._inp.x_mm, self._inp.travel_mm) != key:
+            self._inp = StepInputs(*key)
+        return self._inp
 
     def _q(self, y: np.ndarray) -> np.ndarray:
         return y if self._grid is None else self._grid.grid_mm(y)
@@ -236,7 +249,7 @@ class PlantSimulator:
         `v_mm_s` are float arrays, or floats for one step (the state broadcasts)."""
         x: Any = self.command_mm
         u_in = self._q(x + u) - self._q(x)
-        du = step_effects(u_in, v_mm_s, self._steps, x, self.travel_mm)
+        du = step_effects(u_in, self._inputs(v_mm_s, x), self._steps)
         y0: Any = self._y
         bl = self._backlash
         z1: Any | None = None

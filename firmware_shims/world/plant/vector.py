@@ -110,17 +110,15 @@ def per_step(
     `x_mm` is the commanded position before each step, `travel_mm` the session's travel
     before it (the effects that use them say so); both default to 0."""
     steps = at_stage(effects, Stage.STEP)
-    return step_effects(np.asarray(u_mm, dtype=float), np.asarray(v_mm_s), steps, x_mm, travel_mm)
+    inp = StepInputs(np.asarray(v_mm_s), x_mm, travel_mm)
+    return step_effects(np.asarray(u_mm, dtype=float), inp, steps)
 
 
-def step_effects(
-    det: Any, v_mm_s: Any, steps: Sequence[PlantEffect], x_mm: Any = None, travel_mm: Any = None
-) -> Any:
+def step_effects(det: Any, inp: StepInputs, steps: Sequence[PlantEffect]) -> Any:
     """`per_step` on effects already selected and ordered (`at_stage(..., Stage.STEP)`), for
     arrays or plain floats alike (the simulator's one-candidate path: the same arithmetic
     without numpy's per-array cost)."""
     s: Any = (math.copysign(1.0, det) if det else 0.0) if isinstance(det, float) else np.sign(det)
-    inp = StepInputs(v_mm_s, x_mm, travel_mm)
     for e in steps:
         det = e.apply(det, s, inp)
     return det
