@@ -37,6 +37,7 @@ from slave_daemon.compensation.compensators import (
     Predictor,
 )
 from slave_daemon.compensation.onnx import DEFAULT_MODEL
+from slave_daemon.compensation.watch import WatchedCompensator
 
 DATA = Path(__file__).with_name("data") / "compensation_replay.json"
 TOL_MM = 1e-9
@@ -205,6 +206,28 @@ def test_the_fast_path_sends_what_the_batched_path_sends(saved, case: str) -> No
     assert np.count_nonzero(fast != np.array([r[0] for r in rows])) > STEPS_N // 2
     if case != "combined":
         assert bracketed >= 5
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("case", [*sorted(PLANTS), "combined"])
+def test_the_watch_records_the_prediction_of_the_step_sent(saved, case: str) -> None:
+    """The compensation watch takes the solver's own prediction of the sent step when it has
+    one: the same number as predicting that step afresh, one inference a step fewer."""
+    comp = compensator(case)
+    watched = WatchedCompensator(comp)
+    kept = 0
+    for cmd, target, v, pos, drive, was_sent, d, new_session in saved[case]:
+        if new_session:
+            watched.reset()
+        ctx = StepContext(Axis.TRANSLATION, cmd, target, v, pos, drive, 2.0)
+        sent = watched.compensate(ctx)
+        if sent:
+            assert watched._pending is not None
+            fresh = comp.predictor.predict_one(ctx, sent)
+            assert watched._pending[0] == pytest.approx(fresh, abs=1e-12)
+            kept += comp.prediction_of(ctx, sent) is not None
+        watched.observe(ctx, was_sent, d)
+    assert kept > STEPS_N // 3  # the rest were held at the bound, or were pauses
 
 
 @pytest.mark.timeout(60)

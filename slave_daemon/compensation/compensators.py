@@ -185,6 +185,10 @@ class PredictiveCompensator(Compensator):
         parts = [p for p in (predictor.model_id, "fb" if feedback else "") if p]
         self.model_id = "+".join(parts)
         self.bounded_n = 0  # steps whose correction hit the bound (visible in tests/status)
+        #: the solver's best candidate and its prediction (None: the rule predicted none)
+        self._solved: tuple[float, float] | None = None
+        #: (context, sent step, its prediction) of this step, for `prediction_of`
+        self._made: tuple[StepContext, float, float] | None = None
 
     def desired_mm(self, ctx: StepContext) -> float:
         """What this step must achieve: the command, plus (with feedback) the trim, the
@@ -204,30 +208,37 @@ class PredictiveCompensator(Compensator):
         like lost motion below the stiction, or bends back, like a cyclic error on top of it),
         a bracketing search over every step the bound allows."""
         p = self.predictor
+        self._solved = None
         p0 = p.predict_one(ctx, desired)
         u1 = desired + (desired - p0)  # the paper's rule
         if self.rule == "paper":
             return u1
         u0 = desired
-        if abs(p0 - desired) < self.tol_mm:
-            return u0
-        best_u, best_e = u0, abs(p0 - desired)
-        for _ in range(self.iterations_n):
-            p1 = p.predict_one(ctx, u1)
-            if abs(p1 - desired) < best_e:
-                best_u, best_e = u1, abs(p1 - desired)
-            if best_e < self.tol_mm:
-                return best_u
-            slope = (p1 - p0) / (u1 - u0) if u1 != u0 else 1.0
-            if not 0.1 <= slope <= 10.0:  # flat or inverted model: fall back to a unit slope
-                slope = 1.0
-            u0, p0, u1 = u1, p1, u1 + (desired - p1) / slope
-        return self._bracket(ctx, desired, best_u, best_e)
+        best_u, best_p = u0, p0
+        best_e = abs(p0 - desired)
+        if not best_e < self.tol_mm:
+            for _ in range(self.iterations_n):
+                p1 = p.predict_one(ctx, u1)
+                if abs(p1 - desired) < best_e:
+                    best_u, best_p, best_e = u1, p1, abs(p1 - desired)
+                if best_e < self.tol_mm:
+                    break
+                slope = (p1 - p0) / (u1 - u0) if u1 != u0 else 1.0
+                if not 0.1 <= slope <= 10.0:  # flat or inverted model: fall back to a unit slope
+                    slope = 1.0
+                u0, p0, u1 = u1, p1, u1 + (desired - p1) / slope
+            else:
+                best_u, best_p = self._bracket(ctx, desired, best_u, best_p, best_e)
+        self._solved = (best_u, best_p)
+        return best_u
 
-    def _bracket(self, ctx: StepContext, desired: float, best_u: float, best_e: float) -> float:
+    def _bracket(
+        self, ctx: StepContext, desired: float, best_u: float, best_p: float, best_e: float
+    ) -> tuple[float, float]:
         """Grids of candidate steps (one batched prediction each) within the bound and the
         command's direction: the crossing of `desired` nearest to `best_u`, narrowed
-        `BRACKET_ROUNDS` times; without any crossing, the closest prediction."""
+        `BRACKET_ROUNDS` times; without any crossing, the closest prediction. Returns the
+        step and its prediction."""
         cmd = ctx.cmd_delta_mu
         sign = math.copysign(1.0, cmd)
         lo = max(abs(cmd) - self.max_correction_mm, 0.0)
@@ -235,10 +246,12 @@ class PredictiveCompensator(Compensator):
         a, b = lo, hi
         for _ in range(BRACKET_ROUNDS):
             grid = sign * np.linspace(a, b, BRACKET_N)
-            f = self.predictor.predict(ctx, grid) - desired
+            predicted = self.predictor.predict(ctx, grid)
+            f = predicted - desired
             i_best = int(np.argmin(np.abs(f)))
             if abs(f[i_best]) < best_e:
                 best_u, best_e = float(grid[i_best]), float(abs(f[i_best]))
+                best_p = float(predicted[i_best])
             cross = np.flatnonzero(np.signbit(f[:-1]) != np.signbit(f[1:]))
             if cross.size == 0 or best_e < self.tol_mm:
                 break
@@ -248,12 +261,13 @@ class PredictiveCompensator(Compensator):
             # the interval's linear interpolation, if it beats the grid's best point
             t = fa / (fa - fb) if fa != fb else 0.5
             u_t = float(grid[k] + t * (grid[k + 1] - grid[k]))
-            e_t = abs(self.predictor.predict_one(ctx, u_t) - desired)
-            if e_t < best_e:
-                best_u, best_e = u_t, e_t
-        return best_u
+            p_t = self.predictor.predict_one(ctx, u_t)
+            if abs(p_t - desired) < best_e:
+                best_u, best_p, best_e = u_t, p_t, abs(p_t - desired)
+        return best_u, best_p
 
     def compensate(self, ctx: StepContext) -> float:
+        self._made = self._solved = None
         cmd = ctx.cmd_delta_mu
         if cmd == 0.0:
             return 0.0  # a pause is never turned into a move
@@ -266,12 +280,22 @@ class PredictiveCompensator(Compensator):
         if clamped != u:
             self.bounded_n += 1
             log.debug("correction_bounded", cmd_mm=cmd, wanted_mm=u, sent_mm=clamped)
+        if self._solved is not None and self._solved[0] == clamped:
+            self._made = (ctx, clamped, self._solved[1])
         return clamped
 
+    def prediction_of(self, ctx: StepContext, sent_mm: float) -> float | None:
+        """The prediction already made for the step just sent (the solver's own candidate), if
+        it was one: the watch then needs no inference of its own."""
+        made = self._made
+        return made[2] if made is not None and made[0] is ctx and made[1] == sent_mm else None
+
     def observe(self, ctx: StepContext, sent_mu: float, measured_delta_mu: float) -> None:
+        self._made = None
         self.predictor.observe(ctx, sent_mu, measured_delta_mu)
 
     def reset(self) -> None:
+        self._made = None
         self.predictor.reset()
 
 

@@ -118,7 +118,8 @@ class CompensationWatch:
 
 class WatchedCompensator(Compensator):
     """Delegates to `inner` and records, per executed step, measured minus predicted and
-    whether the correction was held at the bound. Costs one more model inference a step."""
+    whether the correction was held at the bound. Costs one more model inference a step unless
+    the step sent is the solver's own candidate (its prediction is kept)."""
 
     def __init__(self, inner: Compensator) -> None:
         self.inner = inner
@@ -130,6 +131,10 @@ class WatchedCompensator(Compensator):
         predictor = getattr(self.inner, "predictor", None)
         if predictor is None or not sent_mm:
             return sent_mm  # no model: the robot is expected to do what it is told
+        known = getattr(self.inner, "prediction_of", None)
+        made = known(ctx, sent_mm) if known is not None else None
+        if made is not None:  # the solver's own candidate: its prediction is already made
+            return made
         try:
             return float(predictor.predict_one(ctx, sent_mm))
         except Exception:  # the watch must never break a step
