@@ -13,7 +13,7 @@ from tools.bench import inference
 @pytest.mark.timeout(120)
 def test_every_row_runs_and_names_its_targets() -> None:
     res = inference.run(argparse.Namespace(model=None, n=20, combined=None))
-    assert [r["n"] for r in res.rows] == [20] * 8
+    assert [r["n"] for r in res.rows] == [20] * 9
     assert {t.name for t in res.targets} == {
         "inference p99",
         "plant + learned residual, one prediction p99",

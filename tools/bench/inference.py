@@ -78,6 +78,7 @@ def run(args: argparse.Namespace) -> BenchResult:
     from slave_daemon.compensation.compensators import PhysicsPredictor, PredictiveCompensator
     from slave_daemon.compensation.features import FeatureWindow
     from slave_daemon.compensation.onnx import DEFAULT_MODEL, OnnxModel
+    from slave_daemon.compensation.watch import WatchedCompensator
 
     for option, given in (("--model", args.model), ("--combined", args.combined)):
         if given and not Path(given).is_file():  # before any timing starts
@@ -111,6 +112,7 @@ def run(args: argparse.Namespace) -> BenchResult:
             }
         )
     combined, combined_what = _combined(args.combined, path)
+    watched = WatchedCompensator(combined)
     plant = getattr(combined.predictor, "plant", None)  # None: a learned model alone
     spec = plant.spec if plant is not None else default_plant()
     plant_only = PredictiveCompensator(
@@ -136,6 +138,11 @@ def run(args: argparse.Namespace) -> BenchResult:
             "what": f"compensate() plant + learned residual, {SEQUENCE_N} varied steps "
             "(bracketing included)",
             **percentiles(_sequence(combined, spec, args.n)),
+        },
+        {
+            "what": "the same step through the slave's compensation watch (its prediction of "
+            "the sent step)",
+            **percentiles(_time(lambda: watched.compensate(ctx), args.n)),
         },
     ]
     for r in rows:
@@ -164,6 +171,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         "compensate_combined_p99_us": combined_p99,
         "compensate_plant_p99_us": rows[6]["p99"],
         "compensate_combined_sequence_p99_us": rows[7]["p99"],
+        "compensate_combined_watched_p99_us": rows[8]["p99"],
         "target_p99_us": TARGET_P99_US,
         "meets_target": bool(p99 <= TARGET_P99_US),
         "load_average_before_after": load,
