@@ -163,7 +163,7 @@ def replay(comp: PredictiveCompensator, rows: list[list[float]]) -> tuple[np.nda
     bracketed = [0]
     inner = comp._bracket
 
-    def counting(*args: Any) -> float:
+    def counting(*args: Any) -> Any:
         bracketed[0] += 1
         return inner(*args)
 
