@@ -135,14 +135,14 @@ def run(args: argparse.Namespace) -> BenchResult:
             **percentiles(_time(lambda: plant_only.compensate(ctx), args.n)),
         },
         {
+            "what": "the combined step through the slave's compensation watch (its prediction of "
+            "the sent step)",
+            **percentiles(_time(lambda: watched.compensate(ctx), args.n)),
+        },
+        {
             "what": f"compensate() plant + learned residual, {SEQUENCE_N} varied steps "
             "(bracketing included)",
             **percentiles(_sequence(combined, spec, args.n)),
-        },
-        {
-            "what": "the same step through the slave's compensation watch (its prediction of "
-            "the sent step)",
-            **percentiles(_time(lambda: watched.compensate(ctx), args.n)),
         },
     ]
     for r in rows:
@@ -170,8 +170,8 @@ def run(args: argparse.Namespace) -> BenchResult:
         "compensate_combined_p50_us": rows[5]["p50"],
         "compensate_combined_p99_us": combined_p99,
         "compensate_plant_p99_us": rows[6]["p99"],
-        "compensate_combined_sequence_p99_us": rows[7]["p99"],
-        "compensate_combined_watched_p99_us": rows[8]["p99"],
+        "compensate_combined_watched_p99_us": rows[7]["p99"],
+        "compensate_combined_sequence_p99_us": rows[8]["p99"],
         "target_p99_us": TARGET_P99_US,
         "meets_target": bool(p99 <= TARGET_P99_US),
         "load_average_before_after": load,
