@@ -18,6 +18,9 @@ done here: it lives inside the exported model.
 
 from __future__ import annotations
 
+import struct
+from itertools import chain
+
 import numpy as np
 
 FEATURES = ("displacement_mm", "master_v_mm_s", "velocity_ratio")
@@ -25,6 +28,8 @@ FEATURE_VERSION = 1
 WINDOW_N = 3
 RATIO_CLIP = (0.0, 4.0)
 REST_ROW = (0.0, 0.0, 1.0)
+#: one window as the graph reads it: WINDOW_N rows of the features, float32, native order
+_WINDOW_F32 = struct.Struct(f"={WINDOW_N * len(FEATURES)}f")
 
 
 def velocity_ratio(u_mm: np.ndarray | float, d_mm: np.ndarray | float) -> np.ndarray:
@@ -72,12 +77,18 @@ class FeatureWindow:
 
     def reset(self) -> None:
         self._history = [REST_ROW] * (WINDOW_N - 1)
+        self._flat = tuple(chain.from_iterable(self._history))
         self._ratio = 1.0
 
     def window(self, u_mm: float, v_mm_s: float) -> np.ndarray:
         """The (1, WINDOW_N, 3) window for a candidate step `u_mm` at `v_mm_s`."""
         rows = [*self._history, (u_mm, v_mm_s, self._ratio)]
         return np.asarray(rows, dtype=np.float32)[None, :, :]
+
+    def fill(self, out: memoryview, u_mm: float, v_mm_s: float) -> None:
+        """Write `window(u_mm, v_mm_s)` into `out`, the bytes of a model's bound float32 input
+        (the per-step path: packed as numpy would cast it, without a numpy call)."""
+        _WINDOW_F32.pack_into(out, 0, *self._flat, u_mm, v_mm_s, self._ratio)
 
     def windows(self, u_mm: np.ndarray, v_mm_s: float) -> np.ndarray:
         """(k, WINDOW_N, 3): the same history with k candidate steps (one batched inference)."""
@@ -89,4 +100,5 @@ class FeatureWindow:
     def push(self, u_mm: float, v_mm_s: float, d_mm: float) -> None:
         """A step was executed: `u_mm` sent, the slave moved `d_mm`."""
         self._history = [*self._history[1:], (u_mm, v_mm_s, self._ratio)]
+        self._flat = tuple(chain.from_iterable(self._history))
         self._ratio = float(velocity_ratio(u_mm, d_mm))

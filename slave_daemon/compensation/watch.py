@@ -167,8 +167,9 @@ def replay(comp: Compensator, recent: deque[Executed]) -> None:
 
 class WatchedCompensator(Compensator):
     """Delegates to `inner` and records, per executed step, measured minus predicted and
-    whether the correction was held at the bound (costs one more model inference a step), and
-    the step itself in `recent` (shared by the axis's successive wrappers)."""
+    whether the correction was held at the bound (one more model inference a step, unless the
+    step sent is the solver's own candidate: its prediction is kept), and the step itself in
+    `recent` (shared by the axis's successive wrappers)."""
 
     def __init__(
         self,
@@ -187,8 +188,12 @@ class WatchedCompensator(Compensator):
         predictor = getattr(self.inner, "predictor", None)
         if predictor is None or not sent_mm:
             return sent_mm  # no model: the robot is expected to do what it is told
+        known = getattr(self.inner, "prediction_of", None)
+        made = known(ctx, sent_mm) if known is not None else None
+        if made is not None:  # the solver's own candidate: its prediction is already made
+            return made
         try:
-            return float(predictor.predict(ctx, np.array([sent_mm]))[0])
+            return float(predictor.predict_one(ctx, sent_mm))
         except Exception:  # the watch must never break a step
             return sent_mm
 

@@ -12,9 +12,11 @@ cumulative position) as the simulator does when it is not reset between runs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -107,10 +109,17 @@ def per_step(
 
     `x_mm` is the commanded position before each step, `travel_mm` the session's travel
     before it (the effects that use them say so); both default to 0."""
-    det = np.asarray(u_mm, dtype=float)
-    s = np.sign(det)
+    steps = at_stage(effects, Stage.STEP)
     inp = StepInputs(np.asarray(v_mm_s), x_mm, travel_mm)
-    for e in at_stage(effects, Stage.STEP):
+    return step_effects(np.asarray(u_mm, dtype=float), inp, steps)
+
+
+def step_effects(det: Any, inp: StepInputs, steps: Sequence[PlantEffect]) -> Any:
+    """`per_step` on effects already selected and ordered (`at_stage(..., Stage.STEP)`), for
+    arrays or plain floats alike (the simulator's one-candidate path: the same arithmetic
+    without numpy's per-array cost)."""
+    s: Any = (math.copysign(1.0, det) if det else 0.0) if isinstance(det, float) else np.sign(det)
+    for e in steps:
         det = e.apply(det, s, inp)
     return det
 
