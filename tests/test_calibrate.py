@@ -213,3 +213,64 @@ def test_the_director_keeps_the_slaves_commanded_position_inside_the_limits() ->
     assert director.fit(30.0, 122.0, commanded_mm=120.0) == pytest.approx(hi - 122.0)
     director.sign = -1.0
     assert director.fit(30.0, 20.0, commanded_mm=18.0) == pytest.approx(-(18.0 - 15.0 - MARGIN_MM))
+
+
+def _fake_result(step_mm: float) -> dict:
+    m = {
+        "step_max_mm": step_mm,
+        "step_median_mm": step_mm / 3,
+        "end_max_mm": 0.012,
+        "end_median_mm": 0.006,
+        "runs_n": 4,
+        "steps_n": 120,
+    }
+    paired = {"gain_mm": 0.0, "se_mm": 0.001, "better": False, "worse": False}
+    return {
+        "before": m,
+        "after": m,
+        "same_noise": {"before": m, "after": m, "oracle": m},
+        "oracle_repeat": m,
+        "oracle_hair": m,
+        "floor": m,
+        "versus_oracle": {"step_max": paired, "end": paired},
+        "accepted": True,
+        "effects": [{"name": "stiction"}],
+        "training": {"variant": "v", "kind": "plant", "kind_reason": "r"},
+        "stages_s": {"excitation": 1.0},
+        "steps_recorded": 400,
+        "model_id": "plant-x",
+    }
+
+
+def test_the_bench_measures_the_other_robots_when_one_fails(monkeypatch, tmp_path) -> None:
+    """A robot whose calibration stops is a row with its reason (the first row here, so it
+    keeps the table's columns) and counts as not met; the robots after it are measured."""
+    import argparse
+
+    import tools.calibrate.pipeline as pipeline
+    from tools.bench import calibrate as bench
+    from tools.client import ClientError
+
+    def fake(plant_file, opts):
+        if opts.work.name == "speed-cap":
+            opts.stages_s["excitation"] = 2.0
+            raise ClientError("step POSITION_MISMATCH: 5.07 mm short\nsecond line")
+        if opts.work.name == "slip":
+            raise KeyError("after")
+        return _fake_result(0.04)
+
+    monkeypatch.setattr(pipeline, "calibrate_loopback", fake)
+    monkeypatch.setattr(pipeline, "quiet_logs", lambda: None)
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    args = parser.parse_args(["--robots", "speed-cap,slip,lead", "--work", str(tmp_path)])
+    res = bench.run(args)
+    failed = [r for r in res.rows if r["model"].startswith("failed")]
+    assert [r["robot"] for r in failed] == ["speed-cap", "slip"]
+    assert failed[0]["model"] == "failed in excitation: step POSITION_MISMATCH: 5.07 mm short"
+    assert failed[1]["model"] == "failed in start: KeyError: 'after'"
+    assert list(res.rows[0]) == list(bench.ROW_KEYS)
+    assert any(r["robot"] == "lead" and r["model"] == "twin: after" for r in res.rows)
+    assert res.figures["failed"] == ["slip", "speed-cap"]
+    assert res.figures["robots"]["lead"]["met"] and not res.figures["all_met"]
+    assert "speed-cap: FAILED in excitation" in res.table()

@@ -279,8 +279,175 @@ def replay(root: Path, runs_n: int, seed: int) -> BenchResult:
     return BenchResult(NAME, rows, figures, ["in-process replay on one noise draw"])
 
 
+def _measured(
+    name: str, res: dict[str, Any], wall: float
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """One calibrated robot's rows and figures."""
+    from tools.calibrate.pipeline import Z_NOISE
+
+    rows: list[dict[str, Any]] = []
+    b, a = res["before"], res["after"]
+    same = res["same_noise"]  # the twins: the same noise step for step
+    sb, sa, o = same["before"], same["after"], same["oracle"]
+    step_ratio, end_ratio = _ratios(sa, o)
+    # on independent noise (the calibrated slave's own validation against the oracle's
+    # twin), and the oracle against itself on new noise: the spread of such a ratio
+    free_step_ratio, free_end_ratio = _ratios(a, o)
+    rep = res["oracle_repeat"]
+    oracle_step_ratio, oracle_end_ratio = _ratios(rep, o)
+    # an oracle 1e-5 off, on the same noise: the spread that rounding alone leaves
+    hair = res["oracle_hair"]
+    hair_step_ratio, hair_end_ratio = _ratios(hair, o)
+    met = step_ratio <= RATIO_TARGET and end_ratio <= RATIO_TARGET
+    over = {
+        "step_max": excess_steps(sa["step_max_mm"], o["step_max_mm"]),
+        "end": excess_steps(sa["end_max_mm"], o["end_max_mm"]),
+    }
+    # missed by less than one actuator step: met to the robot's resolution
+    met_to_step = all(v < 1.0 for v in over.values())
+    vs = res.get("versus_oracle", {})
+    # worse than the oracle beyond what differs between runs (paired per run on the same
+    # noise, 2 standard errors)
+    worse = {k: bool(-t["gain_mm"] > Z_NOISE * t["se_mm"]) for k, t in vs.items()}
+    paired = " / ".join(
+        f"{-vs[k]['gain_mm'] * 1e3:+.1f}±{vs[k]['se_mm'] * 1e3:.1f} µm"
+        for k in ("step_max", "end")
+        if k in vs
+    )
+    ratios = {
+        "after": f"{free_step_ratio:.2f}× / {free_end_ratio:.2f}× (new noise)",
+        "twin: after": f"{step_ratio:.2f}× / {end_ratio:.2f}×",
+        "oracle again (new noise)": f"{oracle_step_ratio:.2f}× / {oracle_end_ratio:.2f}×",
+        "twin: oracle a hair off": f"{hair_step_ratio:.2f}× / {hair_end_ratio:.2f}×",
+    }
+    floor = res["floor"]
+    to_floor = {k: ratio_to_floor(m, floor) for k, m in (("oracle", o), ("after", sa))}
+    for label, m in (
+        ("before (shipped)", b),
+        ("after", a),
+        ("twin: before (shipped)", sb),
+        ("twin: after", sa),
+        ("twin: oracle", o),
+        ("oracle again (new noise)", rep),
+        ("twin: oracle a hair off", hair),
+    ):
+        rows.append(
+            {
+                "robot": name,
+                "model": label,
+                "step max mm": m["step_max_mm"],
+                "step median mm": m["step_median_mm"],
+                "end max mm": m["end_max_mm"],
+                "÷ oracle (step / end)": ratios.get(label, ""),
+                "÷ floor (step / end)": _floor_text(m, floor),
+                "target ≤1.2×": ("met" if met else "met to 1 step" if met_to_step else "not met")
+                if label == "twin: after"
+                else "",
+                "twin after − oracle per run (step max / end)": (
+                    paired + (" worse" if any(worse.values()) else " within noise")
+                    if label == "twin: after" and paired
+                    else ""
+                ),
+            }
+        )
+    rows.append(
+        {
+            "robot": name,
+            "model": "noise floor (its noise and the drive step alone)",
+            "step max mm": floor["step_max_mm"],
+            "step median mm": floor["step_median_mm"],
+            "end max mm": floor["end_max_mm"],
+        }
+    )
+    figure = {
+        "floor": floor,
+        "oracle_vs_floor": to_floor["oracle"],
+        "after_vs_floor": to_floor["after"],
+        "oracle_at_floor": at_floor(o, floor, FLOOR_ORACLE_TARGET),
+        "after_at_floor": at_floor(sa, floor, FLOOR_AFTER_TARGET),
+        "before": b,
+        "after": a,
+        "same_noise": same,
+        "oracle": o,
+        "step_ratio": step_ratio,
+        "end_ratio": end_ratio,
+        "new_noise_step_ratio": free_step_ratio,
+        "new_noise_end_ratio": free_end_ratio,
+        "oracle_repeat": rep,
+        "oracle_step_ratio": oracle_step_ratio,
+        "oracle_end_ratio": oracle_end_ratio,
+        "oracle_hair": hair,
+        "hair_step_ratio": hair_step_ratio,
+        "hair_end_ratio": hair_end_ratio,
+        "met": met,
+        "steps_over_target": over,
+        "met_to_one_step": met_to_step,
+        "versus_oracle": vs,
+        "worse_than_oracle_beyond_noise": worse,
+        "accepted": res["accepted"],
+        "effects": [e["name"] for e in res["effects"]],
+        "variant": res["training"]["variant"],
+        "kind": res["training"]["kind"],
+        "kind_reason": res["training"]["kind_reason"],
+        "stages_s": res["stages_s"],
+        "wall_s": round(wall, 1),
+        "wall_met": wall <= WALL_TARGET_S,
+        "steps_recorded": res["steps_recorded"],
+        "model_id": res["model_id"],
+    }
+    return rows, figure
+
+
+#: the columns of a robot's rows (a failed robot's row has them too: the table takes its
+#: columns from the first row)
+ROW_KEYS = (
+    "robot",
+    "model",
+    "step max mm",
+    "step median mm",
+    "end max mm",
+    "÷ oracle (step / end)",
+    "÷ floor (step / end)",
+    "target ≤1.2×",
+    "twin after − oracle per run (step max / end)",
+)
+
+
+def failure_reason(exc: BaseException) -> str:
+    """One line: the pipeline's own errors say what went wrong; anything else is named."""
+    from tools.calibrate.pipeline import CalibrationError
+    from tools.client import ClientError
+
+    lines = str(exc).strip().splitlines()
+    text = lines[0] if lines else ""
+    if isinstance(exc, CalibrationError | ClientError) and text:
+        return text
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _failed(
+    name: str, exc: BaseException, wall: float, stages_s: dict[str, float]
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """A robot whose calibration stopped: one row with the reason, figures that count it as
+    not met (the other robots are still measured)."""
+    reason = failure_reason(exc)
+    stage = next(reversed(stages_s), "start") if stages_s else "start"
+    row: dict[str, Any] = dict.fromkeys(ROW_KEYS, "")
+    row.update(robot=name, model=f"failed in {stage}: {reason}", **{"target ≤1.2×": "not met"})
+    figure = {
+        "failed": reason,
+        "failed_stage": stage,
+        "stages_s": dict(stages_s),
+        "wall_s": round(wall, 1),
+        "wall_met": False,
+        "met": False,
+        "met_to_one_step": False,
+    }
+    return [row], figure
+
+
 def run(args: argparse.Namespace) -> BenchResult:
-    from tools.calibrate.pipeline import Z_NOISE, Options, calibrate_loopback, quiet_logs
+    from tools.calibrate.pipeline import Options, calibrate_loopback, quiet_logs
 
     quiet_logs()
     if args.replay:
@@ -320,121 +487,21 @@ def run(args: argparse.Namespace) -> BenchResult:
                 kind=args.candidate,
             )
             t0 = time.monotonic()
-            res = calibrate_loopback(plant_file, opts)
-            wall = time.monotonic() - t0
-            b, a = res["before"], res["after"]
-            same = res["same_noise"]  # the twins: the same noise step for step
-            sb, sa, o = same["before"], same["after"], same["oracle"]
-            step_ratio, end_ratio = _ratios(sa, o)
-            # on independent noise (the calibrated slave's own validation against the oracle's
-            # twin), and the oracle against itself on new noise: the spread of such a ratio
-            free_step_ratio, free_end_ratio = _ratios(a, o)
-            rep = res["oracle_repeat"]
-            oracle_step_ratio, oracle_end_ratio = _ratios(rep, o)
-            # an oracle 1e-5 off, on the same noise: the spread that rounding alone leaves
-            hair = res["oracle_hair"]
-            hair_step_ratio, hair_end_ratio = _ratios(hair, o)
-            met = step_ratio <= RATIO_TARGET and end_ratio <= RATIO_TARGET
-            over = {
-                "step_max": excess_steps(sa["step_max_mm"], o["step_max_mm"]),
-                "end": excess_steps(sa["end_max_mm"], o["end_max_mm"]),
-            }
-            # missed by less than one actuator step: met to the robot's resolution
-            met_to_step = all(v < 1.0 for v in over.values())
-            vs = res.get("versus_oracle", {})
-            # worse than the oracle beyond what differs between runs (paired per run on the same
-            # noise, 2 standard errors)
-            worse = {k: bool(-t["gain_mm"] > Z_NOISE * t["se_mm"]) for k, t in vs.items()}
-            paired = " / ".join(
-                f"{-vs[k]['gain_mm'] * 1e3:+.1f}±{vs[k]['se_mm'] * 1e3:.1f} µm"
-                for k in ("step_max", "end")
-                if k in vs
-            )
-            ratios = {
-                "after": f"{free_step_ratio:.2f}× / {free_end_ratio:.2f}× (new noise)",
-                "twin: after": f"{step_ratio:.2f}× / {end_ratio:.2f}×",
-                "oracle again (new noise)": f"{oracle_step_ratio:.2f}× / {oracle_end_ratio:.2f}×",
-                "twin: oracle a hair off": f"{hair_step_ratio:.2f}× / {hair_end_ratio:.2f}×",
-            }
-            floor = res["floor"]
-            to_floor = {k: ratio_to_floor(m, floor) for k, m in (("oracle", o), ("after", sa))}
-            for label, m in (
-                ("before (shipped)", b),
-                ("after", a),
-                ("twin: before (shipped)", sb),
-                ("twin: after", sa),
-                ("twin: oracle", o),
-                ("oracle again (new noise)", rep),
-                ("twin: oracle a hair off", hair),
-            ):
-                rows.append(
-                    {
-                        "robot": name,
-                        "model": label,
-                        "step max mm": m["step_max_mm"],
-                        "step median mm": m["step_median_mm"],
-                        "end max mm": m["end_max_mm"],
-                        "÷ oracle (step / end)": ratios.get(label, ""),
-                        "÷ floor (step / end)": _floor_text(m, floor),
-                        "target ≤1.2×": (
-                            "met" if met else "met to 1 step" if met_to_step else "not met"
-                        )
-                        if label == "twin: after"
-                        else "",
-                        "twin after − oracle per run (step max / end)": (
-                            paired + (" worse" if any(worse.values()) else " within noise")
-                            if label == "twin: after" and paired
-                            else ""
-                        ),
-                    }
-                )
-            rows.append(
-                {
-                    "robot": name,
-                    "model": "noise floor (its noise and the drive step alone)",
-                    "step max mm": floor["step_max_mm"],
-                    "step median mm": floor["step_median_mm"],
-                    "end max mm": floor["end_max_mm"],
-                }
-            )
-            figures["robots"][name] = {
-                "floor": floor,
-                "oracle_vs_floor": to_floor["oracle"],
-                "after_vs_floor": to_floor["after"],
-                "oracle_at_floor": at_floor(o, floor, FLOOR_ORACLE_TARGET),
-                "after_at_floor": at_floor(sa, floor, FLOOR_AFTER_TARGET),
-                "before": b,
-                "after": a,
-                "same_noise": same,
-                "oracle": o,
-                "step_ratio": step_ratio,
-                "end_ratio": end_ratio,
-                "new_noise_step_ratio": free_step_ratio,
-                "new_noise_end_ratio": free_end_ratio,
-                "oracle_repeat": rep,
-                "oracle_step_ratio": oracle_step_ratio,
-                "oracle_end_ratio": oracle_end_ratio,
-                "oracle_hair": hair,
-                "hair_step_ratio": hair_step_ratio,
-                "hair_end_ratio": hair_end_ratio,
-                "met": met,
-                "steps_over_target": over,
-                "met_to_one_step": met_to_step,
-                "versus_oracle": vs,
-                "worse_than_oracle_beyond_noise": worse,
-                "accepted": res["accepted"],
-                "effects": [e["name"] for e in res["effects"]],
-                "variant": res["training"]["variant"],
-                "kind": res["training"]["kind"],
-                "kind_reason": res["training"]["kind_reason"],
-                "stages_s": res["stages_s"],
-                "wall_s": round(wall, 1),
-                "wall_met": wall <= WALL_TARGET_S,
-                "steps_recorded": res["steps_recorded"],
-                "model_id": res["model_id"],
-            }
+            try:
+                res = calibrate_loopback(plant_file, opts)
+                got, figure = _measured(name, res, time.monotonic() - t0)
+            except Exception as exc:  # one robot's failure is its row; the others are measured
+                got, figure = _failed(name, exc, time.monotonic() - t0, opts.stages_s)
+            rows += got
+            figures["robots"][name] = figure
     notes = []
+    measured = {n: f for n, f in figures["robots"].items() if "failed" not in f}
     for name, f in figures["robots"].items():
+        if "failed" in f:
+            notes.append(
+                f"{name}: FAILED in {f['failed_stage']} after {f['wall_s']:.0f} s: {f['failed']}"
+            )
+            continue
         stages = ", ".join(f"{k} {v:.0f} s" for k, v in f["stages_s"].items())
         notes.append(
             f"{name}: {f['steps_recorded']} steps, found {', '.join(f['effects'])}; "
@@ -443,7 +510,7 @@ def run(args: argparse.Namespace) -> BenchResult:
             f"{f['wall_s']:.0f} s ({'met' if f['wall_met'] else 'not met'} ≤ "
             f"{WALL_TARGET_S:.0f} s): {stages}"
         )
-    for name, f in figures["robots"].items():
+    for name, f in measured.items():
         fo, fa = f["oracle_vs_floor"], f["after_vs_floor"]
         notes.append(
             f"{name}: noise floor {f['floor']['step_max_mm']:.4f} / {f['floor']['end_max_mm']:.4f}"
@@ -452,6 +519,7 @@ def run(args: argparse.Namespace) -> BenchResult:
             f"≤{FLOOR_ORACLE_TARGET}×), after {fa['step_max']:.2f}× / {fa['end_max']:.2f}× "
             f"({'met' if f['after_at_floor'] else 'not met'} ≤{FLOOR_AFTER_TARGET}×)"
         )
+    figures["failed"] = sorted(set(figures["robots"]) - set(measured))
     figures["all_met"] = all(f["met"] for f in figures["robots"].values())
     figures["all_met_to_one_step"] = all(f["met_to_one_step"] for f in figures["robots"].values())
     figures["actuator_step_mm"] = STEP_MM
