@@ -37,7 +37,8 @@ def test_design_fills_the_budget_and_spreads_over_what_the_master_can_do() -> No
     assert s["size_mm_min"] < 0.05 and 9.0 < s["size_mm_max"] <= LIMITS.max_step_mm
     assert s["speed_mm_s_min"] < 2.0 and 28.0 < s["speed_mm_s_max"] <= 30.0
     assert s["reversals_n"] > 20 and s["dwells_n"] > 100
-    assert all(v > 300 for v in s["blocks"].values())
+    assert s["blocks"]["probe"] == 13  # the speed probe opens it
+    assert all(v > 300 for k, v in s["blocks"].items() if k != "probe")
     # the real robot's time is stated (motion, dwells and the link's per-step cost)
     assert 10 * 60 < d.real_time_s() < 60 * 60
     assert excitation(2000, LIMITS, seed=3).steps == d.steps  # seeded
@@ -274,3 +275,127 @@ def test_the_bench_measures_the_other_robots_when_one_fails(monkeypatch, tmp_pat
     assert res.figures["failed"] == ["slip", "speed-cap"]
     assert res.figures["robots"]["lead"]["met"] and not res.figures["all_met"]
     assert "speed-cap: FAILED in excitation" in res.table()
+
+
+class _PlantMaster:
+    """The slave as `record_excitation` sees it, over a simulated robot in-process: steps
+    executed uncompensated, a new session starting the slave's command where the carriage is.
+    `late_mm` keeps what each step left to land in the next one (a speed-capped drive)."""
+
+    def __init__(self, robot: PlantSpec, limits: Limits) -> None:
+        self.sim = robot.simulator(5)
+        self.sim.reset(limits.min_mm)
+        self.late_mm: list[float] = []
+        self.sessions_n = 0
+
+    async def session(self, _target: object) -> _PlantMaster:
+        self.sessions_n += 1
+        self.position_mm = self.commanded_mm = self.sim.position_mm
+        return self
+
+    async def step(self, delta_mm: float, v_mm_s: float, target_mm: float, *a, **k):
+        from types import SimpleNamespace
+
+        from protocol.messages import AckReason, AckStatus
+
+        before = self.sim.position_mm
+        self.sim.step(delta_mm, v_mm_s)
+        self.late_mm.append(abs(getattr(self.sim, "_late", 0.0)))
+        self.position_mm = self.sim.position_mm
+        self.commanded_mm += delta_mm
+        return SimpleNamespace(
+            status=AckStatus.DONE,
+            reason=AckReason.NONE,
+            detail="",
+            sent_delta_mu=delta_mm,
+            slave_before_mu=before,
+            slave_after_mu=self.sim.position_mm,
+            move_ms=1.0,
+            total_ms=1.0,
+            force_n=None,
+        )
+
+    async def stop(self, reason: str) -> None:
+        pass
+
+    async def __aexit__(self, *exc: object) -> None:
+        pass
+
+
+def _record(monkeypatch, tmp_path, robot: PlantSpec, steps_n: int):
+    import asyncio
+
+    from tools.calibrate import runs
+
+    fake = _PlantMaster(robot, LIMITS)
+    monkeypatch.setattr(runs, "_excitation_session", fake.session)
+    design = excitation(steps_n, LIMITS, seed=2)
+    out = tmp_path / "excitation.csv"
+    rec = asyncio.run(runs.record_excitation(None, design, out, time_scale=1e6))  # type: ignore[arg-type]
+    return fake, design, rec
+
+
+def test_the_excitation_probes_the_speed_first_and_keeps_a_capped_drive_within_its_tolerance(
+    monkeypatch, tmp_path
+) -> None:
+    """On the speed-capped robot (12 mm/s, 50 ms to finish a step) the probe measures the cap;
+    the steps that would leave more than a millimetre to land later are played slower, so no
+    step ends near the drive's 5 mm tolerance (played as designed, some would pass it)."""
+    from tools.bench.calibrate import robot_plant
+    from tools.calibrate.design import LATE_MAX_MM, probe_block
+
+    fake, design, rec = _record(monkeypatch, tmp_path, robot_plant("speed-cap"), 600)
+    assert [s.block for s in design.steps[: len(probe_block(LIMITS))]] == ["probe"] * 13
+    assert design.n == 600 and design.summary()["blocks"]["probe"] == 13
+    speed = rec.speed
+    assert speed["cap_mm_s"] == pytest.approx(12.0, abs=0.3), speed
+    assert speed["dwell_s"] == pytest.approx(0.05, abs=0.01), speed
+    assert 20 < speed["slowed_n"] < 300
+    after_probe = fake.late_mm[1 + 13 :]  # the first take-up, the probe
+    # the cap measured to ~1 %: about a millimetre, far from the 5 mm that faults
+    assert max(fake.late_mm) > 1.5 and max(after_probe) <= 1.25 * LATE_MAX_MM
+    from tools.calibrate.design import SpeedPlan
+
+    plan = SpeedPlan(speed["cap_mm_s"], speed["dwell_s"])
+    assert max(plan.late_of(s.size_mm, s.v_mm_s) for s in design.steps) > 5.0
+    # a robot that follows at every speed: nothing is slowed
+    _, _, plain = _record(monkeypatch, tmp_path, UNLIKE, 200)
+    assert plain.speed["cap_mm_s"] is None and plain.speed["slowed_n"] == 0
+
+
+def test_the_recorded_runs_keep_a_cyclic_lead_error_in_phase(monkeypatch, tmp_path) -> None:
+    """On the robot that loses 0.1 mm every step, the cyclic error of its 6 mm lead acts at
+    where the carriage is; the analysis takes a run's commanded position from its measured
+    start, so runs of at most `SEGMENT_STEPS` steps (each after a take-up) keep that position
+    within a millimetre of the carriage and the cycle stands out of the residual; chained over
+    whole strokes (the runs as they were) it is smeared out."""
+    from protocol.steplog import read_steplog
+    from tools.analysis.data import StepData
+    from tools.analysis.model import harmonic_f
+    from tools.bench.calibrate import robot_plant
+    from tools.calibrate.design import SEGMENT_STEPS
+
+    fake, _, rec = _record(monkeypatch, tmp_path, robot_plant("stiction-cyclic"), 1200)
+    cols = read_steplog(rec.path)
+    data = StepData.from_columns(cols)
+    assert not data.carried.any()  # every run re-anchored at its measured start
+    assert data.layout.length[1:].max() <= SEGMENT_STEPS  # after the probe run
+    assert rec.take_ups_n == data.n_runs
+    assert fake.sessions_n < data.n_runs / 2  # a session a stroke, several runs a stroke
+    u, v = data.u_mm, np.abs(data.v_mm_s)
+    # the robot's losses (stiction, velocity lag) taken out: the cyclic error is what is left
+    r = data.d_mm - (u - np.sign(u) * (0.1 + 0.01 * np.maximum(0.0, v - 8.0)))
+    m = data.moving
+
+    def f_at_6mm(xb: np.ndarray) -> float:
+        return float(next(harmonic_f(xb[m] + u[m], xb[m], r[m], np.array([1 / 6.0])))[1][0])
+
+    assert f_at_6mm(data.x_before_mm) > 100.0
+    # the same steps with the position chained over each stroke (a session)
+    stroke = np.cumsum(np.r_[True, np.sign(u[1:]) != np.sign(u[:-1])])
+    first = np.r_[True, stroke[1:] != stroke[:-1]]
+    chained = np.empty_like(u)
+    for k in np.unique(stroke):
+        i = np.flatnonzero(stroke == k)
+        chained[i] = data.start_mm[data.layout.run_of[i[0]]] + np.r_[0.0, np.cumsum(u[i])[:-1]]
+    assert first.sum() < data.n_runs and f_at_6mm(chained) < 0.2 * f_at_6mm(data.x_before_mm)

@@ -1,8 +1,9 @@
 """`rcs calibrate`: the whole adaptation against a running slave, stage by stage.
 
     1 excitation   the design (design.py) played as a scripted master, a master session a
-                   run (the slave's command starts again where the carriage is), each
-                   uncompensated
+                   stroke (the slave's command starts again where the carriage is), each
+                   uncompensated; a speed probe first, and slower steps where it finds the
+                   drive's speed capped
     2 record       the step log of it (plus what the design asked for)
     3 analyse      `rcs analyze` on it: the extended plant and its report
     4 train        the candidate GRU on the recorded runs (train.py), with simulated data from
@@ -46,7 +47,7 @@ from tqdm import tqdm
 from firmware_shims.drive.azd_kd.units import AxisUnits
 from firmware_shims.world.plant import PlantSpec, load_plant
 from protocol.messages import ModelAction
-from tools.calibrate.design import Limits, excitation
+from tools.calibrate.design import Limits, excitation, speed_note
 from tools.calibrate.runs import per_run, record_excitation, run_validation, validation_strokes
 from tools.calibrate.train import PLANT_GRU
 from tools.client import AdminLink, Target
@@ -290,9 +291,13 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
     result.update(
         steps_recorded=rec.steps_n,
         runs_recorded=rec.runs_n,
+        take_ups_n=rec.take_ups_n,
         steplog=str(steplog),
         steps_rejected=rec.rejected_n,
+        excitation_speed=rec.speed,
     )
+    if rec.speed.get("cap_mm_s") is not None:
+        print(speed_note(rec.speed), file=sys.stderr, flush=True)
     # 3 analysis
     with _stage(opts, "analysis"):
         analysis = analyse(steplog, work, opts)

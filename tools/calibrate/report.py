@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from tools.calibrate.design import speed_note
 from tools.evaluation.floor import ratio_to_floor
 from tools.inprocess import RunTrace
 
@@ -96,9 +97,15 @@ def markdown(result: dict[str, Any], plots: list[str]) -> str:
         f"compensation off (design: {d['steps_n']} steps, {d['size_mm_min']:.2f}–"
         f"{d['size_mm_max']:.2f} mm at {d['speed_mm_s_min']:.1f}–{d['speed_mm_s_max']:.1f} "
         f"mm/s, {d['reversals_n']} reversals, {d['dwells_n']} dwells, blocks {d['blocks']}; "
-        f"about {d['real_time_s'] / 60:.1f} min on the real robot at these speeds). Step log: "
+        f"about {d['real_time_s'] / 60:.1f} min on the real robot at these speeds), each run "
+        f"begun by an unrecorded take-up move ({result.get('take_ups_n', 0)} of them). Step log: "
         f"`{result['steplog']}`.",
         "",
+        *(
+            [f"{speed_note(result['excitation_speed']).capitalize()}.", ""]
+            if result.get("excitation_speed")
+            else []
+        ),
         "## Analysis (`rcs analyze`)",
         "",
     ]

@@ -11,18 +11,29 @@ import asyncio
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import structlog
 
 from firmware_shims.world.profiles import VaryingProfile
 from protocol.messages import AckStatus, ModelAction, StepMode
 from protocol.steplog import COLUMNS, StepLogWriter
-from tools.calibrate.design import TAKE_UP_MM, Design, Director
+from tools.calibrate.design import (
+    SEGMENT_STEPS,
+    TAKE_UP_MM,
+    Design,
+    DesignedStep,
+    Director,
+    ProbeStep,
+    SpeedPlan,
+)
 from tools.client import AdminLink, ClientError, ScriptedMaster, Target
 from tools.evaluation.experiments import IN_RCS_V_MM_S
 from tools.inprocess import RunTrace, Stroke, TraceRecorder, ack_values
+
+log = structlog.get_logger("calibrate.runs")
 
 #: what the design asked for, recorded beside each step
 DESIGN_COLUMNS = ("block", "asked_mm", "asked_v_mm_s", "dwell_s")
@@ -42,6 +53,95 @@ class Recording:
     rejected_n: int
     interrupted: bool
     wall_s: float
+    take_ups_n: int = 0  # the unrecorded take-up moves that began the runs
+    #: what the speed probe found and how many steps were played slower for it
+    speed: dict[str, object] = field(default_factory=dict)
+
+
+class _Player:
+    """The excitation's state while it plays: the session, where the slave is commanded, the
+    run being recorded, the probe and the speed plan made from it."""
+
+    def __init__(self, master: ScriptedMaster, design: Design, writer: StepLogWriter) -> None:
+        self.master = master
+        self.writer = writer
+        self.director = Director(design.limits, master.position_mm)
+        self.target_mm = master.commanded_mm
+        self.run, self.run_t0, self.step_i = -1, time.monotonic(), 0
+        self.probe: list[ProbeStep] = []
+        self.plan: SpeedPlan | None = None
+        self.slowed_n = self.take_ups_n = self.rejected_n = 0
+
+    async def take_up(self) -> None:
+        """The unrecorded move that begins a run, then the run's own label and clock."""
+        m = self.master
+        take_up = self.director.fit(TAKE_UP_MM, m.position_mm, m.commanded_mm)
+        if take_up:
+            self.target_mm += take_up
+            took = await m.step(take_up, math.copysign(TAKE_UP_V_MM_S, take_up), self.target_mm)
+            if took.status is AckStatus.DONE:
+                self.take_ups_n += 1
+            else:
+                self.target_mm -= take_up
+        self.run, self.run_t0, self.step_i = self.run + 1, time.monotonic(), 0
+
+    def speed(self, asked: DesignedStep, delta_mm: float) -> float:
+        """The design's speed, or slower on a drive the probe found capped."""
+        if self.plan is None and asked.block != "probe":
+            self.plan = SpeedPlan.from_probe(self.probe)
+            if self.plan.capped:
+                log.info(
+                    "excitation_speed_capped",
+                    cap_mm_s=round(self.plan.cap_mm_s, 2),
+                    dwell_s=round(self.plan.dwell_s, 3),
+                )
+        if self.plan is None:
+            return asked.v_mm_s
+        v = self.plan.speed(delta_mm, asked.v_mm_s)
+        self.slowed_n += v < asked.v_mm_s
+        return v
+
+    async def play(
+        self, asked: DesignedStep, delta: float, time_scale: float
+    ) -> dict[str, object] | None:
+        """One designed step; its row, or None where the slave did not execute it."""
+        m = self.master
+        self.target_mm += delta
+        t_s = (time.monotonic() - self.run_t0) * time_scale
+        v = math.copysign(self.speed(asked, delta), delta)
+        ack = await m.step(delta, v, self.target_mm, StepMode.VARYING)
+        if ack.status is not AckStatus.DONE:
+            self.rejected_n += 1
+            self.target_mm -= delta  # not executed: the slave's command stays
+            if ack.status is AckStatus.FAULT or self.rejected_n > 20:
+                raise ClientError(f"step {ack.reason.name}: {ack.detail}")
+            return None
+        if asked.block == "probe":
+            moved = ack.slave_after_mu - ack.slave_before_mu
+            self.probe.append(ProbeStep(ack.sent_delta_mu, abs(v), moved, self.run))
+        row = {
+            "run": self.run,
+            "step": self.step_i,
+            "t_s": t_s,
+            "master_mm": self.target_mm,
+            "cmd_mm": delta,
+            "master_v_mm_s": v,
+            "sent_mm": ack.sent_delta_mu,
+            "slave_before_mm": ack.slave_before_mu,
+            "slave_after_mm": ack.slave_after_mu,
+            "status": ack.status.name,
+            "reason": ack.reason.name,
+            "target_mm": self.target_mm,
+            "move_ms": ack.move_ms,
+            "total_ms": ack.total_ms,
+            "force_n": ack.force_n,
+            "block": asked.block,
+            "asked_mm": asked.size_mm,
+            "asked_v_mm_s": asked.v_mm_s,
+            "dwell_s": asked.dwell_s,
+        }
+        self.step_i += 1
+        return row
 
 
 async def record_excitation(
@@ -53,90 +153,60 @@ async def record_excitation(
     progress: Callable[[int], None] | None = None,
 ) -> Recording:
     """Play the design; every executed step is a row of `out` (flushed as it is written, so an
-    interruption keeps what was recorded). Ctrl-C (cancellation) halts the robot."""
+    interruption keeps what was recorded). A run (one way along the stroke, or `SEGMENT_STEPS`
+    of it) begins with an unrecorded take-up move; each stroke is a master session of its own.
+    Ctrl-C (cancellation) halts the robot."""
     t0 = time.monotonic()
-    rejected = 0
     interrupted = False
     writer = StepLogWriter(out, COLUMNS + DESIGN_COLUMNS)
+    p: _Player | None = None
     try:
-        master = await _excitation_session(target)
+        p = _Player(await _excitation_session(target), design, writer)
         try:
-            director = Director(design.limits, master.position_mm)
-            target_mm = master.commanded_mm
-            run, run_t0, step_i = 0, time.monotonic(), 0
-            try:
-                for i, asked in enumerate(design.steps):
-                    delta, new_run = director.direction(
-                        asked, master.position_mm, master.commanded_mm
-                    )
-                    if new_run:
-                        # every run a new master session: the slave's commanded position starts
-                        # again where the carriage is, so an uncalibrated robot's drift from the
-                        # command is one stroke's, never the whole excitation's
-                        await master.__aexit__(None, None, None)
-                        master = await _excitation_session(target)
-                        target_mm = master.commanded_mm
-                    if new_run or i == 0:
-                        take_up = director.fit(TAKE_UP_MM, master.position_mm, master.commanded_mm)
-                        if take_up:
-                            target_mm += take_up
-                            took = await master.step(
-                                take_up, math.copysign(TAKE_UP_V_MM_S, take_up), target_mm
-                            )
-                            if took.status is not AckStatus.DONE:
-                                target_mm -= take_up
-                        delta = director.fit(asked.size_mm, master.position_mm, master.commanded_mm)
-                        run, run_t0, step_i = director.run, time.monotonic(), 0
-                    if delta == 0.0:
-                        continue
-                    target_mm += delta
-                    t_s = (time.monotonic() - run_t0) * time_scale
-                    v = math.copysign(asked.v_mm_s, delta)
-                    ack = await master.step(delta, v, target_mm, StepMode.VARYING)
-                    if ack.status is not AckStatus.DONE:
-                        rejected += 1
-                        target_mm -= delta  # not executed: the slave's command stays
-                        if ack.status is AckStatus.FAULT or rejected > 20:
-                            raise ClientError(f"step {ack.reason.name}: {ack.detail}")
-                        continue
-                    writer.write(
-                        {
-                            "run": run,
-                            "step": step_i,
-                            "t_s": t_s,
-                            "master_mm": target_mm,
-                            "cmd_mm": delta,
-                            "master_v_mm_s": v,
-                            "sent_mm": ack.sent_delta_mu,
-                            "slave_before_mm": ack.slave_before_mu,
-                            "slave_after_mm": ack.slave_after_mu,
-                            "status": ack.status.name,
-                            "reason": ack.reason.name,
-                            "target_mm": target_mm,
-                            "move_ms": ack.move_ms,
-                            "total_ms": ack.total_ms,
-                            "force_n": ack.force_n,
-                            "block": asked.block,
-                            "asked_mm": asked.size_mm,
-                            "asked_v_mm_s": asked.v_mm_s,
-                            "dwell_s": asked.dwell_s,
-                        }
-                    )
-                    step_i += 1
-                    if progress:
-                        progress(1)
-                    if asked.dwell_s:
-                        await asyncio.sleep(asked.dwell_s / time_scale)
-            except (asyncio.CancelledError, KeyboardInterrupt):
-                interrupted = True
-                await master.stop("rcs calibrate interrupted")
-                raise
+            for i, asked in enumerate(design.steps):
+                m = p.master
+                delta, new_run = p.director.direction(asked, m.position_mm, m.commanded_mm)
+                if new_run:
+                    # every stroke a new master session: the slave's commanded position starts
+                    # again where the carriage is, so an uncalibrated robot's drift from the
+                    # command is one stroke's, never the whole excitation's
+                    await m.__aexit__(None, None, None)
+                    p.master = m = await _excitation_session(target)
+                    p.target_mm = m.commanded_mm
+                # never inside the probe: a take-up would take what a capped step left late
+                segment = p.step_i >= SEGMENT_STEPS and asked.block != "probe"
+                if new_run or i == 0 or segment:
+                    await p.take_up()
+                    delta = p.director.fit(asked.size_mm, m.position_mm, m.commanded_mm)
+                if delta == 0.0:
+                    continue
+                row = await p.play(asked, delta, time_scale)
+                if row is None:
+                    continue
+                writer.write(row)
+                if progress:
+                    progress(1)
+                if asked.dwell_s:
+                    await asyncio.sleep(asked.dwell_s / time_scale)
+        except (asyncio.CancelledError, KeyboardInterrupt):
+            interrupted = True
+            await p.master.stop("rcs calibrate interrupted")
+            raise
         finally:
-            await master.__aexit__(None, None, None)
+            await p.master.__aexit__(None, None, None)
     finally:
         writer.close()
         runs = _runs_in(out)
-        rec = Recording(out, writer.rows, runs, rejected, interrupted, time.monotonic() - t0)
+        rec = Recording(
+            out,
+            writer.rows,
+            runs,
+            p.rejected_n if p else 0,
+            interrupted,
+            time.monotonic() - t0,
+            p.take_ups_n if p else 0,
+            (p.plan or SpeedPlan()).summary(p.slowed_n) if p else {},
+        )
     return rec
 
 
