@@ -399,3 +399,16 @@ def test_the_recorded_runs_keep_a_cyclic_lead_error_in_phase(monkeypatch, tmp_pa
         i = np.flatnonzero(stroke == k)
         chained[i] = data.start_mm[data.layout.run_of[i[0]]] + np.r_[0.0, np.cumsum(u[i])[:-1]]
     assert first.sum() < data.n_runs and f_at_6mm(chained) < 0.2 * f_at_6mm(data.x_before_mm)
+
+
+def test_the_search_for_a_cyclic_error_stays_within_what_a_plant_file_holds() -> None:
+    """A fold's fit may run to the search's bound (on the excitation of the stiction-cyclic
+    robot one went to amplitude 20 mm, period 0.5 mm): the bound must make a valid plant, or
+    the whole analysis stops with a validation error."""
+    from firmware_shims.world.plant.effects import Periodic, make_effect
+    from tools.analysis.model import DataRanges
+
+    ranges = DataRanges(0.1, 10.0, 1.0, 30.0, 15.0, 135.0, 2.0, 0.007)
+    lo, hi, _ = Periodic.search(ranges)["amplitude_mm"]
+    assert make_effect("periodic", amplitude_mm=hi, period_mm=0.5, phase_rad=0.0).amplitude_mm == hi
+    assert make_effect("periodic", amplitude_mm=lo, period_mm=0.5, phase_rad=0.0)

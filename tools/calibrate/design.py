@@ -52,7 +52,9 @@ REVERSE_P = 0.06
 DWELL_P = 0.1
 DWELL_S = (0.2, 2.0)
 MARGIN_MM = 0.6
-TAKE_UP_MM = 0.5  # unrecorded move that starts each run (takes up any backlash)
+#: the unrecorded move that starts each run: takes up backlash, and smooth (Dahl) hysteresis
+#: to a sixth (0.5 mm left a third of a lag taken up over 0.5 mm to the run's first step)
+TAKE_UP_MM = 0.9
 #: the most steps a run records before the next take-up starts a new one (the analysis anchors
 #: each run's commanded position at its measured start)
 SEGMENT_STEPS = 10
@@ -134,13 +136,13 @@ def probe_block(limits: Limits) -> list[DesignedStep]:
 
 def excitation(budget_n: int, limits: Limits, seed: int = 0) -> Design:
     """The probe (when the budget is at least four times its length), then the shuffled
-    blocks, `budget_n` steps in all."""
+    blocks, `budget_n` steps in all (the blocks drawn for the whole budget, so a budget
+    draws the same blocks with or without the probe: its steps come off the end)."""
     if budget_n < 1:
         raise ValueError("the step budget must be at least 1")
     probe = probe_block(limits)
     if budget_n < 4 * len(probe):
         probe = []
-    budget_n -= len(probe)
     rng = np.random.default_rng(seed)
     top = max(1.0, limits.max_step_mm)
     v_hi = min(SPEED_MM_S[1], limits.max_speed_mm_s)
@@ -153,8 +155,8 @@ def excitation(budget_n: int, limits: Limits, seed: int = 0) -> Design:
             blocks.append(_block(kind, n, rng, grid, top, v_hi))
             left -= n
     order = rng.permutation(len(blocks))
-    steps = [s for i in order for s in blocks[i]][:budget_n]
-    return Design(probe + steps, limits, seed)
+    steps = [s for i in order for s in blocks[i]]
+    return Design((probe + steps)[:budget_n], limits, seed)
 
 
 def _dwell(rng: np.random.Generator) -> float:

@@ -39,8 +39,9 @@ log = structlog.get_logger("calibrate.runs")
 DESIGN_COLUMNS = ("block", "asked_mm", "asked_v_mm_s", "dwell_s")
 VALIDATION_V_MM_S = 10.0  # positioning moves between validation runs
 TAKE_UP_V_MM_S = 2.0
-#: the last positioning move, in the run's own direction (takes up any backlash)
-APPROACH_MM = 0.5
+#: the last positioning move, in the run's own direction: the excitation's take-up, so that a
+#: validation run starts as the recorded runs did
+APPROACH_MM = TAKE_UP_MM
 VALIDATION_MM = 120.0
 END_CLEARANCE_MM = 1.0
 

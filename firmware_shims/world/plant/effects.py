@@ -498,6 +498,10 @@ class Backlash(PlantEffect):
         return [{"gap_mm": g * max(p.ranges.u_hi, 1e-3)} for g in (0.01, 0.03, 0.08, 0.2, 0.5)]
 
 
+#: the largest cyclic lead error a plant file may hold
+AMPLITUDE_MAX_MM = 10.0
+
+
 class Periodic(PlantEffect):
     """Cyclic lead error: `S(x) = x + amplitude_mm·sin(2πx/period_mm + phase_rad)`.
 
@@ -505,7 +509,7 @@ class Periodic(PlantEffect):
     amplitude is folded into the phase on validation so equal plants compare equal."""
 
     name: Literal["periodic"] = "periodic"
-    amplitude_mm: float = Field(ge=-10.0, le=10.0)
+    amplitude_mm: float = Field(ge=-AMPLITUDE_MAX_MM, le=AMPLITUDE_MAX_MM)
     period_mm: float = Field(gt=0.0, le=1000.0)
     phase_rad: float = 0.0
     stage: ClassVar[Stage] = Stage.MAP
@@ -543,8 +547,9 @@ class Periodic(PlantEffect):
     @classmethod
     def search(cls, r: Span) -> dict[str, Search]:
         u_hi = max(r.u_hi, 1e-3)
+        a_hi = min(2.0 * u_hi, AMPLITUDE_MAX_MM)  # within the field's bound: a fit may reach it
         return {
-            "amplitude_mm": (-2.0 * u_hi, 2.0 * u_hi, max(0.01, 0.02 * u_hi)),
+            "amplitude_mm": (-a_hi, a_hi, max(0.01, 0.02 * u_hi)),
             "period_mm": (0.5, max(1.0, r.period_hi_mm), 0.5),
             "phase_rad": (-4.0 * np.pi, 4.0 * np.pi, 0.3),
         }
