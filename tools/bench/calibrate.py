@@ -13,6 +13,9 @@ step for step and the ratio measures the compensation. On independent noise the 
 few read-back counts at 2–3 σ of the noise, and the oracle against itself spans 0.8–1.6×: that
 ratio (the calibrated slave's own validation, and the oracle again on new noise) is printed
 beside it.
+
+A robot whose calibration stops (an error in any stage) is one row, "failed in STAGE: reason",
+and counts as not met; the robots after it are still measured and the JSON is written.
 """
 
 from __future__ import annotations
