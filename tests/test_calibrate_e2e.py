@@ -10,11 +10,14 @@ stay in the default suite, and `-m 'not heavy'` leaves them out of a quick run.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -31,6 +34,17 @@ def rcs(*args: str, cwd: Path, timeout: float = 240) -> subprocess.CompletedProc
     )
 
 
+@contextlib.contextmanager
+def robot_slave(tmp_path: Path, robot: str) -> Iterator[Any]:
+    """A slave daemon process on the bench robot `robot`, with a model store of its own."""
+    plant = tmp_path / "robot.json"
+    robot_plant(robot).dump(plant)
+    store = tmp_path / "store"
+    extra = [f'compensation.store_dir="{store}"', *LOOPBACK_SETS]
+    with loopback_slave(plant, tmp_path / "logs", time_scale=50.0, seed=1, extra=extra) as target:
+        yield target
+
+
 def status(port: int, cwd: Path) -> dict:
     proc = rcs("status", "--port", str(port), "--json", cwd=cwd)
     assert proc.returncode == 0, proc.stderr
@@ -42,16 +56,7 @@ def test_calibrate_deploys_without_restart_and_rollback_restores(tmp_path: Path)
     """A robot 4 % short with a saturation knee at 2 mm, stiction and backlash: the shipped
     model falls short on every step. The candidate is accepted and deployed into the running
     slave; a rollback brings the shipped model back."""
-    plant = tmp_path / "robot.json"
-    robot_plant("combined").dump(plant)
-    store = tmp_path / "store"
-    with loopback_slave(
-        plant,
-        tmp_path / "logs",
-        time_scale=50.0,
-        seed=1,
-        extra=[f'compensation.store_dir="{store}"', *LOOPBACK_SETS],
-    ) as target:
+    with robot_slave(tmp_path, "combined") as target:
         port = str(target.port)
         sock = str(target.unix_path)  # the model store needs the admin role: the admin socket
         first = status(target.port, tmp_path)
@@ -149,16 +154,7 @@ def test_plant_plus_learned_on_a_world_robot_deploys_and_rolls_back(tmp_path: Pa
     effects: the plant + learned residual candidate is one ONNX artefact, run by the running
     slave as one compensator after deployment (no restart), and a rollback restores the shipped
     model."""
-    plant = tmp_path / "robot.json"
-    robot_plant("hysteresis").dump(plant)
-    store = tmp_path / "store"
-    with loopback_slave(
-        plant,
-        tmp_path / "logs",
-        time_scale=50.0,
-        seed=1,
-        extra=[f'compensation.store_dir="{store}"', *LOOPBACK_SETS],
-    ) as target:
+    with robot_slave(tmp_path, "hysteresis") as target:
         port, sock = str(target.port), str(target.unix_path)
         shipped = status(target.port, tmp_path)["model_id"]
         out = tmp_path / "result.json"
