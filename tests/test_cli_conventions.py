@@ -90,6 +90,17 @@ def test_a_bad_option_is_a_one_line_usage_error_for_every_subcommand(
         assert "--help" in lines[0]
 
 
+def test_help_prints_for_every_command_and_group(capsys: pytest.CaptureFixture[str]) -> None:
+    """`--help` on every leaf and every group (`rcs bench --help` lists every benchmark's
+    description: a "95 % intervals" in one was read as a format and raised)."""
+    paths = {tuple(path[:n]) for path, _ in LEAVES for n in range(len(path) + 1)}
+    for path in sorted(paths):
+        with pytest.raises(SystemExit) as exit_:
+            main([*path, "--help"])
+        out = capsys.readouterr()
+        assert exit_.value.code == 0 and out.out.startswith("usage:"), (path, out.err)
+
+
 def test_a_bad_option_in_a_real_process() -> None:
     out = run("drive", "jog", "translation", "1", "--no-such-option")
     assert out.returncode == 2 and out.stdout == ""

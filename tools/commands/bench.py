@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def add_bench(bench_sub: argparse._SubParsersAction, name: str, module: ModuleType) -> None:
-    p = bench_sub.add_parser(name, help=module.DESCRIPTION)
+    # argparse formats help with %: a description saying "95 % intervals" must not be a format
+    p = bench_sub.add_parser(name, help=module.DESCRIPTION.replace("%", "%%"))
     add_json_options(p, "the figures")
     module.add_arguments(p)
     p.set_defaults(func=_run, module=module)
