@@ -151,7 +151,7 @@ def test_the_rotation_section_is_in_degrees_and_round_trips(tmp_path: Path) -> N
         ({"effects": [{"name": "backlash", "gap_deg": 8.0}]}, "backlash.gap_deg = 8"),
         (
             {"effects": [{"name": "periodic", "amplitude_deg": 0.2, "period_deg": 720.0}]},
-            "periodic.period_deg = 720 is outside the rotation axis's [1, 360] deg",
+            "periodic.period_deg = 720 is outside the rotation axis's [1, 400] deg",
         ),
     ],
 )
@@ -335,7 +335,7 @@ def test_a_rotation_fit_beyond_the_rotation_s_bounds_is_one_line() -> None:
         _as_axis(fit, "rotation", None)
     assert str(err.value) == (
         "the rotation fit is no rotation plant: rotation: periodic.period_deg = 700 is outside "
-        "the rotation axis's [1, 360] deg"
+        "the rotation axis's [1, 400] deg"
     )
 
 

@@ -159,12 +159,14 @@ def quantise(y_mm: np.ndarray | float, step_mm: float, phase_mm: float) -> np.nd
 _TRAVEL_UNITS = {"mm": "m", "deg": "kdeg"}
 #: physical bounds (machine units) an axis puts on a parameter beyond its class's own: the
 #: rotation runs through a belt and pulleys, whose play is a few degrees at most and whose cyclic
-#: error repeats once per pulley revolution (the output pulley's 360° at the longest)
+#: error repeats once per pulley revolution (the output pulley's 360° at the longest, seen up to
+#: 10 % longer or shorter in the measured frame: the belt's ratio error scales it too, and a fit
+#: of a true 360° needs room on both sides of it)
 AXIS_BOUNDS: dict[str, dict[tuple[str, str], tuple[float, float]]] = {
     "translation": {},
     "rotation": {
         ("backlash", "gap_mm"): (0.0, 5.0),
-        ("periodic", "period_mm"): (1.0, 360.0),
+        ("periodic", "period_mm"): (1.0, 400.0),
         ("periodic", "amplitude_mm"): (0.0, 5.0),
         ("stiction", "loss_mm"): (0.0, 5.0),
     },
