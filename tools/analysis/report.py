@@ -48,13 +48,27 @@ def to_out(
     )
 
 
+#: the residual scatter draws at most this many steps per series: a 324-pixel panel shows no
+#: more, and drawing 20,000 markers twice was a third of the report's time
+SCATTER_MAX = 2500
+DPI = 80
+
+
 def _plt() -> Any:
+    """pyplot on the Agg backend, imported only when a report draws plots."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _thin(n: int, most: int = SCATTER_MAX) -> np.ndarray:
+    """Evenly spaced indices of at most `most` of `n` points (all of them when fewer)."""
+    if n <= most:
+        return np.arange(n)
+    return np.linspace(0, n - 1, most).astype(np.int64)
 
 
 def _binned_plot(ax: Any, b: Binned, label: str, color: str) -> None:
@@ -87,24 +101,30 @@ def plot_residuals(res: AnalysisResult, path: Path) -> None:
         ax.set_xlabel(bb.variable)
         ax.set_ylabel("mean residual · sign(u) (mm)")
         ax.legend(fontsize=6)
-    # last panel: residual against position modulo the best candidate period
+    # last panel: residual against position modulo the best candidate period (a thinned
+    # scatter, rasterised: the panel cannot show more points than it has pixels)
     ax = axes.ravel()[len(panels)]
     d = res.data
-    m = d.moving
+    m = np.flatnonzero(d.moving)
+    m = m[_thin(m.size)]
     per = res.diag_baseline.period_mm
     phase = (d.x_before_mm[m] % per) / per
-    ax.plot(phase, res.baseline_resid[m], ".", ms=1.5, color="tab:red", alpha=0.4, label="baseline")
-    ax.plot(
-        phase, res.extended_resid[m], ".", ms=1.5, color="tab:blue", alpha=0.4, label="extended"
-    )
+    for resid, color, label in (
+        (res.baseline_resid, "tab:red", "baseline"),
+        (res.extended_resid, "tab:blue", "extended"),
+    ):
+        ax.plot(
+            phase, resid[m], ".", ms=1.5, color=color, alpha=0.4, label=label, rasterized=True
+        )
     ax.set_xlabel(f"position modulo {per:.3g} mm (fraction)")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left")
     fig.suptitle(
         "Residuals (along the step's direction) binned by each variable, 95 % bars; "
         "Kruskal–Wallis p"
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    # fixed margins: tight_layout draws the 13-panel figure once more only to measure it
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.07, top=0.93, wspace=0.32, hspace=0.45)
+    fig.savefig(path, dpi=DPI)
     plt.close(fig)
 
 
@@ -159,7 +179,7 @@ def plot_noise(res: AnalysisResult, path: Path) -> None:
     a2.set_xlabel("per-step error d − u (mm)")
     a2.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=DPI)
     plt.close(fig)
 
 
@@ -193,7 +213,7 @@ def plot_trajectories(res: AnalysisResult, path: Path, n: int = 3) -> None:
         ax.set_title(f"run {d.run_label[r]} (held out)")
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=DPI)
     plt.close(fig)
 
 
