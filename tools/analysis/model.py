@@ -14,6 +14,7 @@ likelihood integrates over it (uniform across the play band, `PLAY_NODES`).
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -38,6 +39,9 @@ from firmware_shims.world.plant.effects import Params, in_slot, quantise
 from tools.analysis.data import StepData
 
 DF_BOUNDS = (2.05, 300.0)
+#: deterministic responses a model remembers (by physics parameters): the point of a gradient
+#: and its moves of the noise parameters reuse one
+RESPONSE_MEMO = 8
 #: fraction of the gap a chain's first move loses, integrated over (uniform prior)
 PLAY_NODES = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)
 #: the finest grid looked for by its rounding sawtooth, in noise levels (finer is noise)
@@ -110,7 +114,17 @@ def param_defs(name: str, rng: DataRanges) -> list[ParamDef]:
 
 def student_t_nll(eta: np.ndarray, sigma: np.ndarray | float, df: float) -> np.ndarray:
     c = gammaln(0.5 * (df + 1.0)) - gammaln(0.5 * df) - 0.5 * np.log(df * np.pi)
-    return 0.5 * (df + 1.0) * np.log1p((eta / sigma) ** 2 / df) - c + np.log(sigma)
+    if isinstance(sigma, np.ndarray):
+        return 0.5 * (df + 1.0) * np.log1p((eta / sigma) ** 2 / df) - c + np.log(sigma)
+    # a scalar scale (the inner loop of every fit): in place, one temporary
+    t = np.divide(eta, sigma)
+    np.square(t, out=t)
+    t /= df
+    np.log1p(t, out=t)
+    t *= 0.5 * (df + 1.0)
+    t -= c
+    t += np.log(sigma)
+    return t
 
 
 def gaussian_nll(eta: np.ndarray, sigma: np.ndarray | float) -> np.ndarray:
@@ -162,16 +176,29 @@ class Terms:
         return base + float(corr.sum())
 
 
-def nll_terms(
-    effects: list, sigma_mm: float, df: float | None, data: StepData, gaussian: bool = False
-) -> Terms:
-    """The likelihood of a plant (typed or fast effects) on the whole log."""
+def responses(effects: list, data: StepData) -> list[np.ndarray]:
+    """The deterministic response of the plant's physics (not its noise effects) on the log,
+    for each initial play state the likelihood integrates over."""
     physics = [e for e in effects if e.name not in NOISE_EFFECTS]
     play = in_slot(effects, Stage.PLAY)
     lost = PLAY_NODES if play is not None and play.active else (0.0,)
-    dets = deterministic_responses(
+    return deterministic_responses(
         data.u_mm, data.v_mm_s, data.start_mm, physics, data.layout, data.carried, lost
     )
+
+
+def nll_terms(
+    effects: list,
+    sigma_mm: float,
+    df: float | None,
+    data: StepData,
+    gaussian: bool = False,
+    dets: list[np.ndarray] | None = None,
+) -> Terms:
+    """The likelihood of a plant (typed or fast effects) on the whole log; `dets` its
+    `responses` when the caller has them."""
+    if dets is None:
+        dets = responses(effects, data)
     ar = next((e for e in effects if isinstance(e, AR1)), None)
     phi = float(ar.phi) if ar is not None else 0.0
     prev = data.prev
@@ -292,13 +319,44 @@ class Model:
             description=description,
         )
 
+    @cached_property
+    def _physics(self) -> np.ndarray:
+        """Which parameters the deterministic response depends on (not the noise's)."""
+        return np.array(
+            [p.effect != "noise" and p.effect not in NOISE_EFFECTS for p in self.defs], dtype=bool
+        )
+
+    @cached_property
+    def _responses(self) -> OrderedDict[bytes, tuple[StepData, list[np.ndarray]]]:
+        return OrderedDict()
+
+    def responses(self, x: np.ndarray, effects: list, data: StepData) -> list[np.ndarray]:
+        """`responses(effects, data)`, remembered for the last few physics parameter vectors:
+        a finite-difference gradient moves one parameter at a time, and a move of a noise
+        parameter (sigma, df, ar1, spread) leaves the deterministic response as it was."""
+        key = np.ascontiguousarray(x[self._physics]).tobytes()
+        memo = self._responses
+        hit = memo.get(key)
+        if hit is not None and hit[0] is data:
+            memo.move_to_end(key)
+            return hit[1]
+        dets = responses(effects, data)
+        for d in dets:
+            d.flags.writeable = False  # shared between calls: never changed in place
+        memo[key] = (data, dets)
+        if len(memo) > RESPONSE_MEMO:
+            memo.popitem(last=False)
+        return dets
+
     def terms(self, x: np.ndarray, data: StepData) -> Terms:
         noise = self.split(x)["noise"]
+        effects = self.fast_effects(x)
         return nll_terms(
-            self.fast_effects(x),
+            effects,
             float(np.exp(noise["log_sigma"])),
             float(np.exp(noise["log_df"])),
             data,
+            dets=self.responses(x, effects, data),
         )
 
     def innovations(self, x: np.ndarray, data: StepData) -> np.ndarray:

@@ -113,9 +113,7 @@ def plot_residuals(res: AnalysisResult, path: Path) -> None:
         (res.baseline_resid, "tab:red", "baseline"),
         (res.extended_resid, "tab:blue", "extended"),
     ):
-        ax.plot(
-            phase, resid[m], ".", ms=1.5, color=color, alpha=0.4, label=label, rasterized=True
-        )
+        ax.plot(phase, resid[m], ".", ms=1.5, color=color, alpha=0.4, label=label, rasterized=True)
     ax.set_xlabel(f"position modulo {per:.3g} mm (fraction)")
     ax.legend(fontsize=7, loc="upper left")
     fig.suptitle(
