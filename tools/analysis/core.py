@@ -142,7 +142,11 @@ class AnalysisResult:
 
 def _ci(fit: Fit, reps: np.ndarray, widen: float) -> dict[str, dict[str, tuple[float, float]]]:
     """Percentile intervals of the bootstrap replicates, widened about the estimate by the
-    small-sample factor `widen` (t over normal quantile for the number of units)."""
+    small-sample factor `widen` (t over normal quantile for the number of units).
+
+    The percentiles are the unbiased order-statistic estimates (positions p·(B + 1) of B
+    replicates): the span between linearly interpolated ones holds on average only
+    0.95·(B − 1)/(B + 1) of the distribution, 90 % for B = 40."""
     out: dict[str, dict[str, tuple[float, float]]] = {}
     est = fit.model.split(fit.x)
     canon = [fit.model.split(r) for r in reps]
@@ -162,7 +166,7 @@ def _ci(fit: Fit, reps: np.ndarray, widen: float) -> dict[str, dict[str, tuple[f
                 vals = e + (vals - e + 0.5 * cyc) % cyc - 0.5 * cyc
             if p in dict(cls.sign_folds):
                 vals = np.abs(vals) * np.sign(e or 1.0)
-            lo, hi = np.percentile(vals, [2.5, 97.5]) if vals.size else (e, e)
+            lo, hi = np.percentile(vals, [2.5, 97.5], method="weibull") if vals.size else (e, e)
             lo, hi = e - widen * (e - lo), e + widen * (hi - e)
             out.setdefault(name, {})[p] = (float(lo), float(hi))
     return out

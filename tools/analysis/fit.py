@@ -54,6 +54,12 @@ NOISE_RATIO = 3.0  # model noise scale / baseline robust residual spread in a bi
 GRID_MOVE_NATS = 0.5
 SIM_REPEATS = 16  # simulations per held-out fold for the distribution distance
 PARTNERS = 3  # strongest other candidates a rejected one is refitted with
+BOOT_MAXITER = 200  # L-BFGS-B iterations of a bootstrap refit ...
+BOOT_TOL_NATS = 1e-3  # ... converged to this change of the (weighted) NLL
+NEWTON_STEPS = 8  # Newton steps of a bootstrap refit before it is left to L-BFGS-B
+NEWTON_EPS = 1e-6  # finite-difference step (scaled units, as L-BFGS-B's)
+NEWTON_RCOND = 1e-10  # curvature directions this much flatter than the steepest stay put
+NEWTON_MIN_SHRINK = 1.0 / 64.0  # a step halved this far without gain: not converging
 TIE_Z = 1.0  # candidates whose held-out gains differ by less (paired z) are indistinguishable
 STAND_IN_SHARE = 0.5  # after a rejection, a candidate must gain this share of what it gained
 
@@ -202,22 +208,16 @@ def optimise(
     maxiter: int = 200,
     tol_nats: float = 1e-4,
     refine_grid: bool = True,
-    hold_noise: bool = False,
 ) -> Fit:
     """Minimise the (weighted) NLL from each start with bounded L-BFGS-B; keep the best.
 
     `tol_nats` is the absolute change of the total NLL that counts as converged (L-BFGS-B's
     own tolerance is relative, which on a large log means far more precision than needed).
     Piecewise-constant parameters (a step grid's pitch and phase) are searched on a grid
-    and held fixed in L-BFGS-B;
-    `hold_noise` also holds the noise parameters (bootstrap refits: their interval is not
-    reported). Held parameters are left out of the search, so they cost no gradient terms."""
+    and held fixed in L-BFGS-B (left out of the search, so they cost no gradient terms)."""
     sc = model.scales
     best: Fit | None = None
-    held = model.piecewise.copy()
-    if hold_noise:
-        held[-2:] = True
-    free = ~held
+    free = ~model.piecewise
     bounds = list(zip(model.lo[free] / sc[free], model.hi[free] / sc[free], strict=True))
     for x0 in starts:
         x0 = model.clip(np.asarray(x0, dtype=float))
@@ -760,12 +760,109 @@ def bootstrap(
     fit: Fit, data: StepData, units: Units, n_boot: int, seed: int, progress: Progress | None = None
 ) -> np.ndarray:
     """Parameter replicates from refits on units (runs, or blocks of steps within runs: a
-    block bootstrap) resampled with replacement."""
+    block bootstrap) resampled with replacement.
+
+    Every parameter is refitted, the noise's too (a spread's step ratio trades against the
+    noise floor: with sigma held, its replicates missed that direction), and each refit is
+    converged (`BOOT_TOL_NATS`): a refit stopped early stays near the estimate it started
+    from, and its replicates understate the spread along a likelihood's narrow valleys (a
+    cycle's period and phase, a depth friction's entry and slope)."""
     rng = np.random.default_rng(seed + 7919)
     out = np.empty((n_boot, fit.x.size))
+    refit = _NewtonRefit.of(fit, data, units)
     for b in range(n_boot):
         if progress:
             progress("bootstrap")
         w = units.weights(rng.integers(0, units.n_units, units.n_units))
-        out[b] = optimise(fit.model, data, [fit.x], w, maxiter=60, tol_nats=1e-2, hold_noise=True).x
+        x = refit(w) if refit is not None else None
+        if x is None:  # not converged by Newton steps: L-BFGS-B from the estimate
+            x = optimise(
+                fit.model, data, [fit.x], w, maxiter=BOOT_MAXITER, tol_nats=BOOT_TOL_NATS
+            ).x
+        out[b] = x
     return out
+
+
+@dataclass
+class _NewtonRefit:
+    """Bootstrap refits by Newton steps through one curvature matrix: the outer product of
+    the per-unit scores at the estimate (each replicate only reweights the units, so the
+    estimate's curvature serves all of them), finite-difference gradients of the replicate's
+    likelihood, each step halved until it gains. A replicate converges in two or three steps
+    where L-BFGS-B took about ten; one that does not (a kink, a bound) returns None and is
+    refitted by L-BFGS-B."""
+
+    fit: Fit
+    data: StepData
+    free: np.ndarray  # indices of the parameters refitted (not a step grid's)
+    curv: np.ndarray  # curvature of the likelihood in scaled units
+
+    @classmethod
+    def of(cls, fit: Fit, data: StepData, units: Units) -> _NewtonRefit | None:
+        model, x = fit.model, fit.x
+        free = np.flatnonzero(~model.piecewise)
+        if not free.size:
+            return None
+        per_unit = model.terms(x, data).unit_nll(data, None, units.unit_of, units.n_units)
+        scores = np.zeros((units.n_units, free.size))
+        for j, i in enumerate(free):
+            y = x.copy()
+            h = cls._step(model, x, int(i))
+            y[i] += h
+            moved = model.terms(y, data).unit_nll(data, None, units.unit_of, units.n_units)
+            scores[:, j] = (moved - per_unit) / (h / model.scales[i])
+        scores -= scores.mean(axis=0)  # scores about their mean: the estimate's own gradient
+        return cls(fit, data, free, scores.T @ scores)
+
+    @staticmethod
+    def _step(model: Model, x: np.ndarray, i: int) -> float:
+        """A forward-difference step of parameter i (backward at its upper bound)."""
+        h = NEWTON_EPS * model.scales[i]
+        return h if x[i] + h <= model.hi[i] else -h
+
+    def _newton(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """The Newton step (scaled units) over the parameters not held at a bound by their
+        gradient (a Gaussian noise's df at its upper bound), flat directions left alone."""
+        model = self.fit.model
+        xf, lo, hi = x[self.free], model.lo[self.free], model.hi[self.free]
+        on = ~(((xf <= lo) & (g > 0)) | ((xf >= hi) & (g < 0)))
+        step = np.zeros(g.size)
+        if not on.any():
+            return step
+        vals, vecs = np.linalg.eigh(self.curv[np.ix_(on, on)])
+        keep = vals > NEWTON_RCOND * max(float(vals.max()), 1e-300)
+        step[on] = -((vecs[:, keep] / vals[keep]) @ (vecs[:, keep].T @ g[on]))
+        return step
+
+    def _gradient(self, x: np.ndarray, f: float, w: np.ndarray) -> np.ndarray:
+        model = self.fit.model
+        g = np.empty(self.free.size)
+        for j, i in enumerate(self.free):
+            y = x.copy()
+            h = self._step(model, x, int(i))
+            y[i] += h
+            g[j] = (model.nll(y, self.data, w) - f) / (h / model.scales[i])
+        return g
+
+    def __call__(self, w: np.ndarray) -> np.ndarray | None:
+        model, data = self.fit.model, self.data
+        x = self.fit.x.copy()
+        f = model.nll(x, data, w)
+        for _ in range(NEWTON_STEPS):
+            step = self._newton(x, self._gradient(x, f, w)) * model.scales[self.free]
+            t = 1.0
+            while True:
+                y = x.copy()
+                y[self.free] += t * step
+                y = model.clip(y)
+                fy = model.nll(y, data, w)
+                if fy <= f:
+                    break
+                t *= 0.5
+                if t < NEWTON_MIN_SHRINK:
+                    return None
+            gained = f - fy
+            x, f = y, fy
+            if gained < BOOT_TOL_NATS:
+                return x
+        return None

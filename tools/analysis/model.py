@@ -42,6 +42,10 @@ DF_BOUNDS = (2.05, 300.0)
 #: deterministic responses a model remembers (by physics parameters): the point of a gradient
 #: and its moves of the noise parameters reuse one
 RESPONSE_MEMO = 8
+#: (effect names, physics parameters) → (the log, its responses): the last RESPONSE_MEMO
+_RESPONSES: OrderedDict[tuple[tuple[str, ...], bytes], tuple[StepData, list[np.ndarray]]] = (
+    OrderedDict()
+)
 #: fraction of the gap a chain's first move loses, integrated over (uniform prior)
 PLAY_NODES = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)
 #: the finest grid looked for by its rounding sawtooth, in noise levels (finer is noise)
@@ -326,16 +330,12 @@ class Model:
             [p.effect != "noise" and p.effect not in NOISE_EFFECTS for p in self.defs], dtype=bool
         )
 
-    @cached_property
-    def _responses(self) -> OrderedDict[bytes, tuple[StepData, list[np.ndarray]]]:
-        return OrderedDict()
-
     def responses(self, x: np.ndarray, effects: list, data: StepData) -> list[np.ndarray]:
         """`responses(effects, data)`, remembered for the last few physics parameter vectors:
         a finite-difference gradient moves one parameter at a time, and a move of a noise
         parameter (sigma, df, ar1, spread) leaves the deterministic response as it was."""
-        key = np.ascontiguousarray(x[self._physics]).tobytes()
-        memo = self._responses
+        key = (self.names, np.ascontiguousarray(x[self._physics]).tobytes())
+        memo = _RESPONSES
         hit = memo.get(key)
         if hit is not None and hit[0] is data:
             memo.move_to_end(key)
