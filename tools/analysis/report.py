@@ -93,13 +93,14 @@ def plot_residuals(res: AnalysisResult, path: Path) -> None:
     fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.6 * n_cols, 3.1 * n_rows), squeeze=False)
     for ax in axes.ravel()[len(panels) + 1 :]:
         ax.set_visible(False)
-    for ax, bb in zip(axes.ravel(), panels, strict=False):
+    for k, (ax, bb) in enumerate(zip(axes.ravel(), panels, strict=False)):
         be = ext[bb.variable]
         _binned_plot(ax, bb, "baseline", "tab:red")
         _binned_plot(ax, be, "extended", "tab:blue")
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_xlabel(bb.variable)
-        ax.set_ylabel("mean residual · sign(u) (mm)")
+        if k % n_cols == 0:  # one label a row: every panel plots the same quantity
+            ax.set_ylabel("mean residual · sign(u) (mm)")
         ax.legend(fontsize=6)
     # last panel: residual against position modulo the best candidate period (a thinned
     # scatter, rasterised: the panel cannot show more points than it has pixels)
