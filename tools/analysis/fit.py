@@ -774,7 +774,7 @@ def bootstrap(
         if progress:
             progress("bootstrap")
         w = units.weights(rng.integers(0, units.n_units, units.n_units))
-        x = refit(w) if refit is not None else None
+        x = refit(w) if refit is not None and refit.useful else None
         if x is None:  # not converged by Newton steps: L-BFGS-B from the estimate
             x = optimise(
                 fit.model, data, [fit.x], w, maxiter=BOOT_MAXITER, tol_nats=BOOT_TOL_NATS
@@ -790,12 +790,20 @@ class _NewtonRefit:
     estimate's curvature serves all of them), finite-difference gradients of the replicate's
     likelihood, each step halved until it gains. On the bench's 20,000-step log 58 of 60
     replicates converge so, at less than half the plant evaluations of converged L-BFGS-B
-    refits; one that does not (a kink, a bound) returns None and is refitted by L-BFGS-B."""
+    refits; one that does not (a kink, a bound) returns None and is refitted by L-BFGS-B.
+    With few units (10 runs) the outer product is a poor curvature and the steps zigzag:
+    after more failures than successes (beyond 2) the rest go to L-BFGS-B directly."""
 
     fit: Fit
     data: StepData
     free: np.ndarray  # indices of the parameters refitted (not a step grid's)
     curv: np.ndarray  # curvature of the likelihood in scaled units
+    converged: int = 0
+    failed: int = 0
+
+    @property
+    def useful(self) -> bool:
+        return self.failed <= self.converged + 2
 
     @classmethod
     def of(cls, fit: Fit, data: StepData, units: Units) -> _NewtonRefit | None:
@@ -845,6 +853,14 @@ class _NewtonRefit:
         return g
 
     def __call__(self, w: np.ndarray) -> np.ndarray | None:
+        x = self._refit(w)
+        if x is None:
+            self.failed += 1
+        else:
+            self.converged += 1
+        return x
+
+    def _refit(self, w: np.ndarray) -> np.ndarray | None:
         model, data = self.fit.model, self.data
         x = self.fit.x.copy()
         f = model.nll(x, data, w)
