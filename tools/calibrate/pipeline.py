@@ -180,14 +180,17 @@ async def _upload(target: Target, path: Path, model_id: str, meta: dict[str, Any
         raise CalibrationError(f"upload of {model_id} refused: {ack.detail}")
 
 
-def analyse(steplog: Path, out_dir: Path, opts: Options) -> dict[str, Any]:
-    """Stage 3, `rcs analyze`'s analysis of the recording (OUT_DIR/analysis.json, the report in
-    OUT_DIR/analysis): the effects found and the extended plant."""
+def analyse(
+    steplog: Path, out_dir: Path, opts: Options, axis: str = "translation"
+) -> dict[str, Any]:
+    """Stage 3, `rcs analyze`'s analysis of the recording's `axis` rows (OUT_DIR/analysis.json,
+    the report in OUT_DIR/analysis): the effects found and the extended plant."""
     from tools.commands.analyze import analyze_steplog
 
     try:
         out = analyze_steplog(
             steplog,
+            axis=axis,
             json_out=out_dir / "analysis.json",
             report_dir=out_dir / "analysis",
             bootstrap=opts.analyze_bootstrap,
@@ -417,10 +420,14 @@ def calibrate(target: Target, opts: Options) -> dict[str, Any]:
 LOOPBACK_SETS = (
     "drive.timeout_s=1.0",
     "drive.translation.timeout_margin_s=10.0",
+    "drive.rotation.timeout_margin_s=10.0",
     # a robot not yet calibrated drifts from the command during a run of the excitation (the
     # reference robot open loop: 5.6 mm over a 120 mm stroke, 3.5 % on a robot whose lead
     # differs by direction): a following error by design here (docs/compensation.md)
     "translation.following_error_mm=50",
+    # the same for the rotation (`rcs calibrate --axis rotation`: a belt 3 % off drifts 22° over
+    # a 720° excitation run)
+    "rotation.following_error_deg=200",
 )
 
 
@@ -483,7 +490,9 @@ class Twins:
         seed: int,
         store: Path,
         slave_set: list[str],
+        axis: str = "translation",
     ) -> None:
+        self.axis = axis  # whose compensator the twins differ in (the other stays configured)
         self.plant_file = Path(plant_file).resolve()
         self.work = work
         self.time_scale = time_scale
@@ -504,7 +513,7 @@ class Twins:
             path = artefact if artefact is not None else main.verified_path(model_id)
             meta = main.meta(model_id) if main.has(model_id) else {}
             twin.add(path.read_bytes(), model_id, meta)
-            twin.record_activation(model_id)
+            twin.record_activation(model_id, self.axis)
         return root
 
     def hair_off(self, ratio: float = HAIR_RATIO) -> Path:
@@ -533,10 +542,11 @@ class Twins:
         compensation_plant: Path | None = None,
     ) -> Iterator[Target]:
         if model_id == ORACLE:
+            section = "compensation" + ("" if self.axis == "translation" else f".{self.axis}")
             sets = [
                 *LOOPBACK_SETS,
-                'compensation.kind="model"',
-                f'compensation.plant_file="{(compensation_plant or self.plant_file).resolve()}"',
+                f'{section}.kind="model"',
+                f'{section}.plant_file="{(compensation_plant or self.plant_file).resolve()}"',
             ]
         else:
             root = self._seed_store(name, model_id, artefact)

@@ -35,8 +35,12 @@ class AdminLink(Connection):
         await self.open()
         return self
 
-    async def command(self, action: ModelAction, model_id: str = "") -> ModelCommandAck:
-        ack = await self.request(ModelCommand(action=action, model_id=model_id), ModelCommandAck)
+    async def command(
+        self, action: ModelAction, model_id: str = "", axis: Axis = Axis.TRANSLATION
+    ) -> ModelCommandAck:
+        """A model-store command on `axis`'s compensator (each axis has its own)."""
+        msg = ModelCommand(action=action, model_id=model_id, axis=axis)
+        ack = await self.request(msg, ModelCommandAck)
         assert isinstance(ack, ModelCommandAck)
         return ack
 

@@ -81,9 +81,12 @@ class ScriptedMaster(Connection):
         target_mm: float,
         mode: StepMode = StepMode.VARYING,
         timeout_s: float = 60.0,
+        axis: Axis = Axis.TRANSLATION,
     ) -> StepAck:
+        """One step of one axis (a rotation's in degrees: its `_mm` arguments hold them), its
+        ack; the axis's measured and commanded positions follow it."""
         step = Step(
-            axis=Axis.TRANSLATION,
+            axis=axis,
             mode=mode,
             delta_mu=delta_mm,
             target_mu=target_mm,
@@ -94,8 +97,13 @@ class ScriptedMaster(Connection):
         while True:
             msg = await self.receive((StepAck, HeartbeatAck), timeout_s)
             if isinstance(msg, StepAck):
+                done = msg.status is AckStatus.DONE  # the slave's frame moves by what it executed
+                if axis is Axis.ROTATION:
+                    self.rotation_deg = msg.slave_after_mu
+                    self.rotation_commanded_deg += msg.cmd_delta_mu if done else 0.0
+                    return msg
                 self.position_mm = msg.slave_after_mu
-                if msg.status is AckStatus.DONE:  # the slave's frame moves by what it executed
+                if done:
                     self.commanded_mm += msg.cmd_delta_mu
                 return msg
 

@@ -39,6 +39,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="PLANT.json",
         help="with --loopback: the simulated robot (default: the reference robot)",
     )
+    p.add_argument(
+        "--axis",
+        choices=("translation", "rotation", "both"),
+        default="translation",
+        help="the axis to calibrate (rotation: in degrees, the plant inverted; both: the "
+        "translation, then the rotation; default translation)",
+    )
     p.add_argument("--steps", type=int, default=2000, help="excitation step budget")
     p.add_argument("--epochs", type=int, default=150, help="training epochs (default 150)")
     p.add_argument(
@@ -84,6 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tools.calibrate.axis import by_axis
     from tools.calibrate.pipeline import (
         CalibrationError,
         Options,
@@ -123,10 +131,11 @@ def run(args: argparse.Namespace) -> int:
             except ValueError as exc:
                 print(f"rcs calibrate: {exc}", file=sys.stderr)
                 return 2
-            result = calibrate_loopback(plant, opts)
+            result = by_axis(args.axis, opts, lambda o: calibrate_loopback(plant, o), plant)
         else:
             opts.time_scale = args.time_scale or 1.0
-            result = calibrate(args_target(args), opts)
+            target = args_target(args)
+            result = by_axis(args.axis, opts, lambda o: calibrate(target, o), target)
     except (CalibrationError, ClientError, OSError) as exc:
         print(f"rcs calibrate: {exc}", file=sys.stderr)
         return 1
@@ -139,6 +148,14 @@ def run(args: argparse.Namespace) -> int:
         return 130
     if emit_json(args, result, "rcs calibrate"):
         return 0
+    if args.axis != "translation":
+        from tools.calibrate.axis import print_by_axis
+
+        return print_by_axis(result, _print)
+    return _print(result)
+
+
+def _print(result: dict) -> int:
     print(
         f"recorded {result['steps_recorded']} steps; effects: "
         + (", ".join(e["name"] for e in result["effects"]) or "none")
