@@ -160,8 +160,13 @@ def robot_plant(name: str) -> Any:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from tools.calibrate.rotation_bench import ROTATION_ROBOTS
+
     parser.add_argument(
-        "--robots", default=",".join(ROBOTS), help=f"comma-separated, of {', '.join(ROBOTS)}"
+        "--robots",
+        default=",".join(ROBOTS),
+        help=f"comma-separated, of {', '.join(ROBOTS)}; the rotation's (`rcs calibrate --axis "
+        f"rotation`): {', '.join(ROTATION_ROBOTS)}",
     )
     parser.add_argument("--steps", type=int, default=2000, help="excitation budget per robot")
     parser.add_argument("--epochs", type=int, default=150, help="training epochs per robot")
@@ -286,10 +291,15 @@ def run(args: argparse.Namespace) -> BenchResult:
     if args.replay:
         return replay(Path(args.replay), args.runs, args.seed)
 
+    from tools.calibrate import rotation_bench
+
     names = [n.strip() for n in args.robots.split(",") if n.strip()]
-    unknown = sorted(set(names) - set(ROBOTS))
+    known = [*ROBOTS, *rotation_bench.ROTATION_ROBOTS]
+    unknown = sorted(set(names) - set(known))
     if unknown:
-        raise SystemExit(f"rcs bench calibrate: unknown robots {unknown}; known: {list(ROBOTS)}")
+        raise SystemExit(f"rcs bench calibrate: unknown robots {unknown}; known: {known}")
+    belts = [n for n in names if n in rotation_bench.ROTATION_ROBOTS]
+    names = [n for n in names if n in ROBOTS]
     rows: list[dict[str, Any]] = []
     figures: dict[str, Any] = {
         "robots": {},
@@ -433,6 +443,10 @@ def run(args: argparse.Namespace) -> BenchResult:
                 "steps_recorded": res["steps_recorded"],
                 "model_id": res["model_id"],
             }
+        belt_figures: dict[str, dict[str, Any]] = {}
+        for name in belts:
+            belt_rows, belt_figures[name] = rotation_bench.run_robot(name, root / name, args)
+            rows += belt_rows
     notes = []
     for name, f in figures["robots"].items():
         stages = ", ".join(f"{k} {v:.0f} s" for k, v in f["stages_s"].items())
@@ -460,4 +474,8 @@ def run(args: argparse.Namespace) -> BenchResult:
         f"less than one actuator step ({STEP_MM:.3f} mm, the read-back's resolution)"
     )
     figures["wall_all_met"] = all(f["wall_met"] for f in figures["robots"].values())
+    if belts:
+        figures["rotation_robots"] = belt_figures
+        figures["rotation_all_met"] = all(f["met"] for f in belt_figures.values())
+        notes += rotation_bench.notes(belt_figures)
     return BenchResult(NAME, rows, figures, notes)

@@ -68,7 +68,6 @@ TAKE_UP_V_DEG_S = 10.0
 #: the AZD-KD's motor step on a 1:1 belt (360° a turn at 1000 steps): the loopback's read-back
 #: grid, which the floor rounds to
 ROTATION_STEP_DEG = AxisUnits(lead_mu=360.0).mu_per_step
-MAX_CORRECTION_DEG = 3.0  # `[compensation.rotation] max_correction_deg`'s default
 #: the translation's part of each combined step in the cross-axis check (back and forth)
 CROSS_MM = 2.0
 CROSS_V_MM_S = 10.0
@@ -269,29 +268,35 @@ def analyse_scaled(steplog: Path, work: Path, opts: Options) -> dict[str, Any]:
     spec = load_plant(found["plant"])
     effects = []
     for e in spec.effects:
-        params = {
-            unit_name(p, "deg"): v * k ** unit_power(p) for p, v in e.params().items()
-        }
+        params = {unit_name(p, "deg"): v * k ** unit_power(p) for p, v in e.params().items()}
         effects.append({"name": e.name, **params})
     out = work / "analysis" / "extended_plant.json"
     found["plant"], found["clamped"] = rotation_plant_file(
         effects, spec.sigma_mm * k, spec.noise_df, out, steplog
     )
     found["scaled_by"] = 1 / k
+    # what was found, in degrees (the scaled analysis' own figures are in its report)
+    found["effects"] = [
+        {"name": e["name"], "params": {p: v for p, v in e.items() if p != "name"}} for e in effects
+    ]
     return found
 
 
 def rotation_floor(plant: Any, strokes: list[Stroke], seed: int) -> dict[str, Any]:
     """The noise floor of the strokes on the rotation section `plant` (its noise and the
-    drive's 0.36° step alone; tools/evaluation/floor.py, unit-generic)."""
+    drive's 0.36° step alone; tools/evaluation/floor.py, unit-generic), with the rotation's
+    configured trim (`[compensation.rotation] feedback`, off by default)."""
+    from slave_daemon.compensation import RotationCompensationConfig
     from tools.evaluation.floor import noise_floor
 
+    cfg = RotationCompensationConfig()
     return noise_floor(
         plant,
         strokes,
         step_mm=ROTATION_STEP_DEG,
         seed=seed,
-        max_correction_mm=MAX_CORRECTION_DEG,
+        feedback=cfg.feedback,
+        max_correction_mm=cfg.max_correction_deg,
     )
 
 
@@ -540,7 +545,6 @@ def calibrate_rotation_loopback(
         result = calibrate_rotation(target, opts, cross_runs_n=cross_runs_n)
     result["plant_file"] = str(plant_file)
     return result
-
 
 
 def by_axis(

@@ -1,0 +1,98 @@
+"""`rcs calibrate --axis rotation`: the rotation's design in degrees, the analysis' plant scaled
+back to a rotation section within the rotation's bounds, and a small calibration of the example
+belt through a slave process that deploys a rotation model which beats identity."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_shims.world.plant import belt_rotation_path, load_plant
+from tools.calibrate.axis import (
+    DEG_PER_MM,
+    SPAN_DEG,
+    by_axis,
+    calibrate_rotation,
+    excitation_runs,
+    rotation_design,
+    rotation_plant_file,
+    rotation_strokes,
+    unit_power,
+)
+from tools.calibrate.pipeline import LOOPBACK_SETS, Options, loopback_slave
+
+
+def test_the_design_is_the_translations_in_degrees_over_two_turns() -> None:
+    design = rotation_design(2000, seed=0)
+    sizes = np.array([s.size_mm for s in design.steps])
+    assert design.n == 2000 and sizes.max() <= 10 * DEG_PER_MM and sizes.min() > 0.1
+    runs = excitation_runs(design)
+    assert sum(len(s.steps_mm) for s, _ in runs) <= 2000  # within the budget
+    at, lo, hi = 0.0, 0.0, 0.0
+    for stroke, dwells in runs:
+        assert len(dwells) == len(stroke.steps_mm)
+        for step in stroke.steps_mm:
+            at += step
+            lo, hi = min(lo, at), max(hi, at)
+    assert -SPAN_DEG / 2 <= lo < -0.8 * SPAN_DEG / 2 and 0.8 * SPAN_DEG / 2 < hi <= SPAN_DEG / 2
+    strokes = rotation_strokes(4, seed=11)
+    assert all(abs(sum(s.steps_mm) - (-1) ** i * SPAN_DEG) < 1e-6 for i, s in enumerate(strokes))
+
+
+def test_parameters_scale_with_their_unit_of_length() -> None:
+    powers = {"gap_mm": 1, "knee_mm_s": 1, "loss_mm_per_mm": 0, "slope_s": 0, "ratio": 0}
+    assert {p: unit_power(p) for p in powers} == powers
+    assert unit_power("ratio_per_m") == -1
+
+
+def test_a_period_past_a_pulley_turn_is_clamped_to_it(tmp_path: Path) -> None:
+    effects = [{"name": "periodic", "amplitude_deg": 0.3, "period_deg": 364.9, "phase_rad": 1.0}]
+    path, clamped = rotation_plant_file(effects, 0.03, None, tmp_path / "p.json", tmp_path)
+    assert path is not None and clamped == ["periodic.period_deg 364.9 → 360"]
+    rotation = load_plant(path).rotation
+    assert rotation is not None and rotation.effects[0].params()["period_mm"] == 360.0
+
+
+def test_the_translation_is_calibrated_as_before(tmp_path: Path) -> None:
+    opts = Options(work=tmp_path)
+    assert by_axis("translation", opts, lambda o: {"o": o}, tmp_path) == {"o": opts}
+
+
+@pytest.mark.heavy
+@pytest.mark.timeout(180)  # ~40 s alone on one core; more on a loaded machine
+def test_a_small_rotation_calibration_deploys_a_model_that_beats_identity(tmp_path: Path) -> None:
+    belt = belt_rotation_path()
+    store = tmp_path / "store"
+    opts = Options(
+        work=tmp_path / "work",
+        steps_n=300,
+        validation_runs_n=2,
+        time_scale=100.0,
+        analyze_bootstrap=4,
+        progress=False,
+        report_dir=tmp_path / "report",
+    )
+    with loopback_slave(
+        belt,
+        tmp_path / "logs",
+        time_scale=100.0,
+        seed=2,
+        extra=[f'compensation.store_dir="{store}"', *LOOPBACK_SETS],
+    ) as target:
+        res = calibrate_rotation(target, opts, cross_runs_n=2)
+    assert res["steps_recorded"] <= 300 and res["unit"] == "deg"
+    assert "scale" in {e["name"] for e in res["effects"]}, res["effects"]  # the belt's −2 %
+    # the rotation model is in the store, for the rotation, and active on its axis
+    assert res["deployed"] and res["active_model_id_after"] == res["model_id"]
+    meta = json.loads((store / "models" / f"{res['model_id']}.json").read_text())
+    assert meta["axis"] == "rotation"
+    state = json.loads((store / "state.json").read_text())
+    assert state["rotation"]["active"] == res["model_id"] and not state.get("active")
+    before, after = res["before"], res["after"]
+    assert after["step_max_mm"] < 0.5 * before["step_max_mm"], (before, after)
+    assert after["step_median_mm"] < 0.5 * before["step_median_mm"], (before, after)
+    assert res["cross_axis"]["text"].startswith(("no cross-axis effect", "cross-axis effect"))
+    assert (tmp_path / "report" / "rotation.md").is_file()
