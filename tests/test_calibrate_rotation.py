@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from firmware_shims.world.plant import belt_rotation_path, load_plant
+from tools.calibrate import axis
 from tools.calibrate.axis import (
     DEG_PER_MM,
     SPAN_DEG,
@@ -56,9 +57,27 @@ def test_a_period_past_a_pulley_turn_is_clamped_to_it(tmp_path: Path) -> None:
     assert rotation is not None and rotation.effects[0].params()["period_mm"] == 360.0
 
 
-def test_the_translation_is_calibrated_as_before(tmp_path: Path) -> None:
+def test_the_translation_is_calibrated_as_before_and_both_is_one_then_the_other(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     opts = Options(work=tmp_path)
     assert by_axis("translation", opts, lambda o: {"o": o}, tmp_path) == {"o": opts}
+    done: list[str] = []
+
+    def rotation(plant: Path, o: Options, *, store_dir: Path) -> dict:
+        done.append("rotation")
+        return {"work": o.work, "store": store_dir}
+
+    def translation(o: Options) -> dict:
+        done.append("translation")
+        return {"work": o.work}
+
+    monkeypatch.setattr(axis, "calibrate_rotation_loopback", rotation)
+    both = by_axis("both", opts, translation, tmp_path / "plant.json")
+    assert done == ["translation", "rotation"]
+    assert both["translation"]["work"] == tmp_path
+    # the rotation's work beside the translation's, its model into the same store
+    assert both["rotation"] == {"work": tmp_path / "rotation", "store": tmp_path / "store"}
 
 
 @pytest.mark.heavy
