@@ -40,6 +40,7 @@ from typing import Any
 from firmware_shims.drive.azd_kd.units import AxisUnits
 from firmware_shims.world.plant import load_plant
 from protocol.messages import AckStatus, Axis, ModelAction, StepAck, StepMode
+from protocol.steplog import COLUMNS
 from tools.calibrate.design import Design, Director, Limits, excitation
 from tools.calibrate.pipeline import (
     LOOPBACK_SETS,
@@ -68,6 +69,8 @@ TAKE_UP_V_DEG_S = 10.0
 #: the AZD-KD's motor step on a 1:1 belt (360° a turn at 1000 steps): the loopback's read-back
 #: grid, which the floor rounds to
 ROTATION_STEP_DEG = AxisUnits(lead_mu=360.0).mu_per_step
+#: the validation's sets, as the summary names them
+NAMES = {"before": "current", "after": "candidate", "oracle": "oracle"}
 #: the translation's part of each combined step in the cross-axis check (back and forth)
 CROSS_MM = 2.0
 CROSS_V_MM_S = 10.0
@@ -110,6 +113,15 @@ def rotation_strokes(runs_n: int, seed: int) -> list[Stroke]:
         Stroke(s.start_mm * k, [x * k for x in s.steps_mm], [v * k for v in s.v_mm_s], s.mode)
         for s in mm
     ]
+
+
+def paired(current: list[RunTrace], candidate: list[RunTrace]) -> dict[str, Any]:
+    """The candidate against the current per run on the same strokes: the worst step, the end."""
+    a, b = per_run(current), per_run(candidate)
+    return {
+        "step_max": paired_better(a["step_max_mm"], b["step_max_mm"]),
+        "end": paired_better(a["end_mm"], b["end_mm"]),
+    }
 
 
 def _done(ack: StepAck, what: str) -> StepAck:
@@ -219,15 +231,7 @@ def rotation_plant_file(
 
 
 #: the step log's columns that hold the machine unit (degrees on a rotation row)
-VALUE_COLUMNS = (
-    "master_mm",
-    "cmd_mm",
-    "master_v_mm_s",
-    "sent_mm",
-    "slave_before_mm",
-    "slave_after_mm",
-    "target_mm",
-)
+VALUE_COLUMNS = tuple(c for c in COLUMNS if c.endswith(("_mm", "_mm_s")))
 
 
 def unit_power(param: str) -> int:
@@ -414,23 +418,13 @@ def calibrate_rotation(target: Target, opts: Options, *, cross_runs_n: int = 4) 
     for name, tr in sets.items():
         result[name] = metrics_block(tr)
         write_traces(work / f"validation-{name}.csv", tr, ROTATION)
-    cur, cand = per_run(sets["before"]), per_run(sets["after"])
-    tests = {
-        "step_max": paired_better(cur["step_max_mm"], cand["step_max_mm"]),
-        "end": paired_better(cur["end_mm"], cand["end_mm"]),
-    }
+    tests = paired(sets["before"], sets["after"])
     result["acceptance"], result["accepted"] = tests, acceptable(tests)
     result["oracle"] = None
     if opts.twins is not None:
-        result["same_noise"] = {
-            k: result.pop(f"same_noise_{k}") for k in ("before", "after", "oracle")
-        }
+        result["same_noise"] = {k: result.pop(f"same_noise_{k}") for k in NAMES}
         result["oracle"] = result["same_noise"]["oracle"]
-        orc, got = per_run(sets["same_noise_oracle"]), per_run(sets["same_noise_after"])
-        result["versus_oracle"] = {
-            "step_max": paired_better(orc["step_max_mm"], got["step_max_mm"]),
-            "end": paired_better(orc["end_mm"], got["end_mm"]),
-        }
+        result["versus_oracle"] = paired(sets["same_noise_oracle"], sets["same_noise_after"])
     plant = opts.oracle_plant or load_plant(analysis["plant"])
     result["floor"] = rotation_floor(plant.axis("rotation"), strokes, opts.seed)
     result["floor"]["source"] = "true plant" if opts.oracle_plant else "extended plant"
@@ -450,9 +444,6 @@ def calibrate_rotation(target: Target, opts: Options, *, cross_runs_n: int = 4) 
         result["report"] = str(write_rotation_report(result, opts.report_dir))
     result["total_s"] = round(sum(opts.stages_s.values()), 2)
     return result
-
-
-NAMES = {"before": "current", "after": "candidate", "oracle": "oracle"}
 
 
 def summary_lines(result: dict[str, Any]) -> list[str]:
