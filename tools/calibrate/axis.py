@@ -18,7 +18,8 @@ running slave — the translation's stages (pipeline.py) on the other axis.
                    plant's rotation section inverted)
     6 deploy       the translation's acceptance (`acceptable`); `ModelCommand(axis=ROTATION)`
     7 cross-axis   the same strokes with and without the translation moving at every step
-                   (combined steps): whether one axis's motion changes the other's error
+                   (combined steps): whether one axis's motion changes the other's error (in
+                   loopback on two twins of the active model, the same noise)
     8 report       markdown (REPORT_DIR/rotation.md)
 
 Every figure's `_mm` key holds degrees (the axis's machine unit, as in the step log); the
@@ -306,7 +307,10 @@ def rotation_floor(plant: Any, strokes: list[Stroke], seed: int) -> dict[str, An
 
 def cross_axis(without: list[RunTrace], with_: list[RunTrace]) -> dict[str, Any]:
     """Is the rotation's per-step error different with the translation moving? Per run on the
-    same strokes (mean |error| per step), beyond run-to-run noise."""
+    same strokes (mean |error| per step), beyond run-to-run noise. On independent noise such a
+    test at 2 standard errors finds an effect now and then where there is none (one belt of
+    four in the bench did, −0.019 ± 0.007°): in loopback the two sets run on twins, where the
+    simulated robot has none and the difference is exactly 0."""
     import numpy as np
 
     def mean_abs(traces: list[RunTrace]) -> list[float]:
@@ -326,6 +330,29 @@ def cross_axis(without: list[RunTrace], with_: list[RunTrace]) -> dict[str, Any]
         "found": found,
         "text": ("cross-axis effect found: " if found else "no cross-axis effect found: ") + figure,
     }
+
+
+def _with_and_without(
+    target: Target,
+    twins: Twins | None,
+    strokes: list[Stroke],
+    model_id: str,
+    artefact: Path | None,
+) -> tuple[list[RunTrace], list[RunTrace]]:
+    """The strokes without and with the translation moving: in loopback on two twins running
+    the active rotation model, so that the rotation meets the same noise step for step (its
+    drive's draws do not depend on the other axis) and a difference is the other axis's;
+    on a real robot one after the other on it."""
+    if twins is None:
+        return (
+            asyncio.run(play(target, strokes)),
+            asyncio.run(play(target, strokes, cross_mm=CROSS_MM)),
+        )
+    out = []
+    for name, cross in (("rotation-only", 0.0), ("combined", CROSS_MM)):
+        with twins.slave(name, model_id, artefact) as twin:
+            out.append(asyncio.run(play(twin, strokes, cross_mm=cross)))
+    return out[0], out[1]
 
 
 @contextlib.contextmanager
@@ -436,10 +463,17 @@ def calibrate_rotation(target: Target, opts: Options, *, cross_runs_n: int = 4) 
     result["previous_model_id"] = ack.previous_model_id
     if cross_runs_n:
         with _stage(opts, "cross-axis"):
-            few = strokes[:cross_runs_n]
-            without = asyncio.run(play(target, few))
-            with_ = asyncio.run(play(target, few, cross_mm=CROSS_MM))
-        result["cross_axis"] = cross_axis(without, with_)
+            active = model_id if deploy else before_stored
+            result["cross_axis"] = cross_axis(
+                *_with_and_without(
+                    target,
+                    opts.twins,
+                    strokes[:cross_runs_n],
+                    active,
+                    candidate if deploy else None,
+                )
+            )
+            result["cross_axis"]["same_noise"] = opts.twins is not None
     if opts.report_dir is not None:
         result["report"] = str(write_rotation_report(result, opts.report_dir))
     result["total_s"] = round(sum(opts.stages_s.values()), 2)
