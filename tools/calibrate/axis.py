@@ -319,7 +319,7 @@ def cross_axis(without: list[RunTrace], with_: list[RunTrace]) -> dict[str, Any]
     test = paired_better(mean_abs(without), mean_abs(with_))
     found = test["better"] or test["worse"]
     figure = (
-        f"mean |rotation error| per step {-test['gain_mm']:+.4f} ± {test['se_mm']:.4f} deg "
+        f"mean |rotation error| per step {0.0 - test['gain_mm']:+.4f} ± {test['se_mm']:.4f} deg "
         f"with the translation moving ({CROSS_MM:g} mm a step)"
     )
     return {

@@ -79,7 +79,8 @@ def robot_plant(name: str) -> Any:
 
 
 def _ratio(a: float, b: float) -> float:
-    return a / b if b > 0 else float("inf")
+    """a ÷ b; an oracle's end error of 0 (to rounding: 2e-13°) makes any other infinitely worse."""
+    return a / b if b > 1e-9 else float("inf")
 
 
 def run_robot(name: str, work: Path, args: argparse.Namespace) -> tuple[list[dict], dict]:
