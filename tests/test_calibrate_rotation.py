@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_shims.world.plant import belt_rotation_path, load_plant
+from firmware_shims.world.plant import belt_rotation_path, load_plant, reference_robot_path
 from tools.calibrate import axis
 from tools.calibrate.axis import (
     DEG_PER_MM,
@@ -23,7 +23,7 @@ from tools.calibrate.axis import (
     rotation_strokes,
     unit_power,
 )
-from tools.calibrate.pipeline import LOOPBACK_SETS, Options, loopback_slave
+from tools.calibrate.pipeline import LOOPBACK_SETS, CalibrationError, Options, loopback_slave
 
 
 def test_the_design_is_the_translations_in_degrees_over_two_turns() -> None:
@@ -73,11 +73,15 @@ def test_the_translation_is_calibrated_as_before_and_both_is_one_then_the_other(
         return {"work": o.work}
 
     monkeypatch.setattr(axis, "calibrate_rotation_loopback", rotation)
-    both = by_axis("both", opts, translation, tmp_path / "plant.json")
+    both = by_axis("both", opts, translation, belt_rotation_path())
     assert done == ["translation", "rotation"]
     assert both["translation"]["work"] == tmp_path
     # the rotation's work beside the translation's, its model into the same store
     assert both["rotation"] == {"work": tmp_path / "rotation", "store": tmp_path / "store"}
+    # a robot whose rotation is ideal is refused before the translation's calibration starts
+    with pytest.raises(CalibrationError, match="has no rotation section"):
+        by_axis("both", opts, translation, reference_robot_path())
+    assert done == ["translation", "rotation"]
 
 
 @pytest.mark.heavy

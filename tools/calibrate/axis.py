@@ -546,12 +546,7 @@ def calibrate_rotation_loopback(
 ) -> dict[str, Any]:
     """A slave on `plant_file` (which needs a rotation section) and its rotation calibrated;
     the validation repeated on twins of it, one with the oracle."""
-    plant = load_plant(plant_file)
-    if plant.rotation is None:
-        raise CalibrationError(
-            f"{plant_file} has no rotation section: its rotation is ideal, nothing to calibrate "
-            "(e.g. --plant firmware_shims/world/plant/belt_rotation.json)"
-        )
+    plant = _with_rotation(plant_file)
     store = store_dir or opts.work / "store"
     sets = [f'compensation.store_dir="{store.resolve()}"', *LOOPBACK_SETS]
     with loopback_slave(
@@ -572,6 +567,16 @@ def calibrate_rotation_loopback(
     return result
 
 
+def _with_rotation(plant_file: Path) -> Any:
+    plant = load_plant(plant_file)
+    if plant.rotation is None:
+        raise CalibrationError(
+            f"{plant_file} has no rotation section: its rotation is ideal, nothing to calibrate "
+            "(e.g. --plant firmware_shims/world/plant/belt_rotation.json)"
+        )
+    return plant
+
+
 def by_axis(
     axis: str,
     opts: Options,
@@ -583,6 +588,8 @@ def by_axis(
     other (the rotation's work in WORK/rotation, into the same model store)."""
     if axis == "translation":
         return translation(opts)
+    if isinstance(where, Path):
+        _with_rotation(where)  # refused before the translation's minutes, not after
 
     def rotation(o: Options) -> dict[str, Any]:
         if isinstance(where, Path):
