@@ -44,7 +44,6 @@ from protocol.messages import AckStatus, Axis, ModelAction, StepAck, StepMode
 from protocol.steplog import COLUMNS
 from tools.calibrate.design import Design, Director, Limits, excitation
 from tools.calibrate.pipeline import (
-    LOOPBACK_SETS,
     ORACLE,
     CalibrationError,
     Options,
@@ -52,7 +51,7 @@ from tools.calibrate.pipeline import (
     _stage,
     acceptable,
     analyse,
-    loopback_slave,
+    calibrate_loopback,
     metrics_block,
     paired_better,
 )
@@ -542,29 +541,12 @@ def write_rotation_report(result: dict[str, Any], out_dir: Path) -> Path:
 
 
 def calibrate_rotation_loopback(
-    plant_file: Path, opts: Options, *, store_dir: Path | None = None, cross_runs_n: int = 4
+    plant_file: Path, opts: Options, *, store_dir: Path | None = None
 ) -> dict[str, Any]:
     """A slave on `plant_file` (which needs a rotation section) and its rotation calibrated;
-    the validation repeated on twins of it, one with the oracle."""
-    plant = _with_rotation(plant_file)
-    store = store_dir or opts.work / "store"
-    sets = [f'compensation.store_dir="{store.resolve()}"', *LOOPBACK_SETS]
-    with loopback_slave(
-        plant_file, opts.work / "logs", time_scale=opts.time_scale, seed=opts.seed, extra=sets
-    ) as target:
-        opts.twins = Twins(
-            plant_file,
-            opts.work,
-            time_scale=opts.time_scale,
-            seed=opts.seed + 1,
-            store=store,
-            slave_set=[],
-            axis="rotation",
-        )
-        opts.oracle_plant = plant
-        result = calibrate_rotation(target, opts, cross_runs_n=cross_runs_n)
-    result["plant_file"] = str(plant_file)
-    return result
+    the validation repeated on twins of it, one with the oracle (`calibrate_loopback`)."""
+    _with_rotation(plant_file)
+    return calibrate_loopback(plant_file, opts, store_dir=store_dir, axis="rotation")
 
 
 def _with_rotation(plant_file: Path) -> Any:

@@ -568,9 +568,10 @@ def calibrate_loopback(
     *,
     slave_set: list[str] | None = None,
     store_dir: Path | None = None,
+    axis: str = "translation",
 ) -> dict[str, Any]:
-    """Start a slave on `plant_file` and calibrate it; the validation is repeated on twins of
-    it (`Twins`), one with the oracle."""
+    """Start a slave on `plant_file` and calibrate its `axis` (the rotation: axis.py); the
+    validation is repeated on twins of it (`Twins`), one with the oracle."""
     plant = load_plant(plant_file)
     store = store_dir or opts.work / "store"
     logs = opts.work / "logs"
@@ -585,9 +586,15 @@ def calibrate_loopback(
             seed=opts.seed + 1,
             store=store,
             slave_set=slave_set or [],
+            axis=axis,
         )
         opts.oracle_plant = plant
-        result = calibrate(target, opts)
+        if axis == "rotation":
+            from tools.calibrate.axis import calibrate_rotation
+
+            result = calibrate_rotation(target, opts)
+        else:
+            result = calibrate(target, opts)
         result["slave_port"] = target.port
     result["plant_file"] = str(plant_file)
     return result
