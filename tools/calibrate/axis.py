@@ -165,19 +165,23 @@ async def play(
             rec = TraceRecorder(len(st.steps_mm))
             base = tgt = master.rotation_deg
             t0 = time.monotonic()
-            for i, (cmd, v) in enumerate(zip(st.steps_mm, st.v_mm_s, strict=True)):
-                tgt += cmd
-                t_s = (time.monotonic() - t0) * time_scale
-                if cross_mm:
-                    d_mm = away * cross_mm * (1.0 if i % 2 == 0 else -1.0)
-                    move = await master.move(d_mm, math.copysign(CROSS_V_MM_S, d_mm), cmd, v)
-                    ack = move.part(ROTATION)
-                else:
-                    aim = master.rotation_commanded_deg + cmd
-                    ack = await master.step(cmd, v, aim, StepMode.VARYING, axis=ROTATION)
-                rec.step(i, **ack_values(_done(ack, f"step {i}"), cmd, v, tgt), t_s=t_s)
-                if dwells and dwells[r][i]:
-                    await asyncio.sleep(dwells[r][i] / time_scale)
+            try:
+                for i, (cmd, v) in enumerate(zip(st.steps_mm, st.v_mm_s, strict=True)):
+                    tgt += cmd
+                    t_s = (time.monotonic() - t0) * time_scale
+                    if cross_mm:
+                        d_mm = away * cross_mm * (1.0 if i % 2 == 0 else -1.0)
+                        move = await master.move(d_mm, math.copysign(CROSS_V_MM_S, d_mm), cmd, v)
+                        ack = move.part(ROTATION)
+                    else:
+                        aim = master.rotation_commanded_deg + cmd
+                        ack = await master.step(cmd, v, aim, StepMode.VARYING, axis=ROTATION)
+                    rec.step(i, **ack_values(_done(ack, f"step {i}"), cmd, v, tgt), t_s=t_s)
+                    if dwells and dwells[r][i]:
+                        await asyncio.sleep(dwells[r][i] / time_scale)
+            except (asyncio.CancelledError, KeyboardInterrupt):  # Ctrl-C halts the robot
+                await master.stop("rcs calibrate interrupted")
+                raise
         traces.append(rec.trace(base))
         if progress:
             progress(1)
