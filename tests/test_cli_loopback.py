@@ -11,7 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-from processes import ENV, python
+import pytest
+from processes import ENV, python, rcs_loopback
 
 from protocol.steplog import read_steplog
 
@@ -77,7 +78,9 @@ def test_a_bad_step_size_is_refused_before_anything_starts(tmp_path: Path) -> No
     assert list(tmp_path.iterdir()) == []  # no step log, no daemon logs
 
 
-def test_the_operator_profile_starts_inside_the_limits_it_retracts_to() -> None:
+def test_the_operator_profile_s_strokes_fit_between_the_soft_limits() -> None:
+    """The operator travels each target from where it retracted to (`reach(target)`, the
+    paper's 30–120 mm): the carriage starts where the longest still ends inside."""
     from firmware_shims.daemon.config import load_config
     from firmware_shims.motion.config import OperatorParams
     from slave_daemon.config import SlaveConfig
@@ -86,10 +89,18 @@ def test_the_operator_profile_starts_inside_the_limits_it_retracts_to() -> None:
     spec = LoopbackRun(profile="operator", slave_set=["compensation.kind=none"])
     cfg = load_config(SlaveConfig, None, slave_overrides(spec))
     start = cfg.drive.start_mm  # type: ignore[union-attr]
-    lost_motion_mm = 0.7  # the default plant's shortfall on the way back (no feedback)
-    assert start - lost_motion_mm > cfg.translation.min_mu
-    op = OperatorParams()
-    longest = max(op.targets_mm) - op.knob_start_mm
-    assert start + longest + lost_motion_mm < cfg.translation.max_mu
+    lim = cfg.translation
+    assert lim.min_mu <= start and start + max(OperatorParams().targets_mm) <= lim.max_mu
     mine = LoopbackRun(profile="operator", slave_set=["drive.start_mm=20"])
-    assert "drive.start_mm=17.0" not in slave_overrides(mine)  # an explicit start wins
+    assert "drive.start_mm=20" in slave_overrides(mine)  # an explicit start wins
+    assert not any(s.startswith("drive.start_mm=15") for s in slave_overrides(mine))
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("profile", ["operator", "operator-steer"])
+def test_the_operator_profiles_run_their_whole_travel(tmp_path: Path, profile: str) -> None:
+    """`rcs loopback --profile operator` as a user runs it: every commanded millimetre executed
+    (it gave up 14 mm as OUT_OF_LIMITS when the carriage started 2 mm inside the lower limit and
+    the paper's 120 mm stroke then ended 2 mm past the upper one)."""
+    _, steps = rcs_loopback(tmp_path, "--profile", profile)  # exit 0: nothing given up
+    assert len(steps["status"]) > 50 and set(steps["status"]) == {"DONE"}

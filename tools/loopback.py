@@ -63,9 +63,11 @@ class LoopbackResult:
     summary: dict[str, Any]
 
 
-#: where the simulated carriage starts for the operator profile: 2 mm inside the lower soft
-#: limit (15 mm), with the longest operator target (115 mm) still 3 mm short of the upper one
-OPERATOR_START_MM = 17.0
+#: where the simulated carriage starts for the operator profile: on the lower soft limit, so
+#: that the longest operator target (the paper's 120 mm, the whole active stroke) ends on the
+#: upper one (a carriage back from a retract within the limits' 0.5 mm band of its start
+#: runs the next stroke: the slave trims a step to the band's edge)
+OPERATOR_START_MM = 15.0
 #: the profiles played by the operator model (operator-steer: the hand steering as it goes)
 OPERATOR_PROFILES = ("operator", "operator-steer")
 
@@ -85,9 +87,7 @@ def slave_overrides(spec: LoopbackRun) -> list[str]:
     if spec.profile in OPERATOR_PROFILES and not any(
         s.startswith("drive.start_mm") for s in spec.slave_set
     ):
-        # the operator retracts to where it started: without compensation or feedback the
-        # carriage comes back short by the plant's lost motion (~0.7 mm), so it starts that far
-        # and more inside the lower soft limit, not on it
+        # the operator's strokes span the whole active stroke: it starts on the lower limit
         sets.append(f"drive.start_mm={OPERATOR_START_MM}")
     if spec.sigma_mm is not None:
         sets.append(f"drive.sigma_mm={spec.sigma_mm}")
