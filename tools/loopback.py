@@ -65,8 +65,8 @@ class LoopbackResult:
 
 #: where the simulated carriage starts for the operator profile: on the lower soft limit, so
 #: that the longest operator target (the paper's 120 mm, the whole active stroke) ends on the
-#: upper one (a carriage back from a retract within the limits' 0.5 mm band of its start
-#: runs the next stroke: the slave trims a step to the band's edge)
+#: upper one (a carriage that comes back from a retract within the limits' 0.5 mm band of
+#: its start runs the next stroke)
 OPERATOR_START_MM = 15.0
 #: the profiles played by the operator model (operator-steer: the hand steering as it goes)
 OPERATOR_PROFILES = ("operator", "operator-steer")
