@@ -49,12 +49,17 @@ def test_parameters_scale_with_their_unit_of_length() -> None:
     assert unit_power("ratio_per_m") == -1
 
 
-def test_a_period_past_a_pulley_turn_is_clamped_to_it(tmp_path: Path) -> None:
-    effects = [{"name": "periodic", "amplitude_deg": 0.3, "period_deg": 364.9, "phase_rad": 1.0}]
+def test_a_period_past_the_rotation_s_bound_is_clamped_to_it(tmp_path: Path) -> None:
+    """A fit just past the bound (400°: the output pulley's turn as the belt's ratio error
+    shows it) is clamped and said; one inside it (364.9°) is kept as fitted."""
+    effects = [{"name": "periodic", "amplitude_deg": 0.3, "period_deg": 412.5, "phase_rad": 1.0}]
     path, clamped = rotation_plant_file(effects, 0.03, None, tmp_path / "p.json", tmp_path)
-    assert path is not None and clamped == ["periodic.period_deg 364.9 → 360"]
+    assert path is not None and clamped == ["periodic.period_deg 412.5 → 400"]
     rotation = load_plant(path).rotation
-    assert rotation is not None and rotation.effects[0].params()["period_mm"] == 360.0
+    assert rotation is not None and rotation.effects[0].params()["period_mm"] == 400.0
+    effects[0]["period_deg"] = 364.9
+    path, clamped = rotation_plant_file(effects, 0.03, None, tmp_path / "q.json", tmp_path)
+    assert path is not None and clamped == []
 
 
 def test_the_translation_is_calibrated_as_before_and_both_is_one_then_the_other(

@@ -80,7 +80,8 @@ def rotation_design(steps_n: int, seed: int) -> Design:
     """The translation's excitation (120 mm between the limits, 10 mm and 30 mm/s at most)
     in degrees, centred on where the rotation is (0)."""
     k = DEG_PER_MM
-    mm = excitation(steps_n, Limits(0.0, SPAN_DEG / k, 10.0, 30.0), seed)
+    # no speed probe: the rotation's runs are played as designed (no speed plan from it)
+    mm = excitation(steps_n, Limits(0.0, SPAN_DEG / k, 10.0, 30.0), seed, probe_speeds=False)
     steps = [replace(s, size_mm=s.size_mm * k, v_mm_s=s.v_mm_s * k) for s in mm.steps]
     return Design(steps, Limits(-SPAN_DEG / 2, SPAN_DEG / 2, 10.0 * k, 30.0 * k), seed)
 

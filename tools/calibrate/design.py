@@ -134,13 +134,16 @@ def probe_block(limits: Limits) -> list[DesignedStep]:
     return out
 
 
-def excitation(budget_n: int, limits: Limits, seed: int = 0) -> Design:
-    """The probe (when the budget is at least four times its length), then the shuffled
-    blocks, `budget_n` steps in all (the blocks drawn for the whole budget, so a budget
-    draws the same blocks with or without the probe: its steps come off the end)."""
+def excitation(
+    budget_n: int, limits: Limits, seed: int = 0, *, probe_speeds: bool = True
+) -> Design:
+    """The probe (when the budget is at least four times its length, and `probe_speeds`: a
+    caller that plans no speeds from it leaves it out), then the shuffled blocks, `budget_n`
+    steps in all (the blocks drawn for the whole budget, so a budget draws the same blocks
+    with or without the probe: its steps come off the end)."""
     if budget_n < 1:
         raise ValueError("the step budget must be at least 1")
-    probe = probe_block(limits)
+    probe = probe_block(limits) if probe_speeds else []
     if budget_n < 4 * len(probe):
         probe = []
     rng = np.random.default_rng(seed)
