@@ -485,16 +485,11 @@ def run(args: argparse.Namespace) -> BenchResult:
             work.mkdir(parents=True, exist_ok=True)
             plant_file = work / "plant.json"
             robot_plant(name).dump(plant_file)
-            opts = Options(
-                work=work,
-                steps_n=args.steps,
-                seed=args.seed,
+            opts = Options.for_bench(
+                args,
+                work,
                 epochs_n=args.epochs,
                 sim_steps_n=args.sim_steps,
-                validation_runs_n=args.runs,
-                time_scale=args.time_scale,
-                progress=False,
-                report_dir=work / "report",
                 oracle_repeat=True,
                 oracle_hair=True,
                 kind=args.candidate,

@@ -95,6 +95,21 @@ class Options:
     progress: bool = True
     stages_s: dict[str, float] = field(default_factory=dict)
 
+    @classmethod
+    def for_bench(cls, args: Any, work: Path, **extra: Any) -> Options:
+        """A bench robot's options from `rcs bench calibrate`'s arguments (quiet, its report
+        in `work/report`); `extra` what that kind of robot adds."""
+        return cls(
+            work=work,
+            steps_n=args.steps,
+            seed=args.seed,
+            validation_runs_n=args.runs,
+            time_scale=args.time_scale,
+            progress=False,
+            report_dir=work / "report",
+            **extra,
+        )
+
 
 def metrics_block(traces: list[RunTrace]) -> dict[str, float]:
     s = summarize(traces)

@@ -93,15 +93,7 @@ def run_robot(name: str, work: Path, args: argparse.Namespace) -> tuple[list[dic
     work.mkdir(parents=True, exist_ok=True)
     plant_file = work / "plant.json"
     robot_plant(name).dump(plant_file)
-    opts = Options(
-        work=work,
-        steps_n=args.steps,
-        seed=args.seed,
-        validation_runs_n=args.runs,
-        time_scale=args.time_scale,
-        progress=False,
-        report_dir=work / "report",
-    )
+    opts = Options.for_bench(args, work)
     t0 = time.monotonic()
     res = calibrate_rotation_loopback(plant_file, opts)
     wall = time.monotonic() - t0
