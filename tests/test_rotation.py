@@ -169,6 +169,17 @@ def test_a_rotation_section_out_of_its_axis_is_one_line(
     PlantSpec.model_validate({**mm, "effects": effects})
 
 
+def test_a_bad_rotation_field_is_named_as_the_file_spells_it(tmp_path: Path) -> None:
+    """The section is read in the library's names (`gap_mm`); its error says `gap_deg`."""
+    path = tmp_path / "bad.json"
+    bad = {"effects": [{"name": "backlash", "gap_deg": "wide"}]}
+    path.write_text(json.dumps({"rotation": bad}), encoding="utf-8")
+    with pytest.raises(ValueError) as err:
+        load_plant(path)
+    assert "rotation.effects.0.backlash.gap_deg: " in str(err.value), err.value
+    assert "_mm" not in str(err.value)
+
+
 # -- both simulated drives ------------------------------------------------------------------------
 
 

@@ -424,8 +424,10 @@ def load_plant(path: str | os.PathLike[str]) -> PlantSpec:
         return PlantSpec.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
-        where = ".".join(str(x) for x in first["loc"])
-        raise ValueError(f"{path}: not a plant file: {where}: {first['msg']}") from None
+        loc = [str(x) for x in first["loc"]]
+        if loc and loc[0] == "rotation":  # named as the file spells them (in degrees)
+            loc = [unit_name(x, "deg") for x in loc]
+        raise ValueError(f"{path}: not a plant file: {'.'.join(loc)}: {first['msg']}") from None
 
 
 def reference_robot_path() -> Path:
