@@ -15,37 +15,25 @@ from test_slave_server import CountingDrive, RawClient, make_server, serving
 from firmware_shims.clamp.sim import SimClamp
 from firmware_shims.drive import DriveFault, FaultReason
 from protocol import MasterSession, Reason
+from protocol import messages as m
 from protocol.codec import Layout
 from protocol.errors import LocalProtocolError, RemoteProtocolError
 from protocol.frame import encode_frame
-from protocol.messages import (
-    AckReason,
-    AckStatus,
-    Axis,
-    Clamp,
-    ClampAck,
-    Heartbeat,
-    Hello,
-    HelloAck,
-    Step,
-    StepAck,
-    Stop,
-)
 from protocol.session import QueueAction, ReplayAck, SlaveSession, StepLedger
 from protocol.state import State
 from slave_daemon.compensation import IdentityCompensator, StepContext
 from slave_daemon.server import SlaveServer
 
 
-def step(seq: int, delta: float = 1.0) -> Step:
-    return Step(axis=Axis.TRANSLATION, delta_mu=delta, target_mu=15.0 + seq * delta)
+def step(seq: int, delta: float = 1.0) -> m.Step:
+    return m.Step(axis=m.Axis.TRANSLATION, delta_mu=delta, target_mu=15.0 + seq * delta)
 
 
-def hello_ack(window: int = 1) -> HelloAck:
+def hello_ack(window: int = 1) -> m.HelloAck:
     return strategies.hello_ack(window=window)
 
 
-def done_ack(seq: int) -> StepAck:
+def done_ack(seq: int) -> m.StepAck:
     return strategies.ack_for(step(seq))
 
 
@@ -64,7 +52,7 @@ def pair(asked: int, granted: int, ledger: StepLedger | None = None):
 def test_a_window_1_hello_and_hello_ack_are_the_protocols_original_bytes() -> None:
     """The window is a tail field: absent on the wire at 1, so an old peer reads a new one's
     stop-and-wait messages unchanged, and refuses (never misreads) a window of 2."""
-    for kind, msg in ((Hello, Hello(software="x")), (HelloAck, hello_ack())):
+    for kind, msg in ((m.Hello, m.Hello(software="x")), (m.HelloAck, hello_ack())):
         old = Layout.compile(tuple(f for f in kind.WIRE if f[0] != "window"))
         assert msg.encode_payload() == old.pack(msg)
         assert kind.decode_payload(old.pack(msg)) == msg  # an old peer's bytes: window 1
@@ -74,7 +62,7 @@ def test_a_window_1_hello_and_hello_ack_are_the_protocols_original_bytes() -> No
             old.unpack(wide.encode_payload())
         assert exc.value.reason is Reason.BAD_LENGTH
     with pytest.raises(RemoteProtocolError) as exc:  # beyond one step of look-ahead: refused
-        Hello.decode_payload(Hello(window=2).encode_payload()[:-1] + b"\x03")
+        m.Hello.decode_payload(m.Hello(window=2).encode_payload()[:-1] + b"\x03")
     assert exc.value.reason is Reason.BAD_FIELD
 
 
@@ -122,7 +110,7 @@ def test_a_clamp_never_queues_and_acks_come_back_in_order() -> None:
     master, slave = pair(asked=2, granted=2)
     slave.receive_data(master.send_action(step(1)))
     with pytest.raises(LocalProtocolError) as exc:
-        master.send_action(Clamp(closed=False))
+        master.send_action(m.Clamp(closed=False))
     assert exc.value.reason is Reason.BAD_STATE
     master, slave = pair(asked=2, granted=2)
     slave.receive_data(master.send_action(step(1)) + master.send_action(step(2)))
@@ -137,7 +125,7 @@ def test_a_clamp_never_queues_and_acks_come_back_in_order() -> None:
     master.receive_data(slave.send(done_ack(2), seq=2))
     assert master.state is State.READY and master.last_acked_seq == 2
     with pytest.raises(LocalProtocolError):
-        slave.send(ClampAck(closed=True, status=AckStatus.DONE), seq=3)
+        slave.send(m.ClampAck(closed=True, status=m.AckStatus.DONE), seq=3)
 
 
 def test_a_dropped_queued_step_is_new_again_after_a_reconnect_and_runs_once() -> None:
@@ -193,20 +181,20 @@ class Client(RawClient):
 
         async def beat() -> None:
             while not self.writer.is_closing():
-                self.writer.write(self.session.send(Heartbeat(sent_ns=1)))
+                self.writer.write(self.session.send(m.Heartbeat(sent_ns=1)))
                 await asyncio.sleep(0.1)
 
         return asyncio.create_task(beat())
 
     def send(self, delta: float, target: float, v: float) -> None:
-        s = Step(axis=Axis.TRANSLATION, delta_mu=delta, target_mu=target, master_v_mu_s=v)
+        s = m.Step(axis=m.Axis.TRANSLATION, delta_mu=delta, target_mu=target, master_v_mu_s=v)
         self.writer.write(self.session.send_action(s))
 
-    async def acks(self, n: int, timeout: float = 20.0) -> list[tuple[int, StepAck, bool]]:
-        out: list[tuple[int, StepAck, bool]] = []
+    async def acks(self, n: int, timeout: float = 20.0) -> list[tuple[int, m.StepAck, bool]]:
+        out: list[tuple[int, m.StepAck, bool]] = []
         while len(out) < n:
             for f in await self.frames(timeout):
-                if isinstance(f.message, StepAck):
+                if isinstance(f.message, m.StepAck):
                     out.append((f.seq, f.message, f.replay))
         return out
 
@@ -217,7 +205,7 @@ async def lookahead_server(
     server, drive = await make_server(link_timeout_s=link_timeout_s, time_scale=time_scale)
     server.max_window = max_window
     comp = RecordingCompensator()
-    server.executor.axes[Axis.TRANSLATION].swap_compensator(comp)
+    server.executor.axes[m.Axis.TRANSLATION].swap_compensator(comp)
     return server, drive, comp
 
 
@@ -230,11 +218,11 @@ async def until(cond, timeout_s: float = 20.0) -> None:
 async def test_the_queued_step_starts_on_completion_from_the_measured_position() -> None:
     async with serving(lookahead_server(), Client()) as (server, drive, comp, c):
         hello = c.hello
-        assert isinstance(hello, HelloAck) and hello.window == 2
+        assert isinstance(hello, m.HelloAck) and hello.window == 2
         c.send(5.0, 20.0, 10.0)
         c.send(3.0, 23.0, 10.0)  # arrives while step 1 moves (0.5 s of simulated motion)
         (s1, a1, _), (s2, a2, _) = await c.acks(2)
-        assert (s1, s2) == (1, 2) and a1.status is a2.status is AckStatus.DONE
+        assert (s1, s2) == (1, 2) and a1.status is a2.status is m.AckStatus.DONE
         assert server.stats.steps_queued == 1 and drive.moves == 2
         # compensated from where step 1 was measured to end, not from where the carriage was when
         # step 2 arrived (15.0)
@@ -245,8 +233,8 @@ async def test_the_queued_step_starts_on_completion_from_the_measured_position()
 async def test_a_slave_limited_to_window_1_grants_1() -> None:
     async with serving(lookahead_server(max_window=1), Client()) as (_server, _drive, _, c):
         hello = c.hello
-        assert isinstance(hello, HelloAck) and hello.window == 1
-        assert (await c.step(1.0, 16.0)).status is AckStatus.DONE
+        assert isinstance(hello, m.HelloAck) and hello.window == 1
+        assert (await c.step(1.0, 16.0)).status is m.AckStatus.DONE
 
 
 async def test_the_interlocks_are_checked_again_when_the_queued_step_starts() -> None:
@@ -261,8 +249,8 @@ async def test_the_interlocks_are_checked_again_when_the_queued_step_starts() ->
         await clamp.set_closed(False)  # the clamp opens while step 1 moves ...
         assert server.ledger.running is not None and server.ledger.running[0] == 1
         (_, a1, _), (_, a2, _) = await c.acks(2)
-        assert a1.status is AckStatus.DONE
-        assert a2.status is AckStatus.REJECTED and a2.reason is AckReason.CLAMP_OPEN
+        assert a1.status is m.AckStatus.DONE
+        assert a2.status is m.AckStatus.REJECTED and a2.reason is m.AckReason.CLAMP_OPEN
         assert drive.moves == 1
         await server.executor.clamp.set_closed(True)
         # a drive fault on the running step: the queued one finds it latched and never moves
@@ -270,8 +258,8 @@ async def test_the_interlocks_are_checked_again_when_the_queued_step_starts() ->
         c.send(1.0, 17.0, 4.0)
         c.send(1.0, 18.0, 4.0)
         (_, a3, _), (_, a4, _) = await c.acks(2)
-        assert a3.status is AckStatus.FAULT
-        assert a4.status is AckStatus.REJECTED and a4.reason is AckReason.FAULT_LATCHED
+        assert a3.status is m.AckStatus.FAULT
+        assert a4.status is m.AckStatus.REJECTED and a4.reason is m.AckReason.FAULT_LATCHED
         assert drive.moves == 2  # the failed attempt of step 3, nothing for step 4
         beat.cancel()
 
@@ -285,8 +273,8 @@ async def test_a_queued_step_behind_a_refused_one_is_refused_unstarted() -> None
         c.send(-5.0, 10.0, 10.0)  # below the 15 mm soft limit: refused
         c.send(3.0, 13.0, 10.0)  # planned from where the refused one would have ended
         (_, a1, _), (_, a2, _) = await c.acks(2)
-        assert a1.reason is AckReason.OUT_OF_LIMITS
-        assert a2.status is AckStatus.REJECTED and a2.reason is AckReason.PREVIOUS_REFUSED
+        assert a1.reason is m.AckReason.OUT_OF_LIMITS
+        assert a2.status is m.AckStatus.REJECTED and a2.reason is m.AckReason.PREVIOUS_REFUSED
         assert drive.moves == 0
 
 
@@ -295,10 +283,10 @@ async def test_a_stop_refuses_the_queued_step_before_it_starts() -> None:
         c.send(10.0, 25.0, 5.0)  # 2 s
         c.send(10.0, 35.0, 5.0)
         await until(lambda: server.ledger.queued is not None)
-        c.writer.write(c.session.send(Stop(reason="operator")))
+        c.writer.write(c.session.send(m.Stop(reason="operator")))
         (_, a1, _), (_, a2, _) = await c.acks(2)
-        assert a1.status is AckStatus.FAULT and a1.reason is AckReason.STOPPED
-        assert a2.status is AckStatus.REJECTED and a2.reason is AckReason.STOPPED
+        assert a1.status is m.AckStatus.FAULT and a1.reason is m.AckReason.STOPPED
+        assert a2.status is m.AckStatus.REJECTED and a2.reason is m.AckReason.STOPPED
         assert drive.moves == 1 and a2.slave_after_mu == pytest.approx(a1.slave_after_mu)
 
 
@@ -317,14 +305,14 @@ async def test_a_disconnect_drops_the_queued_step_and_its_resend_runs_it_once(ho
         await until(lambda: server.ledger.running is None)
         assert drive.moves == 1 and server.ledger.queued is None
         assert server.stats.queued_dropped == 1
-        assert server.executor.axes[Axis.TRANSLATION].position_mu == pytest.approx(19.0, abs=0.05)
+        assert server.executor.axes[m.Axis.TRANSLATION].position_mu == pytest.approx(19.0, abs=0.05)
         c.session.connection_lost()
         hello = await c.connect(server.port)
-        assert isinstance(hello, HelloAck) and hello.resumed and hello.last_executed_seq == 1
+        assert isinstance(hello, m.HelloAck) and hello.resumed and hello.last_executed_seq == 1
         c.writer.write(c.session.resend_outstanding() or b"")
         (s1, _a1, replay1), (s2, a2, replay2) = await c.acks(2)
         assert (s1, replay1, s2, replay2) == (1, True, 2, False)
-        assert a2.status is AckStatus.DONE and drive.moves == 2
+        assert a2.status is m.AckStatus.DONE and drive.moves == 2
         assert a2.slave_after_mu == pytest.approx(21.0, abs=0.05)
 
 
@@ -339,15 +327,15 @@ async def test_the_deadman_drops_the_queued_step_it_never_starts() -> None:
         await until(lambda: server.ledger.running is None)
         assert server.stats.deadman_trips == 1 and server.stats.queued_dropped == 1
         assert drive.moves == 1
-        stopped_at = server.executor.axes[Axis.TRANSLATION].position_mu
+        stopped_at = server.executor.axes[m.Axis.TRANSLATION].position_mu
         assert 15.0 < stopped_at < 25.0  # at most the step that had started, and not all of it
         # back again: the resend is answered from the ledger (the fault) and the dropped step, new
         # to the slave, is refused on the latched fault: still nothing more moves
         c.session.connection_lost()
         hello = await c.connect(server.port)
-        assert isinstance(hello, HelloAck) and hello.resumed and hello.fault
+        assert isinstance(hello, m.HelloAck) and hello.resumed and hello.fault
         c.writer.write(c.session.resend_outstanding() or b"")
         (_, a1, replay1), (_, a2, replay2) = await c.acks(2)
-        assert replay1 and a1.reason is AckReason.STOPPED
-        assert not replay2 and a2.reason is AckReason.FAULT_LATCHED
+        assert replay1 and a1.reason is m.AckReason.STOPPED
+        assert not replay2 and a2.reason is m.AckReason.FAULT_LATCHED
         assert drive.moves == 1

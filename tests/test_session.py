@@ -25,21 +25,7 @@ from protocol import (
     StepLedger,
     encode_frame,
 )
-from protocol.messages import (
-    AckStatus,
-    Clamp,
-    ClampAck,
-    Heartbeat,
-    HeartbeatAck,
-    Hello,
-    Reset,
-    Role,
-    Status,
-    StatusRequest,
-    Step,
-    StepAck,
-    Stop,
-)
+from protocol import messages as m
 from protocol.timers import Deadman, HeartbeatSchedule
 
 SID = 0xABCD
@@ -69,7 +55,7 @@ def to_slave(slave: SlaveSession, msg, seq: int = 0) -> bytes:
     return encode_frame(msg, session_id=slave.nonce, seq=seq)
 
 
-def execute(master: MasterSession, slave: SlaveSession, s: Step) -> StepAck:
+def execute(master: MasterSession, slave: SlaveSession, s: m.Step) -> m.StepAck:
     (ev,) = slave.receive_data(master.send_action(s))
     assert isinstance(ev, ExecuteAction) and ev.action == s
     ack = ack_for(s)
@@ -99,14 +85,16 @@ def test_master_cannot_send_a_second_action_while_one_is_outstanding() -> None:
 def test_master_cannot_send_before_the_handshake() -> None:
     master = MasterSession(SID)
     with pytest.raises(LocalProtocolError):
-        master.send(Heartbeat(sent_ns=1))
+        master.send(m.Heartbeat(sent_ns=1))
     master.connect()
     with pytest.raises(LocalProtocolError):
         master.send_action(step(1))  # HelloAck not yet received
 
 
 @pytest.mark.parametrize(
-    "msg", [Hello(), Step(axis=0, delta_mu=1, target_mu=1), Stop()], ids=["hello", "step", "stop"]
+    "msg",
+    [m.Hello(), m.Step(axis=0, delta_mu=1, target_mu=1), m.Stop()],
+    ids=["hello", "step", "stop"],
 )
 def test_master_refuses_messages_a_slave_never_sends(msg) -> None:
     master, _ = pair()
@@ -129,7 +117,7 @@ def test_master_refuses_an_ack_for_another_step_or_none() -> None:
     master, _slave = pair()
     master.send_action(step(1))
     with pytest.raises(RemoteProtocolError) as info:  # a ClampAck for a Step
-        master.receive_data(to_master(master, ClampAck(closed=True, status=0), seq=1))
+        master.receive_data(to_master(master, m.ClampAck(closed=True, status=0), seq=1))
     assert info.value.reason is Reason.BAD_STATE
 
 
@@ -139,11 +127,11 @@ def test_master_refuses_a_second_hello_ack_and_a_foreign_session() -> None:
         master.receive_data(encode_frame(hello_ack(session_nonce=5), session_id=SID))
     master, _ = pair()
     with pytest.raises(RemoteProtocolError) as info:
-        master.receive_data(encode_frame(HeartbeatAck(sent_ns=1), session_id=master.nonce + 1))
+        master.receive_data(encode_frame(m.HeartbeatAck(sent_ns=1), session_id=master.nonce + 1))
     assert info.value.reason is Reason.BAD_SESSION
     master, _ = pair()  # after the handshake, the master's own id is not the connection's
     with pytest.raises(RemoteProtocolError) as info:
-        master.receive_data(encode_frame(HeartbeatAck(sent_ns=1), session_id=SID))
+        master.receive_data(encode_frame(m.HeartbeatAck(sent_ns=1), session_id=SID))
     assert info.value.reason is Reason.BAD_SESSION
 
 
@@ -158,7 +146,13 @@ def test_master_refuses_a_hello_ack_without_a_nonce() -> None:
 # ---- slave side ----------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "msg",
-    [Step(axis=0, delta_mu=1, target_mu=1), Heartbeat(sent_ns=0), StatusRequest(), Reset(), Stop()],
+    [
+        m.Step(axis=0, delta_mu=1, target_mu=1),
+        m.Heartbeat(sent_ns=0),
+        m.StatusRequest(),
+        m.Reset(),
+        m.Stop(),
+    ],
     ids=["step", "heartbeat", "status", "reset", "stop"],
 )
 def test_slave_refuses_anything_before_hello(msg) -> None:
@@ -173,21 +167,21 @@ def test_slave_holds_frames_behind_an_unanswered_hello() -> None:
     and answered, then they are delivered (they may carry the Hello's id: the peer could not
     know the nonce yet)."""
     slave = SlaveSession(StepLedger())
-    stream = encode_frame(Hello(), session_id=SID) + encode_frame(step(1), session_id=SID, seq=1)
+    stream = encode_frame(m.Hello(), session_id=SID) + encode_frame(step(1), session_id=SID, seq=1)
     (hello,) = slave.receive_data(stream)
     assert isinstance(hello, HelloReceived) and slave.state is SlaveState.HANDSHAKE
-    assert slave.receive_data(encode_frame(Heartbeat(sent_ns=3), session_id=SID)) == []
+    assert slave.receive_data(encode_frame(m.Heartbeat(sent_ns=3), session_id=SID)) == []
     assert slave.ledger.running is None  # nothing ran before admission
     slave.admit()
     slave.send(hello_ack())
     first, second = slave.receive_data(b"")
     assert isinstance(first, ExecuteAction) and first.seq == 1
-    assert isinstance(second, Control) and second.message == Heartbeat(sent_ns=3)
+    assert isinstance(second, Control) and second.message == m.Heartbeat(sent_ns=3)
 
 
 @pytest.mark.parametrize(
     "msg",
-    [hello_ack(), ack_for(step(1)), Status(translation_mm=0, rotation_deg=0)],
+    [hello_ack(), ack_for(step(1)), m.Status(translation_mm=0, rotation_deg=0)],
     ids=["hello_ack", "step_ack", "status"],
 )
 def test_slave_refuses_messages_a_master_never_sends(msg) -> None:
@@ -230,7 +224,7 @@ def test_slave_cannot_ack_what_it_is_not_executing() -> None:
     with pytest.raises(LocalProtocolError):
         slave.send(hello_ack())  # handshake already done
     slave = SlaveSession(StepLedger())
-    slave.receive_data(encode_frame(Hello(), session_id=SID))
+    slave.receive_data(encode_frame(m.Hello(), session_id=SID))
     with pytest.raises(LocalProtocolError):
         slave.send(hello_ack())  # not admitted
 
@@ -239,12 +233,12 @@ def test_monitor_may_not_command_motion_and_does_not_touch_the_ledger() -> None:
     ledger = StepLedger()
     _master, _ = pair(ledger)
     monitor = SlaveSession(ledger)
-    monitor.receive_data(encode_frame(Hello(role=Role.MONITOR), session_id=99))
-    assert monitor.role is Role.MONITOR
+    monitor.receive_data(encode_frame(m.Hello(role=m.Role.MONITOR), session_id=99))
+    assert monitor.role is m.Role.MONITOR
     assert monitor.admit() is False
     monitor.send(hello_ack())
     assert ledger.session_id == SID
-    (ev,) = monitor.receive_data(to_slave(monitor, StatusRequest()))
+    (ev,) = monitor.receive_data(to_slave(monitor, m.StatusRequest()))
     assert isinstance(ev, Control)
     with pytest.raises(RemoteProtocolError) as info:
         monitor.receive_data(to_slave(monitor, step(1), seq=1))
@@ -254,10 +248,10 @@ def test_monitor_may_not_command_motion_and_does_not_touch_the_ledger() -> None:
 def test_controls_are_allowed_while_a_step_executes() -> None:
     master, slave = pair()
     slave.receive_data(master.send_action(step(1)))
-    for msg in (Heartbeat(sent_ns=5), StatusRequest(), Stop(reason="operator")):
+    for msg in (m.Heartbeat(sent_ns=5), m.StatusRequest(), m.Stop(reason="operator")):
         (ev,) = slave.receive_data(master.send(msg))
         assert isinstance(ev, Control) and ev.message == msg
-    (frame,) = master.receive_data(slave.send(HeartbeatAck(sent_ns=5, busy=True)))
+    (frame,) = master.receive_data(slave.send(m.HeartbeatAck(sent_ns=5, busy=True)))
     assert frame.message.busy
 
 
@@ -379,9 +373,9 @@ def test_ledger_is_bounded() -> None:
 
 def test_clamp_is_an_action_like_a_step() -> None:
     master, slave = pair()
-    (ev,) = slave.receive_data(master.send_action(Clamp(closed=False)))
+    (ev,) = slave.receive_data(master.send_action(m.Clamp(closed=False)))
     assert isinstance(ev, ExecuteAction)
-    ack = ClampAck(closed=False, status=AckStatus.DONE)
+    ack = m.ClampAck(closed=False, status=m.AckStatus.DONE)
     (frame,) = master.receive_data(slave.send(ack, seq=ev.seq))
     assert frame.message == ack and master.state is MasterState.READY
 

@@ -33,22 +33,7 @@ from protocol import (
     StepLedger,
     encode_frame,
 )
-from protocol.messages import (
-    AckStatus,
-    Axis,
-    Error,
-    Heartbeat,
-    HeartbeatAck,
-    Hello,
-    HelloAck,
-    Reset,
-    Role,
-    Status,
-    StatusRequest,
-    Step,
-    StepAck,
-    Stop,
-)
+from protocol import messages as m
 from slave_daemon.app import SlaveApp
 from slave_daemon.compensation import CompensationConfig
 from slave_daemon.config import SlaveConfig
@@ -73,7 +58,7 @@ class Wire:
         self.captured += data
         return self.slave.receive_data(data)
 
-    def execute(self, s: Step) -> None:
+    def execute(self, s: m.Step) -> None:
         (ev,) = self.up(self.client.send_action(s))
         assert isinstance(ev, ExecuteAction)
         (acked,) = self.client.receive_data(self.slave.send(ack_for(s), seq=ev.seq))
@@ -109,7 +94,7 @@ def test_each_connection_gets_a_fresh_nonce_and_frames_carry_it() -> None:
         wire = Wire(master, ledger)
         wire.execute(step(master.next_seq))
         nonces.add(master.nonce)
-        data = master.send(Heartbeat(sent_ns=1))
+        data = master.send(m.Heartbeat(sent_ns=1))
         assert int.from_bytes(data[6:10], "big") == master.nonce != X  # header session id
         master.connection_lost()
     assert len(nonces) == 5 and 0 not in nonces
@@ -126,7 +111,7 @@ def test_captured_frames_of_an_earlier_connection_are_stale_even_for_the_same_ma
     # an attacker injects the first connection's step frame into the second connection
     frame = FrameDecoder()
     frame.feed(first.captured)
-    old_step = next(f for f in frame.frames() if isinstance(f.message, Step))
+    old_step = next(f for f in frame.frames() if isinstance(f.message, m.Step))
     with pytest.raises(RemoteProtocolError) as info:
         second.slave.receive_data(
             encode_frame(old_step.message, session_id=old_step.session_id, seq=2)
@@ -167,7 +152,7 @@ def test_a_pipelined_capture_cannot_run_twice_either() -> None:
     """Frames pipelined behind a Hello carry the Hello's id (the nonce is not known yet); the
     ledger's numbering answers their replay from its cache, and a retired id is refused."""
     ledger = StepLedger(rng=random.Random(5))
-    capture = encode_frame(Hello(), session_id=X) + encode_frame(step(1), session_id=X, seq=1)
+    capture = encode_frame(m.Hello(), session_id=X) + encode_frame(step(1), session_id=X, seq=1)
     slave = SlaveSession(ledger)
     slave.receive_data(capture)
     slave.admit()
@@ -187,7 +172,7 @@ def test_the_hello_id_is_stale_once_the_peer_used_the_nonce() -> None:
     ledger = StepLedger(rng=random.Random(6))
     master = ClientSession(X)
     wire = Wire(master, ledger)
-    wire.up(master.send(Heartbeat(sent_ns=1)))
+    wire.up(master.send(m.Heartbeat(sent_ns=1)))
     with pytest.raises(RemoteProtocolError) as info:
         wire.slave.receive_data(encode_frame(step(1), session_id=X, seq=1))
     assert info.value.reason is Reason.STALE_SESSION
@@ -222,7 +207,7 @@ def test_a_retired_master_takes_a_new_id_and_goes_on_as_a_fresh_session() -> Non
     with pytest.raises(RemoteProtocolError) as info:
         slave.admit()
     assert info.value.reason is Reason.STALE_SESSION and slave.state is State.ERROR
-    (refused,) = master.receive_data(encode_frame(Error(reason=info.value.reason), session_id=X))
+    (refused,) = master.receive_data(encode_frame(m.Error(reason=info.value.reason), session_id=X))
     assert isinstance(refused, PeerError) and master.state is State.CLOSED
     master.connection_lost()
     wire = Wire(master, ledger)  # the next connect uses a new id: a fresh ledger
@@ -242,8 +227,8 @@ def test_the_ledger_remembers_a_bounded_number_of_sessions() -> None:
 
 def test_a_flood_behind_an_unanswered_hello_is_refused() -> None:
     slave = SlaveSession(StepLedger())
-    beats = b"".join(encode_frame(Heartbeat(sent_ns=i), session_id=X) for i in range(2000))
-    events = slave.receive_data(encode_frame(Hello(), session_id=X) + beats)
+    beats = b"".join(encode_frame(m.Heartbeat(sent_ns=i), session_id=X) for i in range(2000))
+    events = slave.receive_data(encode_frame(m.Hello(), session_id=X) + beats)
     # the Hello before the flood is not lost; the connection is in ERROR and says so next
     assert [type(e).__name__ for e in events] == ["HelloReceived"]
     assert slave.state is State.ERROR
@@ -271,7 +256,7 @@ async def start_slave() -> SlaveApp:
 class Peer:
     """A client session on a real socket; records what it wrote."""
 
-    def __init__(self, session_id: int, role: Role = Role.MASTER) -> None:
+    def __init__(self, session_id: int, role: m.Role = m.Role.MASTER) -> None:
         self.session = ClientSession(session_id, role=role)
         self.captured = b""
 
@@ -290,14 +275,14 @@ class Peer:
             if events := self.session.receive_data(data):
                 return events
 
-    async def connect(self, port: int) -> HelloAck:
+    async def connect(self, port: int) -> m.HelloAck:
         await self.open(port)
         self.write(self.session.connect())
         (ev,) = await self.events()
         assert isinstance(ev, HelloAccepted)
         return ev.hello_ack
 
-    async def step(self, s: Step) -> StepAck:
+    async def step(self, s: m.Step) -> m.StepAck:
         self.write(self.session.send_action(s))
         while True:
             for ev in await self.events():
@@ -318,14 +303,14 @@ async def raw_exchange(port: int, data: bytes) -> list:
     while chunk := await asyncio.wait_for(reader.read(65536), 10):
         decoder.feed(chunk)
         out.extend(decoder.frames())
-        if any(isinstance(f.message, Error) for f in out):
+        if any(isinstance(f.message, m.Error) for f in out):
             break
     writer.close()
     return out
 
 
 def position(app: SlaveApp) -> float:
-    return app.executor.axes[Axis.TRANSLATION].position_mu
+    return app.executor.axes[m.Axis.TRANSLATION].position_mu
 
 
 async def test_replaying_a_captured_session_over_tcp_moves_nothing() -> None:
@@ -337,28 +322,33 @@ async def test_replaying_a_captured_session_over_tcp_moves_nothing() -> None:
         for n in range(1, 4):
             assert (
                 await x.step(
-                    Step(
-                        axis=Axis.TRANSLATION, delta_mu=1.0, target_mu=start + n, master_v_mu_s=10.0
+                    m.Step(
+                        axis=m.Axis.TRANSLATION,
+                        delta_mu=1.0,
+                        target_mu=start + n,
+                        master_v_mu_s=10.0,
                     )
                 )
-            ).status is AckStatus.DONE
+            ).status is m.AckStatus.DONE
         await x.close()
         # replayed while X still holds the ledger: the Hello resumes, its steps are stale
         frames = await raw_exchange(app.server.port, x.captured)
         kinds = [type(f.message) for f in frames]
-        assert kinds == [HelloAck, Error] and frames[1].message.reason is Reason.STALE_SESSION
+        assert kinds == [m.HelloAck, m.Error] and frames[1].message.reason is Reason.STALE_SESSION
         y = Peer(Y)
         await y.connect(app.server.port)
         assert (
             await y.step(
-                Step(axis=Axis.TRANSLATION, delta_mu=-1.0, target_mu=start + 2, master_v_mu_s=10.0)
+                m.Step(
+                    axis=m.Axis.TRANSLATION, delta_mu=-1.0, target_mu=start + 2, master_v_mu_s=10.0
+                )
             )
-        ).status is AckStatus.DONE
+        ).status is m.AckStatus.DONE
         await y.close()
         done, where = app.executor.steps_done, position(app)
         # replayed after another session: refused at the Hello
         frames = await raw_exchange(app.server.port, x.captured)
-        assert [type(f.message) for f in frames] == [Error]
+        assert [type(f.message) for f in frames] == [m.Error]
         assert frames[0].message.reason is Reason.STALE_SESSION
         assert app.executor.steps_done == done == 4 and position(app) == where
         assert app.server.stats.reasons == {"STALE_SESSION": 2}
@@ -372,12 +362,12 @@ async def test_hello_and_step_in_one_write_are_both_served() -> None:
         peer = Peer(X)
         await peer.open(app.server.port)
         start = 15.0  # the simulated drive's start position (config default min_mm)
-        pipelined = Step(
-            axis=Axis.TRANSLATION, delta_mu=2.0, target_mu=start + 2.0, master_v_mu_s=10.0
+        pipelined = m.Step(
+            axis=m.Axis.TRANSLATION, delta_mu=2.0, target_mu=start + 2.0, master_v_mu_s=10.0
         )
         # Hello and the first step in one write: the step carries the Hello's id
         peer.writer.write(
-            encode_frame(Hello(), session_id=X) + encode_frame(pipelined, session_id=X, seq=1)
+            encode_frame(m.Hello(), session_id=X) + encode_frame(pipelined, session_id=X, seq=1)
         )
         decoder = FrameDecoder()
         frames: list = []
@@ -385,8 +375,8 @@ async def test_hello_and_step_in_one_write_are_both_served() -> None:
             decoder.feed(await asyncio.wait_for(peer.reader.read(65536), 10))
             frames.extend(decoder.frames())
         hello, ack = frames
-        assert isinstance(hello.message, HelloAck) and hello.session_id == X
-        assert isinstance(ack.message, StepAck) and ack.message.status is AckStatus.DONE
+        assert isinstance(hello.message, m.HelloAck) and hello.session_id == X
+        assert isinstance(ack.message, m.StepAck) and ack.message.status is m.AckStatus.DONE
         assert ack.seq == 1 and ack.session_id == hello.message.session_nonce
         assert ack.message.slave_after_mu == pytest.approx(start + 2.0, abs=0.05)  # plant
         assert app.executor.steps_done == 1 and app.server.stats.frames_rejected == 0
@@ -395,15 +385,15 @@ async def test_hello_and_step_in_one_write_are_both_served() -> None:
         frames = []
         reader, writer = await asyncio.open_connection("127.0.0.1", app.server.port)
         writer.write(
-            encode_frame(Hello(role=Role.MONITOR), session_id=Y)
-            + encode_frame(StatusRequest(), session_id=Y)
-            + encode_frame(Heartbeat(sent_ns=5), session_id=Y)
+            encode_frame(m.Hello(role=m.Role.MONITOR), session_id=Y)
+            + encode_frame(m.StatusRequest(), session_id=Y)
+            + encode_frame(m.Heartbeat(sent_ns=5), session_id=Y)
         )
         decoder = FrameDecoder()
         while len(frames) < 3:
             decoder.feed(await asyncio.wait_for(reader.read(65536), 10))
             frames.extend(decoder.frames())
-        assert [type(f.message) for f in frames] == [HelloAck, Status, HeartbeatAck]
+        assert [type(f.message) for f in frames] == [m.HelloAck, m.Status, m.HeartbeatAck]
         assert frames[1].message.steps_done == 1
         writer.close()
     finally:
@@ -413,18 +403,18 @@ async def test_hello_and_step_in_one_write_are_both_served() -> None:
 @pytest.mark.parametrize(
     ("role", "forged"),
     [
-        (Role.MONITOR, Step(axis=Axis.TRANSLATION, delta_mu=1.0, target_mu=16.0)),
-        (Role.MONITOR, Stop(reason="not yours")),
-        (Role.MASTER, Reset()),
+        (m.Role.MONITOR, m.Step(axis=m.Axis.TRANSLATION, delta_mu=1.0, target_mu=16.0)),
+        (m.Role.MONITOR, m.Stop(reason="not yours")),
+        (m.Role.MASTER, m.Reset()),
     ],
     ids=["monitor-step", "monitor-stop", "master-reset"],
 )
-async def test_out_of_role_frames_are_refused_over_tcp(role: Role, forged) -> None:
+async def test_out_of_role_frames_are_refused_over_tcp(role: m.Role, forged) -> None:
     app = await start_slave()
     try:
         peer = Peer(Y, role)
         await peer.connect(app.server.port)
-        halts = app.executor.axes[Axis.TRANSLATION].drive.stats
+        halts = app.executor.axes[m.Axis.TRANSLATION].drive.stats
         before = dict(vars(halts))
         # the session would refuse to send it: forge the frame, bound to the right nonce
         peer.writer.write(encode_frame(forged, session_id=peer.session.nonce, seq=1))

@@ -23,71 +23,54 @@ from protocol import (
     StepLedger,
     encode_frame,
 )
-from protocol.messages import (
-    AckStatus,
-    Clamp,
-    ClampAck,
-    DriveCommand,
-    Error,
-    Heartbeat,
-    HeartbeatAck,
-    Hello,
-    HelloAck,
-    Message,
-    ModelCommand,
-    ModelUpload,
-    Move,
-    Reset,
-    ResetAck,
-    Role,
-    Status,
-    StatusRequest,
-    Step,
-    StepAck,
-    Stop,
-)
+from protocol import messages as m
 
 SID = 0x5EED
 
 
-SAMPLES: dict[type[Message], Message] = {
-    Hello: Hello(),
-    HelloAck: hello_ack(),
-    Step: step(1),
-    StepAck: ack_for(step(1)),
-    Heartbeat: Heartbeat(sent_ns=7),
-    HeartbeatAck: HeartbeatAck(sent_ns=7),
-    Stop: Stop(reason="test"),
-    StatusRequest: StatusRequest(),
-    Status: Status(translation_mm=15.0, rotation_deg=0.0),
-    Error: Error(reason=Reason.INTERNAL, detail="test"),
-    Clamp: Clamp(closed=False),
-    ClampAck: ClampAck(closed=False, status=AckStatus.DONE),
-    Reset: Reset(),
-    ResetAck: ResetAck(ok=True),
+SAMPLES: dict[type[m.Message], m.Message] = {
+    m.Hello: m.Hello(),
+    m.HelloAck: hello_ack(),
+    m.Step: step(1),
+    m.StepAck: ack_for(step(1)),
+    m.Heartbeat: m.Heartbeat(sent_ns=7),
+    m.HeartbeatAck: m.HeartbeatAck(sent_ns=7),
+    m.Stop: m.Stop(reason="test"),
+    m.StatusRequest: m.StatusRequest(),
+    m.Status: m.Status(translation_mm=15.0, rotation_deg=0.0),
+    m.Error: m.Error(reason=Reason.INTERNAL, detail="test"),
+    m.Clamp: m.Clamp(closed=False),
+    m.ClampAck: m.ClampAck(closed=False, status=m.AckStatus.DONE),
+    m.Reset: m.Reset(),
+    m.ResetAck: m.ResetAck(ok=True),
 }
-UP = (Hello, Step, Heartbeat, Stop, StatusRequest, Error, Clamp, Reset)
-DOWN = (HelloAck, StepAck, HeartbeatAck, Status, Error, ClampAck, ResetAck)
+UP = (m.Hello, m.Step, m.Heartbeat, m.Stop, m.StatusRequest, m.Error, m.Clamp, m.Reset)
+DOWN = (m.HelloAck, m.StepAck, m.HeartbeatAck, m.Status, m.Error, m.ClampAck, m.ResetAck)
 
 
 # ---- the role table, as docs/protocol.md states it ------------------------------------------
 def test_what_each_role_may_send() -> None:
-    common = {Hello, Heartbeat, StatusRequest, Error}
-    assert MAY_SEND[Role.MONITOR, Direction.TO_SLAVE] == common
-    assert MAY_SEND[Role.ADMIN, Direction.TO_SLAVE] == common | {
-        Stop,
-        Reset,
-        ModelCommand,
-        ModelUpload,
-        DriveCommand,
+    common = {m.Hello, m.Heartbeat, m.StatusRequest, m.Error}
+    assert MAY_SEND[m.Role.MONITOR, Direction.TO_SLAVE] == common
+    assert MAY_SEND[m.Role.ADMIN, Direction.TO_SLAVE] == common | {
+        m.Stop,
+        m.Reset,
+        m.ModelCommand,
+        m.ModelUpload,
+        m.DriveCommand,
     }
-    assert MAY_SEND[Role.MASTER, Direction.TO_SLAVE] == common | {Stop, Step, Move, Clamp}
-    assert MAY_SEND[Role.MONITOR, Direction.FROM_SLAVE] == {HelloAck, HeartbeatAck, Status, Error}
-    assert ResetAck in MAY_SEND[Role.ADMIN, Direction.FROM_SLAVE]
-    assert StepAck in MAY_SEND[Role.MASTER, Direction.FROM_SLAVE]
+    assert MAY_SEND[m.Role.MASTER, Direction.TO_SLAVE] == common | {m.Stop, m.Step, m.Move, m.Clamp}
+    assert MAY_SEND[m.Role.MONITOR, Direction.FROM_SLAVE] == {
+        m.HelloAck,
+        m.HeartbeatAck,
+        m.Status,
+        m.Error,
+    }
+    assert m.ResetAck in MAY_SEND[m.Role.ADMIN, Direction.FROM_SLAVE]
+    assert m.StepAck in MAY_SEND[m.Role.MASTER, Direction.FROM_SLAVE]
 
 
-def connected(role: Role) -> tuple[ClientSession, SlaveSession]:
+def connected(role: m.Role) -> tuple[ClientSession, SlaveSession]:
     client = ClientSession(SID, role=role)
     slave = SlaveSession(StepLedger())
     (hello,) = slave.receive_data(client.connect())
@@ -100,8 +83,8 @@ def connected(role: Role) -> tuple[ClientSession, SlaveSession]:
 
 FORBIDDEN = [
     (role, kind)
-    for role in Role
-    for kind in (Step, Clamp, Stop, Reset)
+    for role in m.Role
+    for kind in (m.Step, m.Clamp, m.Stop, m.Reset)
     if kind not in MAY_SEND[role, Direction.TO_SLAVE]
 ]
 
@@ -109,7 +92,7 @@ FORBIDDEN = [
 @pytest.mark.parametrize(
     ("role", "kind"), FORBIDDEN, ids=[f"{r.name.lower()}-{k.__name__}" for r, k in FORBIDDEN]
 )
-def test_out_of_role_messages_are_forbidden_at_both_ends(role: Role, kind) -> None:
+def test_out_of_role_messages_are_forbidden_at_both_ends(role: m.Role, kind) -> None:
     client, slave = connected(role)
     with pytest.raises(LocalProtocolError) as local:
         client.send(SAMPLES[kind])
@@ -121,42 +104,42 @@ def test_out_of_role_messages_are_forbidden_at_both_ends(role: Role, kind) -> No
 
 
 def test_the_slave_never_sends_a_reset_ack_to_a_monitor() -> None:
-    _client, slave = connected(Role.MONITOR)
+    _client, slave = connected(m.Role.MONITOR)
     with pytest.raises(LocalProtocolError) as info:
-        slave.send(ResetAck(ok=True))
+        slave.send(m.ResetAck(ok=True))
     assert info.value.reason is Reason.FORBIDDEN
 
 
 def test_a_hello_must_claim_the_sessions_own_role() -> None:
-    state = ConnectionState(Role.MONITOR)
+    state = ConnectionState(m.Role.MONITOR)
     with pytest.raises(LocalProtocolError) as info:
-        state.process(Direction.TO_SLAVE, Hello(role=Role.MASTER), 0, local=True)
+        state.process(Direction.TO_SLAVE, m.Hello(role=m.Role.MASTER), 0, local=True)
     assert info.value.reason is Reason.BAD_FIELD and state.state is State.ERROR
 
 
 def test_error_state_is_sticky_and_may_still_say_why() -> None:
-    client, slave = connected(Role.MASTER)
+    client, slave = connected(m.Role.MASTER)
     with pytest.raises(RemoteProtocolError) as first:
-        slave.receive_data(encode_frame(SAMPLES[Reset], session_id=slave.nonce))
+        slave.receive_data(encode_frame(SAMPLES[m.Reset], session_id=slave.nonce))
     # every later frame, however legal, gets the same error back: the connection is over
     with pytest.raises(RemoteProtocolError) as again:
-        slave.receive_data(client.send(Heartbeat(sent_ns=1)))
+        slave.receive_data(client.send(m.Heartbeat(sent_ns=1)))
     assert again.value is first.value
     with pytest.raises(LocalProtocolError):
-        slave.send(HeartbeatAck(sent_ns=1))
-    data = slave.send(Error(reason=first.value.reason, detail=first.value.detail))
+        slave.send(m.HeartbeatAck(sent_ns=1))
+    data = slave.send(m.Error(reason=first.value.reason, detail=first.value.detail))
     (event,) = client.receive_data(data)
     assert event.error.reason is Reason.FORBIDDEN and client.state is State.CLOSED
     with pytest.raises(LocalProtocolError):
-        client.send(Heartbeat(sent_ns=2))  # closed by the slave: reconnect to go on
+        client.send(m.Heartbeat(sent_ns=2))  # closed by the slave: reconnect to go on
     client.connection_lost()
     assert client.state is State.IDLE
 
 
 def test_the_client_session_survives_errors_across_reconnects() -> None:
-    client, slave = connected(Role.MASTER)
+    client, slave = connected(m.Role.MASTER)
     with pytest.raises(LocalProtocolError):
-        client.send(ResetAck(ok=True))
+        client.send(m.ResetAck(ok=True))
     assert client.state is State.ERROR
     client.connection_lost()
     slave2 = SlaveSession(slave.ledger)
@@ -171,17 +154,17 @@ def _client_sends(client: ClientSession, slave: SlaveSession, kind) -> None:
     """The client tries to send; the slave must accept what it sent, and refuse what the client
     would not send, for the same reason."""
     msg = SAMPLES[kind]
-    if kind is Hello:
+    if kind is m.Hello:
         if client.state is State.IDLE:  # (a Hello on a live connection is a new connection)
             slave.receive_data(client.connect())
         return
     if slave.state is State.HANDSHAKE:
         return  # the slave would hold it until it answers the Hello (test_session.py)
-    seq = client.next_seq if kind in (Step, Clamp) else 0
+    seq = client.next_seq if kind in (m.Step, m.Clamp) else 0
     try:
         data = client.send(msg)
     except LocalProtocolError as exc:
-        if client.outstanding is not None and kind in (Step, Clamp):
+        if client.outstanding is not None and kind in (m.Step, m.Clamp):
             return  # stop-and-wait across connections: the client's own bookkeeping
         if slave.state is State.IDLE:
             return  # before a Hello the slave knows no role
@@ -199,12 +182,12 @@ def _slave_sends(client: ClientSession, slave: SlaveSession, kind) -> None:
         return  # no Hello yet: nobody to talk to
     seq = slave.executing_seq or 0
     try:
-        if kind is HelloAck and slave.state is State.HANDSHAKE:
+        if kind is m.HelloAck and slave.state is State.HANDSHAKE:
             slave.admit()
         data = slave.send(msg, seq=seq)
     except LocalProtocolError as exc:
-        sid = client.session_id if kind is HelloAck else (slave.nonce or client.session_id)
-        forged = msg.model_copy(update={"session_nonce": 99}) if kind is HelloAck else msg
+        sid = client.session_id if kind is m.HelloAck else (slave.nonce or client.session_id)
+        forged = msg.model_copy(update={"session_nonce": 99}) if kind is m.HelloAck else msg
         with pytest.raises(ProtocolError) as remote:
             client.receive_data(encode_frame(forged, session_id=sid, seq=seq))
         assert remote.value.reason is exc.reason, (kind, exc, remote.value)
@@ -216,8 +199,8 @@ ops = st.lists(st.tuples(st.booleans(), st.integers(0, 7)), max_size=14)
 
 
 @settings(max_examples=2000)
-@given(st.sampled_from(list(Role)), st.booleans(), ops)
-def test_both_ends_judge_every_message_alike(role: Role, handshake: bool, steps) -> None:
+@given(st.sampled_from(list(m.Role)), st.booleans(), ops)
+def test_both_ends_judge_every_message_alike(role: m.Role, handshake: bool, steps) -> None:
     if handshake:  # most sequences are worth starting from READY
         client, slave = connected(role)
     else:
@@ -241,9 +224,9 @@ def test_the_role_table_in_the_docs_is_the_code_s() -> None:
     from pathlib import Path
 
     doc = (Path(__file__).parent.parent / "docs" / "protocol.md").read_text()
-    for role in Role:
+    for role in m.Role:
         (row,) = [line for line in doc.splitlines() if line.startswith(f"| `{role.name}` |")]
         may = row.split("|")[3]
         listed = set(re.findall(r"`(\w+)`", may))
-        expected = MAY_SEND[role, Direction.TO_SLAVE] - {Hello, Error}
+        expected = MAY_SEND[role, Direction.TO_SLAVE] - {m.Hello, m.Error}
         assert listed == {k.__name__ for k in expected}, role

@@ -18,23 +18,7 @@ from firmware_shims.drive import DriveFault, FaultReason
 from firmware_shims.drive.sim import SimDrive
 from firmware_shims.world.plant import baseline_plant
 from protocol import FrameDecoder, MasterSession, Reason
-from protocol.messages import (
-    AckReason,
-    AckStatus,
-    Axis,
-    Error,
-    Heartbeat,
-    HeartbeatAck,
-    HelloAck,
-    Reset,
-    ResetAck,
-    Role,
-    Status,
-    StatusRequest,
-    Step,
-    StepAck,
-    Stop,
-)
+from protocol import messages as m
 from slave_daemon.compensation import IdentityCompensator
 from slave_daemon.executor import AxisLimits, AxisRunner, StepExecutor
 from slave_daemon.server import SlaveServer
@@ -66,12 +50,12 @@ class CountingDrive(SimDrive):
 
 async def make_server(link_timeout_s: float = 0.5, time_scale: float = 50.0):
     clock = ScaledClock(time_scale)
-    drive = CountingDrive(Axis.TRANSLATION, baseline_plant(0.0), clock=clock, start_mu=15.0)
-    rot = CountingDrive(Axis.ROTATION, baseline_plant(0.0), clock=clock)
+    drive = CountingDrive(m.Axis.TRANSLATION, baseline_plant(0.0), clock=clock, start_mu=15.0)
+    rot = CountingDrive(m.Axis.ROTATION, baseline_plant(0.0), clock=clock)
     executor = StepExecutor(
         {
-            Axis.TRANSLATION: AxisRunner(drive, LIMITS, IdentityCompensator()),
-            Axis.ROTATION: AxisRunner(
+            m.Axis.TRANSLATION: AxisRunner(drive, LIMITS, IdentityCompensator()),
+            m.Axis.ROTATION: AxisRunner(
                 rot, AxisLimits(-360, 360, 90, 1, 360), IdentityCompensator()
             ),
         },
@@ -84,10 +68,10 @@ async def make_server(link_timeout_s: float = 0.5, time_scale: float = 50.0):
     return server, drive
 
 
-async def admin_reset(server: SlaveServer) -> ResetAck:
+async def admin_reset(server: SlaveServer) -> m.ResetAck:
     """`rcs reset`'s exchange on the local admin socket (the admin role's credential)."""
-    _, ack = await monitor_call("", 0, Reset(), ResetAck, unix_path=str(server.admin_socket))
-    assert isinstance(ack, ResetAck)
+    _, ack = await monitor_call("", 0, m.Reset(), m.ResetAck, unix_path=str(server.admin_socket))
+    assert isinstance(ack, m.ResetAck)
     return ack
 
 
@@ -119,7 +103,7 @@ class RawClient:
     def __init__(self, session_id: int = 0x1234) -> None:
         self.session = MasterSession(session_id)
 
-    async def connect(self, port: int, role: Role | None = None) -> HelloAck | Error:
+    async def connect(self, port: int, role: m.Role | None = None) -> m.HelloAck | m.Error:
         self.reader, self.writer = await asyncio.open_connection("127.0.0.1", port)
         if role is not None:  # a monitor or an admin: the session speaks for that role
             self.session = MasterSession(self.session.session_id, role=role)
@@ -136,12 +120,12 @@ class RawClient:
             if frames:
                 return frames
 
-    async def step(self, delta: float, target: float, v: float = 10.0) -> StepAck:
-        s = Step(axis=Axis.TRANSLATION, delta_mu=delta, target_mu=target, master_v_mu_s=v)
+    async def step(self, delta: float, target: float, v: float = 10.0) -> m.StepAck:
+        s = m.Step(axis=m.Axis.TRANSLATION, delta_mu=delta, target_mu=target, master_v_mu_s=v)
         self.writer.write(self.session.send_action(s))
         while True:
             for f in await self.frames():
-                if isinstance(f.message, StepAck):
+                if isinstance(f.message, m.StepAck):
                     return f.message
 
     async def request(self, msg, kind):
@@ -158,9 +142,9 @@ class RawClient:
 async def test_step_executes_and_acks_with_the_measured_position() -> None:
     async with serving(make_server(), RawClient()) as (_server, drive, c):
         hello = c.hello
-        assert isinstance(hello, HelloAck) and hello.translation_mm == 15.0
+        assert isinstance(hello, m.HelloAck) and hello.translation_mm == 15.0
         ack = await c.step(5.0, 20.0)
-        assert ack.status is AckStatus.DONE
+        assert ack.status is m.AckStatus.DONE
         assert ack.slave_before_mu == 15.0 and ack.slave_after_mu == pytest.approx(20.0)
         assert ack.sent_delta_mu == 5.0 and drive.moves == 1
 
@@ -169,11 +153,11 @@ async def test_second_master_is_refused_and_the_first_is_untouched() -> None:
     async with serving(make_server(), RawClient(1)) as (server, _drive, first):
         second = RawClient(2)
         reply = await second.connect(server.port)
-        assert isinstance(reply, Error) and reply.reason is Reason.BUSY
+        assert isinstance(reply, m.Error) and reply.reason is Reason.BUSY
         with pytest.raises(ConnectionError):
             await second.frames(timeout=2.0)
         ack = await first.step(2.0, 17.0)
-        assert ack.status is AckStatus.DONE
+        assert ack.status is m.AckStatus.DONE
         assert server.stats.refused_busy == 1
 
 
@@ -183,8 +167,8 @@ async def test_monitor_reads_status_while_a_master_is_connected() -> None:
     await master.connect(server.port)
     await master.step(1.0, 16.0)
     mon = RawClient(99)
-    assert isinstance(await mon.connect(server.port, Role.MONITOR), HelloAck)
-    status = await mon.request(StatusRequest(), Status)
+    assert isinstance(await mon.connect(server.port, m.Role.MONITOR), m.HelloAck)
+    status = await mon.request(m.StatusRequest(), m.Status)
     assert status.master_connected and status.steps_done == 1
     assert status.translation_mm == pytest.approx(16.0)
     master.close()
@@ -203,12 +187,12 @@ async def test_malformed_frame_gets_error_and_close_and_server_goes_on(garbage: 
     dec = FrameDecoder()
     dec.feed(data)
     (frame,) = dec.frames()
-    assert isinstance(frame.message, Error)
+    assert isinstance(frame.message, m.Error)
     assert await asyncio.wait_for(r.read(65536), 5) == b""  # closed
     assert drive.moves == 0 and server.stats.frames_rejected == 1
     c = RawClient()
     await c.connect(server.port)  # still serving
-    assert (await c.step(1.0, 16.0)).status is AckStatus.DONE
+    assert (await c.step(1.0, 16.0)).status is m.AckStatus.DONE
     c.close()
     await server.close()
 
@@ -216,9 +200,9 @@ async def test_malformed_frame_gets_error_and_close_and_server_goes_on(garbage: 
 async def test_step_out_of_range_is_rejected_and_nothing_moves() -> None:
     async with serving(make_server(), RawClient()) as (_server, drive, c):
         ack = await c.step(-5.0, 10.0)  # below the 15 mm soft limit
-        assert ack.status is AckStatus.REJECTED and ack.reason is AckReason.OUT_OF_LIMITS
+        assert ack.status is m.AckStatus.REJECTED and ack.reason is m.AckReason.OUT_OF_LIMITS
         ack = await c.step(1.0, 16.0, v=400.0)  # absurd speed
-        assert ack.reason is AckReason.SPEED_OUT_OF_RANGE
+        assert ack.reason is m.AckReason.SPEED_OUT_OF_RANGE
         assert drive.moves == 0
 
 
@@ -226,7 +210,7 @@ async def test_deadman_halts_the_drive_when_the_master_falls_silent() -> None:
     async with serving(make_server(link_timeout_s=0.2), RawClient()) as (server, drive, c):
         stops_before = drive.stops
         for _ in range(5):  # heartbeats keep it alive
-            await c.request(Heartbeat(sent_ns=1), HeartbeatAck)
+            await c.request(m.Heartbeat(sent_ns=1), m.HeartbeatAck)
             await asyncio.sleep(0.05)
         assert drive.stops == stops_before
         await asyncio.sleep(0.4)  # silence
@@ -236,7 +220,7 @@ async def test_deadman_halts_the_drive_when_the_master_falls_silent() -> None:
 async def test_deadman_stops_a_move_in_progress_and_latches_a_fault() -> None:
     started = make_server(link_timeout_s=0.15, time_scale=1.0)
     async with serving(started, RawClient()) as (server, _drive, c):
-        s = Step(axis=Axis.TRANSLATION, delta_mu=10.0, target_mu=25.0, master_v_mu_s=2.0)
+        s = m.Step(axis=m.Axis.TRANSLATION, delta_mu=10.0, target_mu=25.0, master_v_mu_s=2.0)
         c.writer.write(c.session.send_action(s))  # a 5 s move, then silence
         # the deadman halts the move, then closes and forgets the silent master ...
         with pytest.raises(ConnectionError):
@@ -248,12 +232,12 @@ async def test_deadman_stops_a_move_in_progress_and_latches_a_fault() -> None:
         moves = _drive.moves
         c.session.connection_lost()
         hello = await c.connect(server.port)
-        assert isinstance(hello, HelloAck) and hello.resumed and hello.fault
+        assert isinstance(hello, m.HelloAck) and hello.resumed and hello.fault
         c.writer.write(c.session.resend_outstanding())
         (frame,) = await c.frames()
         ack = frame.message
-        assert frame.replay and isinstance(ack, StepAck)
-        assert ack.status is AckStatus.FAULT and ack.reason is AckReason.STOPPED
+        assert frame.replay and isinstance(ack, m.StepAck)
+        assert ack.status is m.AckStatus.FAULT and ack.reason is m.AckReason.STOPPED
         assert 15.0 < ack.slave_after_mu < 25.0  # stopped part-way
         assert _drive.moves == moves
         rs = await admin_reset(server)  # clearing a latched fault needs the admin role
@@ -263,16 +247,16 @@ async def test_deadman_stops_a_move_in_progress_and_latches_a_fault() -> None:
 async def test_replay_after_reconnect_never_moves_twice() -> None:
     async with serving(make_server(), RawClient(7)) as (server, drive, c):
         await c.step(1.0, 16.0)
-        s = Step(axis=Axis.TRANSLATION, delta_mu=2.0, target_mu=18.0, master_v_mu_s=10.0)
+        s = m.Step(axis=m.Axis.TRANSLATION, delta_mu=2.0, target_mu=18.0, master_v_mu_s=10.0)
         c.writer.write(c.session.send_action(s))
         await asyncio.sleep(0.3)  # executed; pretend the ack is lost with the connection
         c.writer.close()
         c.session.connection_lost()
         hello = await c.connect(server.port)
-        assert isinstance(hello, HelloAck) and hello.resumed and hello.last_executed_seq == 2
+        assert isinstance(hello, m.HelloAck) and hello.resumed and hello.last_executed_seq == 2
         c.writer.write(c.session.resend_outstanding())
         (frame,) = await c.frames()
-        assert frame.replay and isinstance(frame.message, StepAck)
+        assert frame.replay and isinstance(frame.message, m.StepAck)
         assert frame.message.slave_after_mu == pytest.approx(18.0)
         assert drive.moves == 2 and server.stats.steps_replayed == 1
 
@@ -283,21 +267,21 @@ async def test_drive_fault_is_latched_until_reset() -> None:
             FaultReason.DRIVE_TIMEOUT, "no answer from device 1", hint="check RS485 wiring"
         )
         ack = await c.step(1.0, 16.0)
-        assert ack.status is AckStatus.FAULT and ack.reason is AckReason.DRIVE_TIMEOUT
+        assert ack.status is m.AckStatus.FAULT and ack.reason is m.AckReason.DRIVE_TIMEOUT
         assert "RS485" in ack.detail
         ack = await c.step(1.0, 16.0)
-        assert ack.status is AckStatus.REJECTED and ack.reason is AckReason.FAULT_LATCHED
-        status = await c.request(StatusRequest(), Status)
-        assert status.state == "fault" and status.fault_reason is AckReason.DRIVE_TIMEOUT
+        assert ack.status is m.AckStatus.REJECTED and ack.reason is m.AckReason.FAULT_LATCHED
+        status = await c.request(m.StatusRequest(), m.Status)
+        assert status.state == "fault" and status.fault_reason is m.AckReason.DRIVE_TIMEOUT
         assert (await admin_reset(server)).ok  # the admin role, on the local admin socket
         ack = await c.step(1.0, 16.0)
-        assert ack.status is AckStatus.DONE
+        assert ack.status is m.AckStatus.DONE
 
 
 async def test_stop_halts_the_drives() -> None:
     async with serving(make_server(), RawClient()) as (server, drive, c):
         before = drive.stops
-        c.writer.write(c.session.send(Stop(reason="operator")))
-        await c.request(Heartbeat(sent_ns=1), HeartbeatAck)
+        c.writer.write(c.session.send(m.Stop(reason="operator")))
+        await c.request(m.Heartbeat(sent_ns=1), m.HeartbeatAck)
         assert drive.stops == before + 1
-        assert not math.isnan(server.executor.axes[Axis.TRANSLATION].position_mu)
+        assert not math.isnan(server.executor.axes[m.Axis.TRANSLATION].position_mu)
