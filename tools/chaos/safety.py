@@ -17,19 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol import ClientSession, encode_frame
-from protocol.messages import (
-    Axis,
-    DriveAction,
-    Hello,
-    HelloAck,
-    Reset,
-    ResetAck,
-    Role,
-    Status,
-    StatusRequest,
-    Step,
-    Stop,
-)
+from protocol import messages as m
 from tools.chaos.harness import Harness, wait_until
 from tools.chaos.models import constant_model
 from tools.chaos.scenarios import LINK_TIMEOUT_S, _slave_sets, flood_status
@@ -55,9 +43,9 @@ def _safety_slave(h: Harness, workdir: Path) -> tuple[int, str]:
 
 def _status(port: int = 0, sock: str | None = None) -> dict[str, Any]:
     _, reply = asyncio.run(
-        monitor_call("127.0.0.1", port, StatusRequest(), Status, unix_path=sock, timeout_s=5.0)
+        monitor_call("127.0.0.1", port, m.StatusRequest(), m.Status, unix_path=sock, timeout_s=5.0)
     )
-    assert isinstance(reply, Status)
+    assert isinstance(reply, m.Status)
     return reply.model_dump()
 
 
@@ -87,16 +75,18 @@ def plaintext_wildcard(workdir: Path, hosts: tuple[str, ...] = ("", "0.0.0.0")) 
 async def _violate(port: int, violation: str, session_id: int, at_mm: float) -> None:
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     try:
-        st = Step(axis=Axis.TRANSLATION, delta_mu=0.5, target_mu=at_mm + 0.5, master_v_mu_s=10.0)
+        st = m.Step(
+            axis=m.Axis.TRANSLATION, delta_mu=0.5, target_mu=at_mm + 0.5, master_v_mu_s=10.0
+        )
         if violation == "pipelined":  # Hello, Step, Step in one write, before the HelloAck
-            data = encode_frame(Hello(software="chaos"), session_id=session_id)
+            data = encode_frame(m.Hello(software="chaos"), session_id=session_id)
             data += encode_frame(st, session_id=session_id, seq=1)
             writer.write(data + encode_frame(st, session_id=session_id, seq=2))
         else:
             session = ClientSession(session_id, software="chaos")
             writer.write(session.connect())
             while not any(
-                isinstance(e.message, HelloAck)
+                isinstance(e.message, m.HelloAck)
                 for e in session.receive_data(await asyncio.wait_for(reader.read(65536), 5.0))
             ):
                 pass
@@ -133,7 +123,7 @@ def _wedge_on(port: int, sock: str, violations: tuple[str, ...], rounds: int) ->
                 continue
 
             # a fresh master is admitted (after the violator's session lapsed)
-            asyncio.run(monitor_call("127.0.0.1", port, None, None, role=Role.MASTER))
+            asyncio.run(monitor_call("127.0.0.1", port, None, None, role=m.Role.MASTER))
             recover_s.append(time.monotonic() - t0)
     st = _status(sock=sock)
     return {
@@ -162,7 +152,7 @@ async def _estop_on(port: int, sock: str, monitors: int, admins: int, stops: int
     idle = []
     for i in range(admins):  # idle admin connections holding the admin socket's slots
         reader, writer = await asyncio.open_unix_connection(sock)
-        session = ClientSession(0x8000 + i, role=Role.ADMIN)
+        session = ClientSession(0x8000 + i, role=m.Role.ADMIN)
         writer.write(session.connect())
         await asyncio.wait_for(reader.read(65536), 5.0)
         idle.append(writer)
@@ -172,12 +162,12 @@ async def _estop_on(port: int, sock: str, monitors: int, admins: int, stops: int
     answered = resets = statuses = 0
     for _ in range(stops):
         sent_at.append(time.time())
-        await monitor_call("", 0, Stop(reason="chaos e-stop"), None, unix_path=sock)
+        await monitor_call("", 0, m.Stop(reason="chaos e-stop"), None, unix_path=sock)
         answered += 1
-        _, ack = await monitor_call("", 0, Reset(), ResetAck, unix_path=sock)
-        resets += isinstance(ack, ResetAck)
-        _, st = await monitor_call("", 0, StatusRequest(), Status, unix_path=sock)
-        statuses += isinstance(st, Status)
+        _, ack = await monitor_call("", 0, m.Reset(), m.ResetAck, unix_path=sock)
+        resets += isinstance(ack, m.ResetAck)
+        _, st = await monitor_call("", 0, m.StatusRequest(), m.Status, unix_path=sock)
+        statuses += isinstance(st, m.Status)
         await asyncio.sleep(0.05)
     stop_flag[0] = True
     await asyncio.gather(*tasks, return_exceptions=True)
@@ -228,12 +218,12 @@ async def _zero_outage_on(port: int, sock: str, tries: int) -> dict[str, Any]:
         hello = None
         while hello is None:
             for ev in session.receive_data(await asyncio.wait_for(reader.read(65536), 10.0)):
-                if isinstance(ev.message, HelloAck):
+                if isinstance(ev.message, m.HelloAck):
                     hello = ev.message
         writer.transport.abort()  # the link goes down (no FIN): the session may resume
         await asyncio.sleep(0.05)
         async with AdminLink(Target("127.0.0.1", port, unix_path=sock)) as admin:
-            ack = await admin.drive(Axis.TRANSLATION, DriveAction.ZERO, 0.0)
+            ack = await admin.drive(m.Axis.TRANSLATION, m.DriveAction.ZERO, 0.0)
         refused += not ack.ok and "master session is live" in ack.detail
         details.append(ack.detail)
         await asyncio.sleep(LINK_TIMEOUT_S)  # let it lapse before the next try
