@@ -164,6 +164,7 @@ def robot_plant(name: str) -> Any:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from tools.calibrate.rotation_bench import ROTATION_ROBOTS
+    from tools.commands import add_calibration_options
 
     parser.add_argument(
         "--robots",
@@ -171,21 +172,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"comma-separated, of {', '.join(ROBOTS)}; the rotation's (`rcs calibrate --axis "
         f"rotation`): {', '.join(ROTATION_ROBOTS)}",
     )
-    parser.add_argument("--steps", type=int, default=2000, help="excitation budget per robot")
-    parser.add_argument("--epochs", type=int, default=150, help="training epochs per robot")
-    parser.add_argument(
-        "--sim-steps",
-        type=int,
-        default=6000,
-        help="steps simulated from the extended plant for training",
-    )
-    parser.add_argument(
-        "--runs",
-        type=int,
-        default=24,
-        help="validation runs (both directions)",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the designs and training")
+    add_calibration_options(parser, runs=24, each=" per robot")
     parser.add_argument(
         "--time-scale", type=float, default=50.0, help="simulated time per real second"
     )
@@ -195,13 +182,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="WORK",
         help="no slaves: replay a finished run's candidates (WORK as given to --work) "
         "in-process on the same noise draw: shipped, plant only, plant + learned, oracle",
-    )
-    parser.add_argument(
-        "--candidate",
-        choices=("auto", "gru", "plant", "plant+gru"),
-        default="auto",
-        help="the candidate's kind (auto: chosen on held-out recorded runs; plant: the "
-        "'plant only' column)",
     )
 
 

@@ -44,6 +44,7 @@ from firmware_shims.serial_line import char_time_s
 from protocol.steplog import read_steplog
 from slave_daemon.config import AxisLimitsConfig, rotation_limits, translation_limits
 from tools.bench import BenchResult, percentiles
+from tools.commands import add_override_options, add_stroke_options
 from tools.loopback import LoopbackError, LoopbackRun, run_loopback
 
 NAME = "tracking"
@@ -59,35 +60,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--profiles", default=",".join(PROFILES), help="comma-separated loopback profiles"
     )
-    parser.add_argument("--distance-mm", type=float, default=120.0, help="stroke length")
-    parser.add_argument("--velocity-mm-s", type=float, default=10.0, help="the hand's speed")
-    parser.add_argument(
-        "--time-scale",
-        type=float,
-        default=1.0,
-        help="1 = real time (the bus and the motion then share one clock)",
+    add_stroke_options(
+        parser, time_scale=1.0, note=" (1: real time, the bus and the motion share one clock)"
     )
     parser.add_argument("--baudrate", type=int, default=115200, help="emulated line speed")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the profiles")
     parser.add_argument(
         "--window",
         default="1",
         help="link window(s), comma-separated: 1 stop-and-wait, 2 one step of look-ahead",
     )
-    parser.add_argument(
-        "--slave-set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="extra slave configuration override",
-    )
-    parser.add_argument(
-        "--master-set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="extra master configuration override",
-    )
+    add_override_options(parser)
 
 
 def step_limits_s(

@@ -127,3 +127,58 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
     return value
+
+
+def add_override_options(p: argparse.ArgumentParser) -> None:
+    """`--slave-set` / `--master-set KEY=VALUE` (repeatable): the daemons' configuration
+    overrides of every command or bench that starts a loopback pair."""
+    for end, extra in (("slave", " (rcs config show lists them)"), ("master", "")):
+        p.add_argument(
+            f"--{end}-set",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help=f"override a {end} configuration value{extra}",
+        )
+
+
+def add_stroke_options(p: argparse.ArgumentParser, *, time_scale: float, note: str = "") -> None:
+    """A loopback stroke (`rcs loopback`, `rcs bench tracking`): its length, the operator's
+    speed, the seed and the simulated clock's scale (its default, and what it means there:
+    `note`, differ by what is measured)."""
+    p.add_argument("--distance-mm", type=positive_float, default=120.0, help="stroke length")
+    p.add_argument(
+        "--velocity-mm-s", type=positive_float, default=10.0, help="the operator's speed"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the plant and the operator")
+    p.add_argument(
+        "--time-scale",
+        type=positive_float,
+        default=time_scale,
+        help=f"simulated time runs this many times faster than real time{note}",
+    )
+
+
+def add_calibration_options(p: argparse.ArgumentParser, *, runs: int, each: str = "") -> None:
+    """A calibration's budgets and its candidate (`rcs calibrate`, and `rcs bench calibrate`
+    for each of its robots: `each`)."""
+    p.add_argument("--steps", type=int, default=2000, help=f"excitation step budget{each}")
+    p.add_argument(
+        "--epochs", type=int, default=150, help=f"training epochs{each} (default %(default)s)"
+    )
+    p.add_argument(
+        "--sim-steps",
+        type=int,
+        default=6000,
+        help="steps simulated from the extended plant for the second training variant (0: none)",
+    )
+    p.add_argument(
+        "--candidate",
+        choices=("auto", "gru", "plant", "plant+gru"),
+        default="auto",
+        help="the candidate: the GRU, the extended plant's inversion, or that plant plus a GRU "
+        "learned on what it gets wrong (default auto: the one that predicts held-out recorded "
+        "runs best)",
+    )
+    p.add_argument("--runs", type=int, default=runs, help="validation runs (both directions)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the design and the training")

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from tools.client import ClientError, add_target_options, args_target
-from tools.commands import add_json_options, add_out_option, emit_json
+from tools.commands import add_calibration_options, add_json_options, add_out_option, emit_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,24 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the axis to calibrate (rotation: in degrees, the plant inverted; both: the "
         "translation, then the rotation; default translation)",
     )
-    p.add_argument("--steps", type=int, default=2000, help="excitation step budget")
-    p.add_argument("--epochs", type=int, default=150, help="training epochs (default 150)")
-    p.add_argument(
-        "--sim-steps",
-        type=int,
-        default=6000,
-        help="steps simulated from the extended plant for the second training variant (0: none)",
-    )
-    p.add_argument(
-        "--candidate",
-        choices=("auto", "gru", "plant", "plant+gru"),
-        default="auto",
-        help="the candidate: the GRU, the extended plant's inversion, or that plant plus a GRU "
-        "learned on what it gets wrong (default auto: the one that predicts held-out recorded "
-        "runs best)",
-    )
-    p.add_argument("--runs", type=int, default=8, help="validation runs (both directions)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the design and the training")
+    add_calibration_options(p, runs=8)
     p.add_argument(
         "--time-scale",
         type=float,

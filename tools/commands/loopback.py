@@ -12,7 +12,14 @@ from pathlib import Path
 from tqdm import tqdm
 
 from firmware_shims.daemon.config import ConfigError
-from tools.commands import add_json_options, emit_json, positive_float, positive_int
+from tools.commands import (
+    add_json_options,
+    add_override_options,
+    add_stroke_options,
+    emit_json,
+    positive_float,
+    positive_int,
+)
 from tools.loopback import LoopbackError, LoopbackInterrupted, LoopbackRun, run_loopback
 
 # operator: firmware_shims/world/operator_model.py; rotate-advance and operator-steer turn the
@@ -52,18 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="LO:HI",
         help="varying profile increments",
     )
-    p.add_argument("--distance-mm", type=positive_float, default=120.0, help="stroke length")
-    p.add_argument(
-        "--velocity-mm-s", type=positive_float, default=10.0, help="the operator's speed"
-    )
+    add_stroke_options(p, time_scale=10.0)
     p.add_argument("--runs", type=positive_int, default=1, help="strokes (odd runs retract)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the plant and the operator")
-    p.add_argument(
-        "--time-scale",
-        type=positive_float,
-        default=10.0,
-        help="simulated time runs this many times faster than real time",
-    )
     p.add_argument(
         "--sigma-mm",
         type=float,
@@ -83,20 +80,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="without the feedback trim (the measured error carried into the next command)",
     )
-    p.add_argument(
-        "--slave-set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a slave configuration value (rcs config show lists them)",
-    )
-    p.add_argument(
-        "--master-set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a master configuration value",
-    )
+    add_override_options(p)
     p.add_argument(
         "--out", default=None, help="step log path (default: steplog-DATE-TIME.csv here)"
     )
