@@ -24,7 +24,7 @@ RANGES: dict[str, dict[str, tuple[float, float]]] = {
         "phase_rad": (0.0, 2 * math.pi),
     },
     "ar1": {"phi": (0.3, 0.8)},
-    # issue 14: the physics a catheter drive and its lead screw really show
+    # the physics a catheter drive and its lead screw really show
     "drift": {"ratio_per_m": (0.004, 0.012)},  # sign drawn separately; logs travel ~7 m
     "depth_friction": {"entry_mm": (15.0, 50.0), "loss_mm_per_mm": (0.001, 0.004)},
     "quantisation": {"step_mm": (0.15, 0.5), "phase_mm": (0.0, 1.0)},  # phase: × step
@@ -101,7 +101,7 @@ def make_log(
     write_steplog(path, generate_steplog(spec, n_runs, steps, seed=seed))
 
 
-# -- physics outside the library (issue 14) ------------------------------------------------------
+# -- physics outside the library -------------------------------------------------------------------
 # Each kind is written here from its own formula, never from the plant library's, so the
 # analysis meets a cause it has no name for. `EXPECTED_VARIABLE` is the variable a diagnostic
 # must name for it.

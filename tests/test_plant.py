@@ -202,7 +202,7 @@ def test_generator_independent_steps_speeds_retractions(tmp_path) -> None:
     assert np.all(np.diff(back["t_s"].reshape(50, 40), axis=1) > 0)
 
 
-# -- the effects added by issue 14 ---------------------------------------------------------------
+# -- depth friction, drift, step grid, carry-over, spread ------------------------------------------
 
 
 def test_depth_friction_grows_with_the_commanded_position() -> None:

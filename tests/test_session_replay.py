@@ -121,7 +121,7 @@ def test_captured_frames_of_an_earlier_connection_are_stale_even_for_the_same_ma
 
 
 def test_a_capture_replayed_after_another_master_is_refused_and_moves_nothing() -> None:
-    """The defect of issue 9: `StepLedger.begin` used to open a fresh ledger for any id it did
+    """A defect once seen: `StepLedger.begin` used to open a fresh ledger for any id it did
     not hold, so session X's frames ran again once session Y had used the ledger."""
     ledger = StepLedger(rng=random.Random(3))
     x = Wire(ClientSession(X), ledger)
