@@ -389,4 +389,25 @@ class SlaveLink:
             "window": self.window,
             "heartbeat_rtt_ms": s.heartbeat_rtt_ms,
             "errors": dict(s.errors),
+            "limits": slave_limits(self.hello_ack),
         }
+
+
+def slave_limits(ack: HelloAck | None) -> dict[str, list[float] | None]:
+    """The slave's limits per axis as its last HelloAck gave them, `[min, max, max step, max
+    speed]` in the axis's unit; None for an axis the slave did not say (before the first
+    session; the rotation's, from a slave that predates those fields)."""
+    if ack is None:
+        return {"translation_mm": None, "rotation_deg": None}
+    rotation = ack.rotation_limits()
+    return {
+        "translation_mm": [
+            ack.translation_min_mm,
+            ack.translation_max_mm,
+            ack.max_step_mm,
+            ack.max_speed_mm_s,
+        ],
+        "rotation_deg": None
+        if rotation is None or ack.max_step_deg is None or ack.max_speed_deg_s is None
+        else [*rotation, ack.max_step_deg, ack.max_speed_deg_s],
+    }

@@ -2,11 +2,13 @@
 fields with one precompiled `struct.Struct`, then appends length-prefixed UTF-8 strings, then
 the optional *tail*.
 
-The tail (wire code "+" and a struct code, e.g. "+B") is how a message grows compatibly: its
-fields come after the strings and are sent only when one of them differs from its default, so a
-message that uses none of them is byte for byte what it was before they existed, and a payload
-without them decodes to the defaults. (A peer that predates a tail field refuses a payload that
-carries it, `BAD_LENGTH`: a new feature is refused by an old peer, never misread.)
+The tail (wire code "+" and a fixed code, e.g. "+B", "+o") is how a message grows compatibly:
+its fields come after the strings, in the order they were added, and a payload carries them up
+to the last one that differs from its default, so a message that uses none of them is byte for
+byte what it was before they existed, and a payload with fewer of them (from a peer that knows
+only the older ones) decodes with the rest at their defaults. (A peer that predates a tail field
+refuses a payload that carries it, `BAD_LENGTH`: a new feature is refused by an old peer, never
+misread.)
 
 Why not JSON: a `Step`/`StepAck` round trip must cost a few microseconds (see `rcs bench
 protocol`), and a fixed binary layout makes every field's range checkable before pydantic runs.
@@ -27,7 +29,6 @@ _FIXED = {"B", "H", "I", "Q", "q", "d", "?"}
 MAX_STRING_BYTES = 1536
 _U16 = struct.Struct(">H")
 _NAN = float("nan")
-_NO_TAIL = struct.Struct(">")
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,8 +41,10 @@ class Layout:
     fixed: struct.Struct
     getter: Callable[[Any], tuple[Any, ...]]
     tail_names: tuple[str, ...] = ()
-    tail: struct.Struct = _NO_TAIL
+    #: the tail's first k fields, k = 1 … all (a payload carries one of these prefixes)
+    tails: tuple[struct.Struct, ...] = ()
     tail_defaults: tuple[Any, ...] = ()
+    tail_optional: tuple[int, ...] = ()
 
     @classmethod
     def compile(
@@ -52,14 +55,19 @@ class Layout:
         strings: list[str] = []
         optional: list[int] = []
         tail_names: list[str] = []
+        tail_optional: list[int] = []
         fmt = ">"
-        tail_fmt = ">"
+        tails: list[struct.Struct] = []
         for name, code in fields:
             if code.startswith("+"):
-                if code[1:] not in _FIXED:  # pragma: no cover - programming error at import
+                tail_code = code[1:]
+                if tail_code == "o":
+                    tail_optional.append(len(tail_names))
+                    tail_code = "d"
+                elif tail_code not in _FIXED:  # pragma: no cover - programming error at import
                     raise ValueError(f"unknown tail wire code {code!r} for field {name}")
                 tail_names.append(name)
-                tail_fmt += code[1:]
+                tails.append(struct.Struct((tails[-1].format if tails else ">") + tail_code))
                 continue
             if tail_names:  # pragma: no cover - programming error at import time
                 raise ValueError(f"field {name} after the tail")
@@ -75,7 +83,7 @@ class Layout:
             fmt += code
         names = (*fixed_names, *strings)
         getter = attrgetter(*names) if len(names) > 1 else _tuple_getter(names)
-        tail_defaults = tuple((defaults or {})[name] for name in tail_names)
+        tail_defaults = tuple((defaults or {}).get(name) for name in tail_names)
         return cls(
             tuple(fixed_names),
             tuple(optional),
@@ -83,16 +91,23 @@ class Layout:
             struct.Struct(fmt),
             getter,
             tuple(tail_names),
-            struct.Struct(tail_fmt),
+            tuple(tails),
             tail_defaults,
+            tuple(tail_optional),
         )
 
     def pack(self, message: Any) -> bytes:
         body = self._pack_body(message)
         if self.tail_names:
-            tail = tuple(getattr(message, name) for name in self.tail_names)
-            if tail != self.tail_defaults:
-                body += self.tail.pack(*tail)
+            tail = [getattr(message, name) for name in self.tail_names]
+            sent = len(tail)
+            while sent and tail[sent - 1] == self.tail_defaults[sent - 1]:
+                sent -= 1
+            if sent:
+                for i in self.tail_optional:
+                    if tail[i] is None:
+                        tail[i] = _NAN
+                body += self.tails[sent - 1].pack(*tail[:sent])
         return body
 
     def _pack_body(self, message: Any) -> bytes:
@@ -114,7 +129,7 @@ class Layout:
     def unpack(self, payload: bytes | bytearray) -> dict[str, Any]:
         size = self.fixed.size
         end = len(payload)
-        if self.tail_names and not self.string_names and end == size + self.tail.size:
+        if not self.string_names and self._tail_fits(end - size):
             end = size  # a tail right behind the fixed part
         if end < size or (end != size and not self.string_names):
             raise RemoteProtocolError(Reason.BAD_LENGTH, f"payload {end} B, fixed part {size} B")
@@ -142,7 +157,7 @@ class Layout:
             except UnicodeDecodeError as exc:
                 raise RemoteProtocolError(Reason.BAD_FIELD, f"{name}: not UTF-8") from exc
             pos += n
-        if self.tail_names and end - pos == self.tail.size:
+        if pos != end and self._tail_fits(end - pos):
             values.update(self._unpack_tail(payload, pos))
             pos = end
         if pos != end:
@@ -151,8 +166,18 @@ class Layout:
             )
         return values
 
+    def _tail_fits(self, n: int) -> bool:
+        """`n` bytes are a prefix of the tail this end knows."""
+        return any(t.size == n for t in self.tails)
+
     def _unpack_tail(self, payload: bytes | bytearray, pos: int) -> dict[str, Any]:
-        return dict(zip(self.tail_names, self.tail.unpack_from(payload, pos)))  # noqa: B905
+        n = len(payload) - pos
+        tail = next(t for t in self.tails if t.size == n)
+        values = list(tail.unpack_from(payload, pos))
+        for i in self.tail_optional:
+            if i < len(values) and values[i] != values[i]:  # NaN marks "no value"
+                values[i] = None
+        return dict(zip(self.tail_names, values))  # noqa: B905 - a prefix of the names
 
 
 def _tuple_getter(names: tuple[str, ...]) -> Callable[[Any], tuple[Any, ...]]:

@@ -158,6 +158,10 @@ class HelloAck(Message):
         ("session_nonce", "I"),
         ("model_id", "s"),
         ("window", "+B"),
+        ("rotation_min_deg", "+o"),
+        ("rotation_max_deg", "+o"),
+        ("max_step_deg", "+o"),
+        ("max_speed_deg_s", "+o"),
     )
     resumed: bool
     last_executed_seq: int = Field(ge=0, le=U64_MAX)
@@ -178,6 +182,22 @@ class HelloAck(Message):
     model_id: Text = ""
     #: the window granted: at most the Hello's, at most the slave's `link.max_window`
     window: int = Field(default=1, ge=1, le=MAX_WINDOW)
+    #: the rotation's soft limits, max step and max speed (tail fields; None: unknown, a slave
+    #: that predates them: the master then learns them from the steps it refuses)
+    rotation_min_deg: float | None = Field(
+        default=None, ge=-MAX_ABS_POSITION_MU, le=MAX_ABS_POSITION_MU
+    )
+    rotation_max_deg: float | None = Field(
+        default=None, ge=-MAX_ABS_POSITION_MU, le=MAX_ABS_POSITION_MU
+    )
+    max_step_deg: float | None = Field(default=None, gt=0.0, le=MAX_ABS_DELTA_MU)
+    max_speed_deg_s: float | None = Field(default=None, gt=0.0, le=MAX_ABS_VELOCITY_MU_S)
+
+    def rotation_limits(self) -> tuple[float, float] | None:
+        """The rotation's soft limits, (min, max) in degrees; None when the slave did not say."""
+        if self.rotation_min_deg is None or self.rotation_max_deg is None:
+            return None
+        return self.rotation_min_deg, self.rotation_max_deg
 
 
 class Step(Message):

@@ -41,8 +41,8 @@ def set_clamp(port: int, closed: bool) -> None:
 
 def test_jog_rotation_moves_the_rotation_only_within_its_limits(tmp_path: Path) -> None:
     with Harness(tmp_path) as h:
-        # a slave allowing rotation steps of 20° at most: the jog's 45° are refused unexecuted
-        # and halved until they pass (11.25°)
+        # a slave allowing rotation steps of 20° at most (its HelloAck says so): the jog steps
+        # at 20°, none refused (a slave that does not say: tests/test_rotation_limits.py)
         _, port = h.slave(
             _slave_sets("rotation.max_deg=100.0", "rotation.max_step_deg=20.0", time_scale=20.0)
         )
@@ -55,25 +55,20 @@ def test_jog_rotation_moves_the_rotation_only_within_its_limits(tmp_path: Path) 
         assert after["translation_mm"] == before["translation_mm"]  # the carriage stayed
         assert out.stdout.startswith("jogged rotation +60.000 deg at 30 deg/s: ")
         assert f"→ {after['rotation_deg']:.3f} deg" in out.stdout
-        assert after["steps_rejected"] - before["steps_rejected"] == 2  # 45°, then 22.5°
-        assert after["steps_done"] - before["steps_done"] >= 6  # 60° in steps of 11.25°
+        assert after["steps_rejected"] == before["steps_rejected"]
+        assert after["steps_done"] - before["steps_done"] >= 3  # 60° in steps of 20°
         # several steps, back past the start
         out = rcs("jog", "rotation", "-130", "--speed-deg-s", "90", "--port", p, "--json")
         assert out.returncode == 0, out.stderr
         moved = json.loads(out.stdout)
         assert moved["to_deg"] == pytest.approx(after["rotation_deg"] - 130.0, abs=0.7)
         assert status(port)["translation_mm"] == before["translation_mm"]
-        # past the rotation's soft limit (max 100°, 1° tolerance): the slave refuses the step
-        # that would leave it, unexecuted; the jog ends at the last step inside, and says so
+        # past the rotation's soft limit (max 100°): refused before anything moves, in one line
         out = rcs("jog", "rotation", "175", "--port", p)
-        assert out.returncode == 1 and "OUT_OF_LIMITS" in out.stderr, out.stderr
-        assert "outside [-3600.0, 100.0]" in out.stderr and one_line(out.stderr)
+        assert out.returncode == 1 and one_line(out.stderr), out.stderr
+        assert "is outside the soft limits [-3600, 100] deg; nothing moved" in out.stderr
         at = status(port)["rotation_deg"]
-        assert f"stopped at {at:.3f} deg (from {moved['to_deg']:.3f} deg)" in out.stderr
-        assert 100.0 - 11.25 < at <= 100.0
-        out = rcs("jog", "rotation", "13", "--port", p)  # its first step already past it
-        assert out.returncode == 1 and "nothing moved" in out.stderr and one_line(out.stderr)
-        assert status(port)["rotation_deg"] == at
+        assert at == pytest.approx(moved["to_deg"], abs=1e-9)
         # above the rotation's speed limit (360°/s): refused, nothing moved, the option named
         out = rcs("jog", "rotation", "10", "--speed-deg-s", "1000", "--port", p)
         assert out.returncode == 1 and "SPEED_OUT_OF_RANGE" in out.stderr, out.stderr

@@ -11,9 +11,17 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from firmware_shims.daemon.endpoints import fit_json
-from protocol.messages import AckReason, Axis, HelloAck, Status
+from protocol.messages import (
+    MAX_ABS_DELTA_MU,
+    MAX_ABS_POSITION_MU,
+    MAX_ABS_VELOCITY_MU_S,
+    AckReason,
+    Axis,
+    HelloAck,
+    Status,
+)
 from protocol.session import StepLedger
-from slave_daemon.executor import StepExecutor
+from slave_daemon.executor import AxisLimits, StepExecutor
 
 #: one Status serves every monitor for this long (it is cheap, not free)
 STATUS_CACHE_S = 0.005
@@ -124,7 +132,23 @@ class StatusReport:
             fault=self.executor.fault is not None,
             model_id=self.executor.model_id,
             window=window,
+            **(_rotation_limits(rot.limits) if rot else {}),
         )
+
+
+def _rotation_limits(lim: AxisLimits) -> dict[str, float]:
+    """The rotation's limits as the HelloAck's tail fields, within the wire's bounds (a step or
+    speed past those could not be sent anyway)."""
+
+    def bounded(value: float, bound: float) -> float:
+        return max(-bound, min(bound, value))
+
+    return {
+        "rotation_min_deg": bounded(lim.min_mu, MAX_ABS_POSITION_MU),
+        "rotation_max_deg": bounded(lim.max_mu, MAX_ABS_POSITION_MU),
+        "max_step_deg": bounded(lim.max_step_mu, MAX_ABS_DELTA_MU),
+        "max_speed_deg_s": bounded(lim.max_speed_mu_s, MAX_ABS_VELOCITY_MU_S),
+    }
 
 
 def _motion(ex: StepExecutor) -> dict[str, Any]:

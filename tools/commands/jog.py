@@ -2,14 +2,15 @@
 carriage (translation, mm) or the tool's pulley (rotation, degrees) by hand and find or set
 their reference, through the running slave daemon. A jog is a master's steps (the axis's soft
 limits, step and speed limits, the deadman; the clamp interlock on translation only: rotating
-the tool does not let it slip; a rotation jog past a soft limit stops at the last step inside
-it and says where). Home and zero are admin requests (the local admin socket or an admin
-certificate) that the slave refuses while a master is in control (they wait up to 5 s for the
-session of a master that just left to lapse). Home is a move too: the translation's refused
-with the tool clamp open, and either axis's when the home lies outside the soft limits unless
-`--past-limits` (then it says it left them). With the slave stopped, `rcs drive jog|home|zero`
-talk to the drive directly (docs/slave-hardware.md: what the AZD-KD offers for homing and
-zeroing)."""
+the tool does not let it slip). A target past the axis's soft limits is refused before anything
+moves (a slave that does not tell the rotation's limits refuses the step that would leave them:
+the rotation jog then stops at the last step inside and says where). Home and zero are admin
+requests (the local admin socket or an admin certificate) that the slave refuses while a master
+is in control (they wait up to 5 s for the session of a master that just left to lapse). Home
+is a move too: the translation's refused with the tool clamp open, and either axis's when the
+home lies outside the soft limits unless `--past-limits` (then it says it left them). With the
+slave stopped, `rcs drive jog|home|zero` talk to the drive directly (docs/slave-hardware.md:
+what the AZD-KD offers for homing and zeroing)."""
 
 from __future__ import annotations
 
@@ -119,11 +120,7 @@ async def _jog(args: argparse.Namespace) -> dict[str, float]:
         assert hello is not None
         start = master.position_mm
         target = start + args.distance
-        lo, hi = hello.translation_min_mm, hello.translation_max_mm
-        if not lo <= target <= hi:
-            raise ClientError(
-                f"{target:.6g} mm is outside the soft limits [{lo:g}, {hi:g}] mm; nothing moved"
-            )
+        _within_soft_limits(target, (hello.translation_min_mm, hello.translation_max_mm), "mm")
         speed = min(args.speed_mm_s, hello.max_speed_mm_s)
         await master.move_to(target, speed, hello.max_step_mm, tol_mm=0.02)
         return {
@@ -132,6 +129,18 @@ async def _jog(args: argparse.Namespace) -> dict[str, float]:
             "target_mm": target,
             "speed_mm_s": speed,
         }
+
+
+def _within_soft_limits(target: float, limits: tuple[float, float] | None, unit: str) -> None:
+    """Refuse a jog whose target is past the soft limits, before anything moves (None: the
+    slave did not say; its own check on each step stands)."""
+    if limits is None:
+        return
+    lo, hi = limits
+    if not lo <= target <= hi:
+        raise ClientError(
+            f"{target:.6g} {unit} is outside the soft limits [{lo:g}, {hi:g}] {unit}; nothing moved"
+        )
 
 
 async def _rotation_step(master: ScriptedMaster, delta_deg: float, v_deg_s: float) -> StepAck:
@@ -158,16 +167,19 @@ async def _rotation_step(master: ScriptedMaster, delta_deg: float, v_deg_s: floa
 
 async def _jog_rotation(args: argparse.Namespace) -> dict[str, float]:
     """Steps towards the goal from where the slave measures the rotation, each at most
-    `ROTATION_STEP_DEG`, until within `ROTATION_TOL_DEG`, past it (never back: the belt's play
-    would make a reversal overshoot) or a step gets no nearer. The slave checks each step
-    against the rotation's limits; a refused step ends the jog where the rotation is, and says
-    so."""
+    `ROTATION_STEP_DEG` and the slave's `max_step_deg`, until within `ROTATION_TOL_DEG`, past
+    it (never back: the belt's play would make a reversal overshoot) or a step gets no nearer.
+    The slave checks each step against the rotation's limits; a refused step ends the jog where
+    the rotation is, and says so."""
     async with ScriptedMaster(args_target(args)) as master:
         start = master.rotation_deg
         if not math.isfinite(start):
             raise ClientError("the slave has no measured rotation yet (rcs status); nothing moved")
         target = start + args.distance
-        step_deg = ROTATION_STEP_DEG
+        hello = master.hello
+        assert hello is not None
+        _within_soft_limits(target, hello.rotation_limits(), "deg")
+        step_deg = min(ROTATION_STEP_DEG, hello.max_step_deg or ROTATION_STEP_DEG)
         sign = math.copysign(1.0, args.distance)
         done_n = 0
         for n in range(ROTATION_STEPS_MAX):
