@@ -16,10 +16,11 @@ from firmware_shims.daemon.endpoints import fit_json
 from master_daemon.link import SlaveLink
 from master_daemon.teleop import Teleoperation
 from protocol.messages import MAX_ABS_POSITION_MU, AckReason, Axis, HelloAck, Status
-from protocol.steplog import StepLogWriter
+from protocol.steplog import AXIS_UNITS, TRANSLATION, StepLogWriter
 
-#: step rows kept for monitors (the last few are shown; all of them fit one frame)
-RECENT_STEPS = 8
+#: step rows kept for monitors, one per axis a step moved (a combined step is two): the last
+#: few steps are shown; the frame's room trims the oldest rows (`fit_json`)
+RECENT_STEPS = 12
 
 
 def _num(value: Any, digits: int = 4) -> Any:
@@ -62,18 +63,23 @@ class StatusRecorder(StepLogWriter):
             self.last_rtt_ms = row["rtt_ms"]
         if row.get("lag_ms") is not None:
             self.last_lag_ms = row["lag_ms"]
-        self.recent.append(
-            {
-                "seq": row.get("seq"),
-                "status": row["status"],
-                "reason": row.get("reason", ""),
-                "cmd_mm": cmd,
-                "slave_mm": after,
-                "err_mm": error,  # slave displacement − command (the loopback's convention)
-                "rtt_ms": row.get("rtt_ms"),
-                "lag_ms": row.get("lag_ms"),
-            }
-        )
+        axis = row.get("axis") or TRANSLATION
+        recent = {
+            "seq": row.get("seq"),
+            # which axis, in which unit: the value columns hold it (as the step log's do)
+            "axis": axis,
+            "unit": row.get("unit") or AXIS_UNITS.get(axis, "mm"),
+            "combined": 1 if row.get("combined") else None,  # both axes at once: two rows
+            "status": row["status"],
+            "reason": None if row.get("reason") in ("", "NONE") else row.get("reason"),
+            "cmd_mm": cmd,
+            "slave_mm": after,
+            "err_mm": error,  # slave displacement − command (the loopback's convention)
+            "rtt_ms": _ms(row.get("rtt_ms")),
+            "lag_ms": _ms(row.get("lag_ms")),
+        }
+        # compact: the frame's room holds a few steps of both axes (what is absent is None)
+        self.recent.append({k: v for k, v in recent.items() if v is not None})
 
     def close(self) -> None:
         if self.inner is not None:
@@ -195,6 +201,11 @@ class MasterStatus:
             fault=st.state == "fault",
             model_id=st.model_id,
         )
+
+
+def _ms(value: Any) -> Any:
+    """A time for a monitor, to 0.1 ms."""
+    return round(value, 1) if isinstance(value, float) and math.isfinite(value) else value
 
 
 def _clip(value_mu: float) -> float:

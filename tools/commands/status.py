@@ -6,11 +6,13 @@ import argparse
 import asyncio
 import json
 import sys
+from typing import Any
 
 from protocol.messages import Message, Reset, ResetAck, Role, Status, StatusRequest, Stop
 from tools.client import ClientError, MonitorClient, add_target_options, args_target, call, role_for
 from tools.commands import add_json_options, emit_json
 from tools.watch.compensation import axis_compensation
+from tools.watch.steps import step_views
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -179,11 +181,17 @@ def master_lines(status: Status, extra: dict) -> list[str]:
         f"   reconnects {_value(link.get('reconnects'))}",
         f"lost travel  {_value(teleop.get('lost_mm'))}",
     ]
-    for row in (extra.get("steps") or [])[-5:]:
+    limits = link.get("limits") or {}
+    lines.append(
+        f"limits       translation {_limits(limits.get('translation_mm'), 'mm')}   rotation "
+        f"{_limits(limits.get('rotation_deg'), 'deg')}"
+    )
+    for step in step_views(extra.get("steps") or [])[-5:]:
+        parts = "  ".join(
+            f"{p.axis} cmd {_mm(p.cmd, p.unit)} error {_mm(p.err, p.unit)}" for p in step.parts
+        )
         lines.append(
-            f"step {_value(row.get('seq')):<7} {row.get('status', '?'):<9} cmd "
-            f"{_mm(row.get('cmd_mm'))}  error {_mm(row.get('err_mm'))}  rtt "
-            f"{_mm(row.get('rtt_ms'), 'ms', 1)}"
+            f"step {_value(step.seq):<7} {step.status:<9} {parts}  rtt {_mm(step.rtt_ms, 'ms', 1)}"
         )
     if status.fault_detail:
         lines += [
@@ -191,6 +199,14 @@ def master_lines(status: Status, extra: dict) -> list[str]:
             "             fix the cause, then press and release the remote switch",
         ]
     return lines
+
+
+def _limits(values: Any, unit: str) -> str:
+    """`[min, max, max step, max speed]` as the master heard them from the slave."""
+    if not isinstance(values, list) or len(values) != 4:
+        return "unknown"
+    lo, hi, step, speed = values
+    return f"[{lo:g}, {hi:g}] {unit}, steps ≤ {step:g} {unit} at ≤ {speed:g} {unit}/s"
 
 
 def _reset(args: argparse.Namespace) -> int:

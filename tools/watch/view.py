@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -16,6 +17,7 @@ from rich.text import Text
 
 from protocol.messages import Status
 from tools.watch.compensation import axis_compensation
+from tools.watch.steps import Part, StepView, step_views
 
 
 @dataclass
@@ -205,31 +207,34 @@ def master_panel(seen: Seen) -> RenderableType:
     return table
 
 
-def steps_table(master: Seen, rows_n: int = 6) -> Table:
+def _parts(step: StepView, value: Callable[[Part], Any], digits: int = 3) -> str:
+    """One cell of a step: each part's value in its unit, a line each (a combined step's two)."""
+    return "\n".join(_f(value(p), p.unit, digits) for p in step.parts)
+
+
+def steps_table(master: Seen, steps_n: int = 6) -> Table:
     table = Table(
-        title="last steps (translation; error = slave displacement − command)", title_justify="left"
+        title="last steps (both axes; error = slave displacement − command)",
+        title_justify="left",
     )
-    for col in ("seq", "status", "cmd", "slave", "error", "round trip", "lag"):
-        table.add_column(col, justify="left" if col == "status" else "right")
+    for col in ("seq", "status", "axis", "cmd", "slave", "error", "round trip", "lag"):
+        table.add_column(col, justify="left" if col in ("status", "axis") else "right")
     rows = (master.extra.get("steps") or []) if not master.error else []
-    for row in rows[-rows_n:]:
-        status = str(row.get("status", "?"))
-        if row.get("reason") not in (None, "", "NONE"):
-            status += f"/{row['reason']}"
+    steps = step_views(rows)
+    for step in steps[-steps_n:]:
         table.add_row(
-            str(row.get("seq", "-")),
-            status,
-            _f(row.get("cmd_mm"), "mm"),
-            _f(row.get("slave_mm"), "mm"),
-            _f(row.get("err_mm"), "mm", 4),
-            _f(row.get("rtt_ms"), "ms", 1),
-            _f(row.get("lag_ms"), "ms", 0),
-            style=None if status == "DONE" else "red",
+            str(step.seq if step.seq is not None else "-"),
+            step.status,
+            "\n".join(p.axis for p in step.parts) if step.combined else step.axis,
+            _parts(step, lambda p: p.cmd),
+            _parts(step, lambda p: p.slave),
+            _parts(step, lambda p: p.err, 4),
+            _f(step.rtt_ms, "ms", 1),
+            _f(step.lag_ms, "ms", 0),
+            style=None if step.done else "red",
         )
-    if not rows:
-        table.add_row(
-            "-", "no steps yet" if not master.error else "master unreachable", "", "", "", "", ""
-        )
+    if not steps:
+        table.add_row("-", "no steps yet" if not master.error else "master unreachable", *[""] * 6)
     return table
 
 
