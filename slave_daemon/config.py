@@ -37,6 +37,9 @@ class AxisLimitsConfig(BaseModel):
     following_error_mu: float = Field(
         gt=0.0, allow_inf_nan=False, validation_alias=machine_units("following_error")
     )
+    #: ... plus this fraction of the net commanded travel since the slave's frame was taken (a
+    #: session start, a reset, a home or zero): a belt's ratio error drifts in proportion
+    following_error_ratio: float = Field(default=0.0, ge=0.0, le=0.5, allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _ordered(self) -> AxisLimitsConfig:
@@ -57,6 +60,7 @@ class AxisLimitsConfig(BaseModel):
             max_speed_mu_s=self.max_speed_mu_s,
             tolerance_mu=self.limit_tolerance_mu,
             following_error_mu=self.following_error_mu,
+            following_error_ratio=self.following_error_ratio,
         )
 
 
@@ -77,6 +81,11 @@ def translation_limits() -> AxisLimitsConfig:
 
 
 def rotation_limits() -> AxisLimitsConfig:
+    """Ten turns either way. The following error may grow by 5 % of the net travel since the
+    frame was taken, on top of 10°: a belt's ratio error (±3 % on the robots we simulate) drifts
+    the tool in proportion to the travel, and is what calibration measures, not a fault; 10°
+    holds its play, cyclic error and compliance (docs/slave-hardware.md, "The rotation
+    axis")."""
     return AxisLimitsConfig(
         min_mu=-3600.0,
         max_mu=3600.0,
@@ -85,6 +94,7 @@ def rotation_limits() -> AxisLimitsConfig:
         max_speed_mu_s=360.0,
         limit_tolerance_mu=1.0,
         following_error_mu=10.0,
+        following_error_ratio=0.05,
     )
 
 

@@ -54,10 +54,19 @@ class AxisLimits:
     #: halts and latches FOLLOWING_ERROR; checked on each step's predicted end and its measured
     #: one, the commanded position accumulated over the session from the slave's measured frame
     following_error_mu: float = math.inf
+    #: what the limit grows by per unit of net commanded travel since that frame was taken: a
+    #: transmission's ratio error (a belt's) drifts in proportion to the travel, and is no fault
+    #: (docs/slave-hardware.md, "The rotation axis"); 0: the limit is fixed
+    following_error_ratio: float = 0.0
 
     def within(self, position_mu: float) -> bool:
         """`position_mu` is inside the soft limits, with the tolerance."""
         return self.min_mu - self.tolerance_mu <= position_mu <= self.max_mu + self.tolerance_mu
+
+    def following_error_limit_mu(self, travel_mu: float) -> float:
+        """The following-error limit after `travel_mu` of net commanded travel."""
+        travel = abs(travel_mu) if math.isfinite(travel_mu) else 0.0
+        return self.following_error_mu + self.following_error_ratio * travel
 
 
 def wire_reason(reason: FaultReason) -> AckReason:
@@ -107,6 +116,7 @@ class AxisRunner:
         self.position_mu = math.nan  # last measured position
         self.command_mu = math.nan  # the drive's absolute commanded position
         self.target_mu = math.nan  # the commanded position: session start + executed steps
+        self.anchor_mu = math.nan  # the commanded position where that frame was taken
         self.target_mismatch_n = 0  # steps whose master target was not in the slave's frame
 
     def status(self) -> dict[str, Any]:
@@ -117,6 +127,7 @@ class AxisRunner:
             "target_mu": self.target_mu,
             "command_mu": self.command_mu,
             "following_error_mu": self.position_mu - self.target_mu,
+            "following_error_limit_mu": self.following_error_limit_mu(self.target_mu),
             "target_mismatch_n": self.target_mismatch_n,
             "limits": {
                 "min_mu": lim.min_mu,
@@ -124,11 +135,21 @@ class AxisRunner:
                 "max_step_mu": lim.max_step_mu,
                 "max_speed_mu_s": lim.max_speed_mu_s,
                 "following_error_mu": lim.following_error_mu,
+                "following_error_ratio": lim.following_error_ratio,
             },
             "model_id": self.compensator.model_id,
             "drive": self.drive.status(),
             "position_sensor": self.sensor.status(),
         }
+
+    def following_error_limit_mu(self, commanded_mu: float) -> float:
+        """The following-error limit at the commanded position `commanded_mu`."""
+        return self.limits.following_error_limit_mu(commanded_mu - self.anchor_mu)
+
+    def restart_frame(self) -> None:
+        """The commanded position restarts where the axis was last measured."""
+        self.target_mu = self.position_mu
+        self.anchor_mu = self.position_mu
 
     def swap_compensator(self, compensator: Compensator) -> Compensator:
         """Replace the compensator between steps (a model activation, no restart); the new one
@@ -151,7 +172,7 @@ class AxisRunner:
         """The commanded position restarts where the carriage was last measured (a new master
         session, a reset, a new reference); the compensator's trim with it."""
         self.command_mu = self.position_mu
-        self.target_mu = self.position_mu
+        self.restart_frame()
 
 
 @dataclass(frozen=True, slots=True)
@@ -199,7 +220,7 @@ class StepExecutor:
         for runner in self.axes.values():
             runner.compensator.reset()
             if not math.isnan(runner.position_mu):
-                runner.target_mu = runner.position_mu
+                runner.restart_frame()
 
     def status(self) -> dict[str, Any]:
         fault = self.fault
@@ -346,7 +367,7 @@ class StepExecutor:
             master_v_mu_s=step.master_v_mu_s,
             slave_position_mu=runner.position_mu,
             drive_command_mu=runner.command_mu,
-            max_trim_mu=lim.following_error_mu,
+            max_trim_mu=runner.following_error_limit_mu(runner.target_mu),
         )
         tc = time.perf_counter()
         sent = self._within_limits(runner, step, runner.compensator.compensate(ctx))
@@ -372,13 +393,13 @@ class StepExecutor:
     def _predicted_fault(plan: _Plan) -> str | None:
         """The following error of the step's predicted end (the drive doing what it is told):
         past the limit, nothing is sent."""
-        lim = plan.runner.limits
+        limit = plan.runner.following_error_limit_mu(plan.commanded)
         predicted_error = plan.before + plan.sent - plan.commanded
-        if abs(predicted_error) <= lim.following_error_mu:
+        if abs(predicted_error) <= limit:
             return None
         return (
             f"the step would end {predicted_error:+.4f} from the commanded position "
-            f"{plan.commanded:.4f} (limit ±{lim.following_error_mu:g}); nothing sent"
+            f"{plan.commanded:.4f} (limit ±{limit:.4g}); nothing sent"
         )
 
     @staticmethod
@@ -687,11 +708,12 @@ class StepExecutor:
                 f"[{lim.min_mu}, {lim.max_mu}] ± {lim.tolerance_mu:g}",
             )
         error = pos - commanded
-        if abs(error) > lim.following_error_mu:
+        limit = runner.following_error_limit_mu(commanded)
+        if abs(error) > limit:
             return (
                 AckReason.FOLLOWING_ERROR,
                 f"the carriage measured at {pos:.4f}, {error:+.4f} from the commanded position "
-                f"{commanded:.4f} (limit ±{lim.following_error_mu:g})",
+                f"{commanded:.4f} (limit ±{limit:.4g})",
             )
         return None
 
