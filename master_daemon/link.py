@@ -254,6 +254,7 @@ class SlaveLink:
             window_asked=self.config.window,
             last_executed=ack.last_executed_seq,
             slave_mm=ack.translation_mm,
+            rotation_limits_deg=ack.rotation_limits(),  # None: a slave that does not say
             model_id=ack.model_id,
             fault=ack.fault,
         )

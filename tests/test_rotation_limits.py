@@ -18,7 +18,14 @@ from processes import rcs
 from protocol.codec import Layout
 from protocol.errors import Reason, RemoteProtocolError
 from protocol.frame import encode_frame
-from protocol.messages import HelloAck
+from protocol.messages import (
+    MAX_ABS_DELTA_MU,
+    MAX_ABS_POSITION_MU,
+    MAX_ABS_VELOCITY_MU_S,
+    HelloAck,
+)
+from slave_daemon.executor import AxisLimits
+from slave_daemon.server.status import rotation_limit_fields
 from tools.chaos.harness import Harness
 from tools.chaos.scenarios import _slave_sets, status
 
@@ -225,3 +232,18 @@ def test_a_slave_without_the_rotation_tail_still_jogs_and_stops_at_its_limit(
             assert f"stopped at {at:.3f} deg" in out.stderr
         assert "OUT_OF_LIMITS" in out.stderr and "outside [-3600.0, 100.0]" in out.stderr
         assert at <= 100.0 + 1.0  # the limit and its tolerance
+
+
+def test_a_slave_configured_past_the_wire_bounds_tells_the_bounds() -> None:
+    """A rotation allowed steps or speeds no frame can carry (a step's delta is at most 360 on
+    the wire) tells what the wire carries: its HelloAck still validates."""
+    lim = AxisLimits(-1e6, 1e6, 720.0, 1.0, 20_000.0)
+    told = rotation_limit_fields(lim)
+    assert told == {
+        "rotation_min_deg": -MAX_ABS_POSITION_MU,
+        "rotation_max_deg": MAX_ABS_POSITION_MU,
+        "max_step_deg": MAX_ABS_DELTA_MU,
+        "max_speed_deg_s": MAX_ABS_VELOCITY_MU_S,
+    }
+    ack = HelloAck(**BASE, **told)
+    assert HelloAck.decode_payload(ack.encode_payload()) == ack

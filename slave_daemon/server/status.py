@@ -132,11 +132,11 @@ class StatusReport:
             fault=self.executor.fault is not None,
             model_id=self.executor.model_id,
             window=window,
-            **(_rotation_limits(rot.limits) if rot else {}),
+            **(rotation_limit_fields(rot.limits) if rot else {}),
         )
 
 
-def _rotation_limits(lim: AxisLimits) -> dict[str, float]:
+def rotation_limit_fields(lim: AxisLimits) -> dict[str, float]:
     """The rotation's limits as the HelloAck's tail fields, within the wire's bounds (a step or
     speed past those could not be sent anyway)."""
 
