@@ -581,7 +581,7 @@ class ResetAck(Message):
     detail: Text = ""
 
 
-# -- model administration (issue 12: `rcs calibrate`, `rcs model`) ---------------------------
+# -- model administration (`rcs calibrate`, `rcs model`) -------------------------------------
 # An admin channel: sent on a monitor-role connection; the server refuses them while a master is
 # in control, and the server's authorisation applies the admin-role check to them.
 
