@@ -1,4 +1,6 @@
-"""The compensators' fast paths send the same steps as before, to 1e-9 mm.
+"""The compensators' fast paths send the same steps as before: to 1e-9 mm where they predict
+the same way, to a tenth of the drive's step where the combined compensator's inversion takes
+fewer runs of its learned model.
 
 A recorded sequence of a few hundred steps (varying sizes and speeds, both directions, pauses,
 new sessions, moves the compensator did not see) is replayed step by step — each step's
@@ -11,6 +13,12 @@ context, then the recorded sent step and measured displacement observed — thro
 * all three and the combined compensator (the reference plant plus the shipped model as its
   learned residual): against the same compensator predicting through its batched path only
   (1-element arrays; onnxruntime's dynamic-batch session), what every prediction was before.
+
+The combined compensator inverts the plant exactly and its learned share by chords (fewer
+runs of the model, `PredictiveCompensator._solve_learned`); the secant stops anywhere within
+`tol_mm` (1e-4 mm) of the wanted displacement, and so does the new solver, so the two send
+steps apart by up to ~2e-4 mm: bounded here by a tenth of the drive's 0.006 mm step (what the
+drive could not even execute), both against the saved steps and the batched path.
 
 Regenerate the saved file (only after a deliberate change of behaviour) with
 `python tests/test_compensation_replay.py`.
@@ -41,6 +49,8 @@ from slave_daemon.compensation.watch import WatchedCompensator
 
 DATA = Path(__file__).with_name("data") / "compensation_replay.json"
 TOL_MM = 1e-9
+#: the combined compensator against the secant's steps: a tenth of the drive's step
+DRIVE_STEP_TENTH_MM = 0.1 * 0.006
 STEPS_N = 300
 #: every library effect (the predictor follows ar1 too)
 ALL_EFFECTS = PlantSpec.model_validate(
@@ -183,15 +193,20 @@ def saved() -> dict[str, list[list[float]]]:
     return json.loads(DATA.read_text(encoding="utf-8"))
 
 
+def tolerance(case: str) -> float:
+    return DRIVE_STEP_TENTH_MM if case == "combined" else TOL_MM
+
+
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("case", sorted(PLANTS))
+@pytest.mark.parametrize("case", [*sorted(PLANTS), "combined"])
 def test_the_inversion_sends_what_it_sent_before(saved, case: str) -> None:
     rows = saved[case]
     assert len(rows) == STEPS_N
     got, bracketed = replay(compensator(case), rows)
     want = np.array([r[5] for r in rows])
-    assert np.max(np.abs(got - want)) <= TOL_MM
-    assert bracketed >= 5  # the bracketing search is part of what was replayed
+    assert np.max(np.abs(got - want)) <= tolerance(case)
+    if case != "combined":
+        assert bracketed >= 5  # the bracketing search is part of what was replayed
 
 
 @pytest.mark.timeout(60)
@@ -202,7 +217,7 @@ def test_the_fast_path_sends_what_the_batched_path_sends(saved, case: str) -> No
     ref = compensator(case)
     ref.predictor = BatchedPath(ref.predictor)
     batched, bracketed = replay(ref, rows)
-    assert np.max(np.abs(fast - batched)) <= TOL_MM
+    assert np.max(np.abs(fast - batched)) <= tolerance(case)
     assert np.count_nonzero(fast != np.array([r[0] for r in rows])) > STEPS_N // 2
     if case != "combined":
         assert bracketed >= 5
@@ -244,7 +259,65 @@ def test_the_one_window_session_predicts_what_the_batched_one_does() -> None:
         # the bound input holds the last candidate's window, as the batched path builds it
         window = pred.window.window(float(candidates[-1]), ctx.master_v_mu_s)
         assert np.array_equal(pred.model.window_one, window)
+        # two candidates in one run (the inversion's first): the same numbers, the same windows
+        learned = pred.learned_two(ctx, float(candidates[0]), float(candidates[1]))
+        assert list(learned) == (batched[:2] - candidates[:2]).tolist()
+        assert np.array_equal(
+            pred.model.window_two, pred.window.windows(candidates[:2], ctx.master_v_mu_s)
+        )
         pred.observe(ctx, u, u * float(rng.uniform(0.8, 1.1)))
+
+
+class Runs:
+    """Counts a learned model's runs (one or two windows each)."""
+
+    def __init__(self, model: Any) -> None:
+        self.n = 0
+        for name in ("predict_one", "predict_two"):
+            setattr(model, name, self._counted(getattr(model, name)))
+
+    def _counted(self, run: Any) -> Any:
+        def counted() -> Any:
+            self.n += 1
+            return run()
+
+        return counted
+
+
+@pytest.mark.timeout(60)
+def test_the_combined_inversion_takes_fewer_runs_to_the_same_tolerance(saved) -> None:
+    """Each step the solver sends is within `tol_mm` of what it must achieve (or held at the
+    bound, its prediction short of it), in fewer runs of the learned model than the secant's
+    three; a step like the last takes one."""
+    comp = compensator("combined")
+    runs = Runs(comp.predictor.model)
+    solved_n = held_n = 0
+    for cmd, target, v, pos, drive, was_sent, d, new_session in saved["combined"]:
+        if new_session:
+            comp.reset()
+        ctx = StepContext(Axis.TRANSLATION, cmd, target, v, pos, drive, 2.0)
+        sent = comp.compensate(ctx)
+        assert comp._solved is not None or not cmd
+        if comp._solved is not None and comp._solved[0] != sent:
+            assert sent == cmd  # the solution would have reversed the command: sent as it is
+        elif cmd:
+            desired = comp.desired_mm(ctx)
+            predicted = comp._solved[1]
+            if abs(sent - cmd) >= comp.max_correction_mm - 1e-12:  # held at the bound
+                held_n += 1
+                assert (predicted - desired) * np.sign(sent - cmd) < 0  # short of what is wanted
+            else:
+                solved_n += 1
+                assert abs(predicted - desired) < comp.tol_mm
+        comp.observe(ctx, was_sent, d)
+    assert solved_n > STEPS_N // 2 and held_n > 10
+    assert runs.n / (solved_n + held_n) < 2.4  # the secant: 3 or more
+    steady = StepContext(Axis.TRANSLATION, 4.0, 64.0, 10.0, 60.0, drive, 2.0)
+    comp.compensate(steady)
+    before = runs.n
+    for _ in range(5):
+        comp.compensate(steady)
+    assert runs.n - before == 5
 
 
 if __name__ == "__main__":

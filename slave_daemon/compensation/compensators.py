@@ -18,6 +18,10 @@ log = structlog.get_logger("slave.compensation")
 #: the bracketing search: candidate steps per grid, and how many times it narrows
 BRACKET_N = 33
 BRACKET_ROUNDS = 3
+#: the inversion of a prediction's cheap share (the plant): iterations at most per solve
+CHEAP_ITERATIONS_N = 6
+#: the learned share's first chord: its length (a tangent at the first guess)
+CHORD_MM = 0.02
 
 
 class Predictor(abc.ABC):
@@ -32,6 +36,24 @@ class Predictor(abc.ABC):
         """`predict` of one candidate (what the inversion's iterations ask, several times a
         step): predictors override it with a path that builds no arrays, same numbers."""
         return float(self.predict(ctx, np.array([u_mm]))[0])
+
+    def has_learned_share(self) -> bool:
+        """Whether this step's prediction is `cheap_one + learned_one`, the learned model's
+        share costly (one run) and smooth in the step; if not, the inversion iterates on
+        `predict_one`."""
+        return False
+
+    def learned_two(self, ctx: StepContext, u_a_mm: float, u_b_mm: float) -> tuple[float, float]:
+        """`learned_one` of two candidates in one batched run (≈ 2 µs more than one)."""
+        return self.learned_one(ctx, u_a_mm), self.learned_one(ctx, u_b_mm)
+
+    def cheap_one(self, ctx: StepContext, u_mm: float) -> float:
+        """The share of `predict_one` that costs a fraction of a learned model's run."""
+        return self.predict_one(ctx, u_mm)
+
+    def learned_one(self, ctx: StepContext, u_mm: float) -> float:
+        """The learned model's share of `predict_one` (one run)."""
+        return 0.0
 
     def applies(self, ctx: StepContext, u_mm: float) -> bool:
         return True
@@ -61,7 +83,8 @@ class OnnxPredictor(Predictor):
         self.model_id = self.model.model_id
         self.window = FeatureWindow()
         self.out_of_domain_n = 0
-        self._input = self.model.window_one.data.cast("B")  # its bound input, as bytes
+        self._input = self.model.window_one.data.cast("B")  # its bound inputs, as bytes
+        self._input_two = self.model.window_two.data.cast("B")
 
     def predict(self, ctx: StepContext, u_mm: np.ndarray) -> np.ndarray:
         return self.model.predict(self.window.windows(np.asarray(u_mm), ctx.master_v_mu_s))
@@ -69,6 +92,21 @@ class OnnxPredictor(Predictor):
     def predict_one(self, ctx: StepContext, u_mm: float) -> float:
         self.window.fill(self._input, u_mm, ctx.master_v_mu_s)
         return self.model.predict_one()
+
+    # the learned share is what the model adds to the step (`u + share`): smooth in the step
+    def has_learned_share(self) -> bool:
+        return True
+
+    def learned_two(self, ctx: StepContext, u_a_mm: float, u_b_mm: float) -> tuple[float, float]:
+        self.window.fill_two(self._input_two, u_a_mm, u_b_mm, ctx.master_v_mu_s)
+        y_a, y_b = self.model.predict_two()
+        return y_a - u_a_mm, y_b - u_b_mm
+
+    def cheap_one(self, ctx: StepContext, u_mm: float) -> float:
+        return u_mm
+
+    def learned_one(self, ctx: StepContext, u_mm: float) -> float:
+        return self.predict_one(ctx, u_mm) - u_mm
 
     def applies(self, ctx: StepContext, u_mm: float) -> bool:
         if self.model.in_domain(u_mm, ctx.master_v_mu_s):
@@ -115,12 +153,26 @@ class PhysicsPredictor(Predictor):
         return p
 
     def predict_one(self, ctx: StepContext, u_mm: float) -> float:
-        p = self.plant.predict_one(
+        return self.cheap_one(ctx, u_mm) + self.learned_one(ctx, u_mm)
+
+    def has_learned_share(self) -> bool:
+        return self.residual is not None and self._learned_on
+
+    def learned_two(self, ctx: StepContext, u_a_mm: float, u_b_mm: float) -> tuple[float, float]:
+        if self.residual is None or not self._learned_on:
+            return 0.0, 0.0
+        l_a, l_b = self.residual.learned_two(ctx, u_a_mm, u_b_mm)
+        return (l_a if u_a_mm != 0 else 0.0), (l_b if u_b_mm != 0 else 0.0)
+
+    def cheap_one(self, ctx: StepContext, u_mm: float) -> float:
+        return self.plant.predict_one(
             ctx.drive_command_mu, u_mm, ctx.master_v_mu_s, ctx.slave_position_mu
         )
-        if self.residual is not None and self._learned_on and u_mm != 0:
-            p = p + (self.residual.predict_one(ctx, u_mm) - u_mm)
-        return p
+
+    def learned_one(self, ctx: StepContext, u_mm: float) -> float:
+        if self.residual is None or not self._learned_on or u_mm == 0:
+            return 0.0
+        return self.residual.predict_one(ctx, u_mm) - u_mm
 
     def applies(self, ctx: StepContext, u_mm: float) -> bool:
         if self.residual is not None:
@@ -189,6 +241,9 @@ class PredictiveCompensator(Compensator):
         self._solved: tuple[float, float] | None = None
         #: (context, sent step, its prediction) of this step, for `prediction_of`
         self._made: tuple[StepContext, float, float] | None = None
+        #: the last step solved with a learned share, the next one's first guess: what it had
+        #: to achieve, the step found, the learned share there and its slope, the cheap slope
+        self._last_solved: tuple[float, float, float, float, float] | None = None
 
     def desired_mm(self, ctx: StepContext) -> float:
         """What this step must achieve: the command, plus (with feedback) the trim, the
@@ -204,33 +259,132 @@ class PredictiveCompensator(Compensator):
 
     def solve(self, ctx: StepContext, desired: float) -> float:
         """The step to send so that the prediction is `desired`: secant iterations from the
-        paper's step, then, where they have not converged (a prediction that is flat or jumps,
-        like lost motion below the stiction, or bends back, like a cyclic error on top of it),
-        a bracketing search over every step the bound allows."""
+        paper's step (with a learned share: `_solve_learned`), then, where they have not
+        converged (a prediction that is flat or jumps, like lost motion below the stiction, or
+        bends back, like a cyclic error on top of it), a bracketing search over every step the
+        bound allows."""
         p = self.predictor
         self._solved = None
+        if self.rule == "paper":
+            p0 = p.predict_one(ctx, desired)
+            return desired + (desired - p0)
+        if p.has_learned_share():
+            wanted, best_u, best_p, converged = self._solve_learned(ctx, desired)
+        else:
+            best_u, best_p, converged = self._secant(ctx, desired)
+            wanted = best_u
+        if not converged:
+            best_u, best_p = self._bracket(ctx, desired, best_u, best_p, abs(best_p - desired))
+            wanted = best_u
+        self._solved = (best_u, best_p)
+        return wanted
+
+    def _secant(self, ctx: StepContext, desired: float) -> tuple[float, float, bool]:
+        """Secant iterations on `predict_one` from the paper's step: the best step, its
+        prediction, and whether it is within `tol_mm`."""
+        p = self.predictor
+        u0 = desired
         p0 = p.predict_one(ctx, desired)
         u1 = desired + (desired - p0)  # the paper's rule
-        if self.rule == "paper":
-            return u1
-        u0 = desired
         best_u, best_p = u0, p0
         best_e = abs(p0 - desired)
-        if not best_e < self.tol_mm:
-            for _ in range(self.iterations_n):
-                p1 = p.predict_one(ctx, u1)
-                if abs(p1 - desired) < best_e:
-                    best_u, best_p, best_e = u1, p1, abs(p1 - desired)
-                if best_e < self.tol_mm:
+        if best_e < self.tol_mm:
+            return best_u, best_p, True
+        for _ in range(self.iterations_n):
+            p1 = p.predict_one(ctx, u1)
+            if abs(p1 - desired) < best_e:
+                best_u, best_p, best_e = u1, p1, abs(p1 - desired)
+            if best_e < self.tol_mm:
+                return best_u, best_p, True
+            slope = (p1 - p0) / (u1 - u0) if u1 != u0 else 1.0
+            if not 0.1 <= slope <= 10.0:  # flat or inverted model: fall back to a unit slope
+                slope = 1.0
+            u0, p0, u1 = u1, p1, u1 + (desired - p1) / slope
+        return best_u, best_p, False
+
+    def _solve_learned(self, ctx: StepContext, desired: float) -> tuple[float, float, float, bool]:
+        """The inversion of a prediction with a learned share (`Predictor.has_learned_share`)
+        in fewer runs of the learned model (≈ 16 µs each; the cheap share, a plant, ≈ 3 µs):
+        the cheap share is inverted exactly (`_invert_cheap`), the learned share taken as a
+        line. The first guess takes the last step's line from its solution (steps alike: the
+        answer); the first run predicts the guess and a point `CHORD_MM` beside it at once (the
+        tangent there), each further run the solution with the chord through the last two. A
+        solution past the bound is predicted at the bound: if that falls short of `desired`,
+        the step is held there (where the clamp would send it), its prediction known. Returns
+        the step wanted, the best candidate and its prediction, and whether that is within
+        `tol_mm` as the secant's (or held at the bound)."""
+        p = self.predictor
+        last = self._last_solved
+        if last is None:  # the learned share guessed 0, the cheap share from the paper's step
+            k, target, u_0, slope_c = 0.0, desired, desired, 1.0
+        else:  # the last step's tangent of the learned share, from its solution
+            desired_p, u_p, l_p, slope_l, slope_c = last
+            k, target = slope_l, desired - l_p + slope_l * u_p
+            s = slope_c + slope_l
+            u_0 = u_p + (desired - desired_p) / (s if 0.1 <= s <= 10.0 else 1.0)
+        u_b, c_b, slope_c = self._invert_cheap(ctx, target, k, u_0, p.cheap_one(ctx, u_0), slope_c)
+        # the learned share's tangent at u_b: a point CHORD_MM from it, towards the command
+        u_a = u_b - math.copysign(CHORD_MM, u_b - desired if u_b != desired else -desired)
+        l_a, l_b = p.learned_two(ctx, u_a, u_b)
+        tol = self.tol_mm
+        best_u, best_p, best_l = u_b, c_b + l_b, l_b
+        converged = abs(best_p - desired) < tol
+        slope_l = (l_b - l_a) / (u_b - u_a)
+        lo = ctx.cmd_delta_mu - self.max_correction_mm
+        hi = ctx.cmd_delta_mu + self.max_correction_mm
+        for _ in range(self.iterations_n):
+            if converged:
+                break
+            target = desired - l_b + slope_l * u_b  # cheap(u) + slope_l·u: the chord's solution
+            u, c, slope_c = self._invert_cheap(ctx, target, slope_l, u_b, c_b, slope_c)
+            if u == u_b:
+                break
+            if lo <= u <= hi:
+                l_u = p.learned_one(ctx, u)
+            else:  # past the bound, where the step will be held: the prediction at the bound
+                edge = min(max(u, lo), hi)
+                if edge != u_b:
+                    c, l_u = p.cheap_one(ctx, edge), p.learned_one(ctx, edge)
+                else:
+                    c, l_u = c_b, l_b
+                if (c + l_u < desired) == (u > hi):  # the bound gives less than needed
+                    self._last_solved = (desired, edge, l_u, slope_l, slope_c)
+                    return u, edge, c + l_u, True
+                u = edge
+                if u == u_b:
                     break
-                slope = (p1 - p0) / (u1 - u0) if u1 != u0 else 1.0
-                if not 0.1 <= slope <= 10.0:  # flat or inverted model: fall back to a unit slope
-                    slope = 1.0
-                u0, p0, u1 = u1, p1, u1 + (desired - p1) / slope
-            else:
-                best_u, best_p = self._bracket(ctx, desired, best_u, best_p, best_e)
-        self._solved = (best_u, best_p)
-        return best_u
+            if abs(c + l_u - desired) < abs(best_p - desired):
+                best_u, best_p, best_l = u, c + l_u, l_u
+                converged = abs(best_p - desired) < tol
+            u_a, l_a, u_b, c_b, l_b = u_b, l_b, u, c, l_u
+            slope_l = (l_b - l_a) / (u_b - u_a)
+        self._last_solved = (desired, best_u, best_l, min(max(slope_l, -0.5), 0.5), slope_c)
+        return best_u, best_u, best_p, converged
+
+    def _invert_cheap(
+        self, ctx: StepContext, target: float, k: float, u: float, c: float, slope: float
+    ) -> tuple[float, float, float]:
+        """The step with `cheap_one(u) + k·u = target`, to a tenth of `tol_mm`: secant
+        iterations from `u`, whose cheap share `c` is known, the first with the cheap share's
+        `slope`. Returns the best step found, its cheap share and the last secant slope."""
+        cheap = self.predictor.cheap_one
+        f = c + k * u - target
+        best_e, best_u, best_c = abs(f), u, c
+        for _ in range(CHEAP_ITERATIONS_N):
+            if best_e < 0.1 * self.tol_mm:
+                break
+            s = slope + k
+            if not 0.1 <= s <= 10.0:  # flat or inverted: a unit slope, as the secant does
+                s = 1.0
+            u1 = u - f / s
+            if u1 == u:
+                break
+            c1 = cheap(ctx, u1)
+            slope = (c1 - c) / (u1 - u)
+            u, c, f = u1, c1, c1 + k * u1 - target
+            if abs(f) < best_e:
+                best_e, best_u, best_c = abs(f), u, c
+        return best_u, best_c, slope
 
     def _bracket(
         self, ctx: StepContext, desired: float, best_u: float, best_p: float, best_e: float
@@ -296,6 +450,7 @@ class PredictiveCompensator(Compensator):
 
     def reset(self) -> None:
         self._made = None
+        self._last_solved = None
         self.predictor.reset()
 
 

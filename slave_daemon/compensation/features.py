@@ -30,6 +30,8 @@ RATIO_CLIP = (0.0, 4.0)
 REST_ROW = (0.0, 0.0, 1.0)
 #: one window as the graph reads it: WINDOW_N rows of the features, float32, native order
 _WINDOW_F32 = struct.Struct(f"={WINDOW_N * len(FEATURES)}f")
+#: two such windows, one after the other (a batch of two candidates)
+_WINDOWS2_F32 = struct.Struct(f"={2 * WINDOW_N * len(FEATURES)}f")
 
 
 def velocity_ratio(u_mm: np.ndarray | float, d_mm: np.ndarray | float) -> np.ndarray:
@@ -89,6 +91,13 @@ class FeatureWindow:
         """Write `window(u_mm, v_mm_s)` into `out`, the bytes of a model's bound float32 input
         (the per-step path: packed as numpy would cast it, without a numpy call)."""
         _WINDOW_F32.pack_into(out, 0, *self._flat, u_mm, v_mm_s, self._ratio)
+
+    def fill_two(self, out: memoryview, u_a_mm: float, u_b_mm: float, v_mm_s: float) -> None:
+        """`fill` of two candidates into a bound (2, WINDOW_N, 3) input: `windows([a, b], v)`."""
+        r = self._ratio
+        _WINDOWS2_F32.pack_into(
+            out, 0, *self._flat, u_a_mm, v_mm_s, r, *self._flat, u_b_mm, v_mm_s, r
+        )
 
     def windows(self, u_mm: np.ndarray, v_mm_s: float) -> np.ndarray:
         """(k, WINDOW_N, 3): the same history with k candidate steps (one batched inference)."""

@@ -20,9 +20,10 @@ onnxruntime runs with one intra-op thread (the Pi has four cores and the drive l
 and full graph optimisation. One window at a time (the slave's per-step predictions) runs on a
 second session of the same graph with the batch fixed at 1, whose input and output are numpy
 buffers bound once (`window_one`, `predict_one`): about a third of the cost of a `run` call,
-the same numbers (tests/test_compensation_replay.py). The slave needs onnxruntime only (not
-the `onnx` package, which would cost another ~17 MiB): metadata and the content check work on
-the file's bytes.
+the same numbers (tests/test_compensation_replay.py); two candidates at once (the inversion's
+first run) on a third, the batch fixed at 2 (`window_two`, `predict_two`). The slave needs
+onnxruntime only (not the `onnx` package, which would cost another ~17 MiB): metadata and the
+content check work on the file's bytes.
 """
 
 from __future__ import annotations
@@ -111,6 +112,32 @@ def _session(data: bytes, fixed_dims: dict[str, int] | None = None) -> Any:
     return ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
 
 
+class _BoundBatch:
+    """A session of the graph with the batch fixed at `n`, its input (`x`, write the windows
+    into it) and output (`y`) numpy buffers bound once: `run()` fills `y`."""
+
+    def __init__(self, data: bytes, batch_dim: object, n: int, output_name: str) -> None:
+        import onnxruntime as ort
+
+        fixed = {batch_dim: n} if isinstance(batch_dim, str) else {}
+        self.session = _session(data, fixed)
+        self.x = np.zeros((n, WINDOW_N, len(FEATURES)), dtype=np.float32)
+        self.y = np.zeros(n, dtype=np.float32)
+        # the OrtValues share the arrays' memory (kept here so they outlive the binding)
+        self._bound = (
+            ort.OrtValue.ortvalue_from_numpy(self.x),
+            ort.OrtValue.ortvalue_from_numpy(self.y),
+        )
+        io = self.session.io_binding()
+        io.bind_ortvalue_input(INPUT_NAME, self._bound[0])
+        io.bind_ortvalue_output(output_name, self._bound[1])
+        try:  # the binding's own run: the public wrapper's WebGPU-capture checks cost ~3 µs
+            run = self.session._sess.run_with_iobinding
+            self.run = functools.partial(run, io._iobinding, ort.RunOptions())
+        except AttributeError:  # another onnxruntime's internals: its public call
+            self.run = functools.partial(self.session.run_with_iobinding, io)
+
+
 class OnnxModel:
     """A loaded, checked artefact: `predict(windows)` → predicted displacements (mm)."""
 
@@ -150,17 +177,25 @@ class OnnxModel:
             )
         domain = self.input_spec.get("domain") or {}
         self.domain = {k: (float(v[0]), float(v[1])) for k, v in domain.items()}
+        output = self.session.get_outputs()[0].name
         try:
-            self._bind_one(data, inputs[0].shape[0])
+            self._one = _BoundBatch(data, inputs[0].shape[0], 1, output)
+            self._two = _BoundBatch(data, inputs[0].shape[0], 2, output)
         except Exception as exc:  # onnxruntime raises its own exception types
             raise self._error(f"cannot run it one window at a time ({type(exc).__name__})") from exc
+        #: the bound inputs `predict_one` and `predict_two` read: write the windows into them
+        self.window_one = self._one.x
+        self.window_two = self._two.x
         # one inference proves the graph runs and returns one value per window
-        probe = self.predict(np.asarray([[REST_ROW] * WINDOW_N] * 2, dtype=np.float32))
+        probe_x = np.asarray([[REST_ROW] * WINDOW_N] * 2, dtype=np.float32)
+        probe_x[1, -1] = (1.0, 1.0, 1.0)
+        probe = self.predict(probe_x)
         if probe.shape != (2,) or not np.all(np.isfinite(probe)):
             raise self._error(f"graph output has shape {probe.shape} (or is not finite)")
-        self.window_one[0] = REST_ROW
-        if self.predict_one() != probe[0]:
-            raise self._error("its one-window session disagrees with the batched one")
+        self.window_one[0] = probe_x[0]
+        self.window_two[...] = probe_x
+        if self.predict_one() != probe[0] or self.predict_two() != (probe[0], probe[1]):
+            raise self._error("its one- or two-window session disagrees with the batched one")
 
     def _error(self, reason: str) -> ValueError:
         return ValueError(f"compensation model {self.path}: {reason}")
@@ -196,36 +231,21 @@ class OnnxModel:
                     f"input spec {key}={spec.get(key)!r}, the slave computes {want[key]!r}"
                 )
 
-    def _bind_one(self, data: bytes, batch_dim: object) -> None:
-        import onnxruntime as ort
-
-        fixed = {batch_dim: 1} if isinstance(batch_dim, str) else {}
-        self._session_one = _session(data, fixed)
-        #: the one-window input `predict_one` reads: write the window into it first
-        self.window_one = np.zeros((1, WINDOW_N, len(FEATURES)), dtype=np.float32)
-        self._y_one = np.zeros(1, dtype=np.float32)
-        # the OrtValues share the arrays' memory (kept here so they outlive the binding)
-        self._bound = (
-            ort.OrtValue.ortvalue_from_numpy(self.window_one),
-            ort.OrtValue.ortvalue_from_numpy(self._y_one),
-        )
-        io = self._session_one.io_binding()
-        io.bind_ortvalue_input(INPUT_NAME, self._bound[0])
-        io.bind_ortvalue_output(self.session.get_outputs()[0].name, self._bound[1])
-        try:  # the binding's own run: the public wrapper's WebGPU-capture checks cost ~3 µs
-            run = self._session_one._sess.run_with_iobinding
-            self._run_one = functools.partial(run, io._iobinding, ort.RunOptions())
-        except AttributeError:  # another onnxruntime's internals: its public call
-            self._run_one = functools.partial(self._session_one.run_with_iobinding, io)
-
     def predict(self, windows: np.ndarray) -> np.ndarray:
         out = self.session.run(None, {INPUT_NAME: np.ascontiguousarray(windows, np.float32)})[0]
         return np.asarray(out, dtype=float).reshape(-1)
 
     def predict_one(self) -> float:
         """The prediction (mm) for the window in `window_one`: `predict` of that one window."""
-        self._run_one()
-        return float(self._y_one[0])
+        self._one.run()
+        return float(self._one.y[0])
+
+    def predict_two(self) -> tuple[float, float]:
+        """The predictions (mm) for the two windows in `window_two`, in one run (≈ 2 µs more
+        than one window): `predict` of those windows."""
+        self._two.run()
+        y = self._two.y
+        return float(y[0]), float(y[1])
 
     def in_domain(self, u_mm: float, v_mm_s: float) -> bool:
         """Whether a step lies inside what the model was trained on (a learned model says
