@@ -45,6 +45,15 @@ def velocity_ratio(u_mm: np.ndarray | float, d_mm: np.ndarray | float) -> np.nda
     return np.clip(r, *RATIO_CLIP)
 
 
+def _velocity_ratio_one(u_mm: float, d_mm: float) -> float:
+    """`velocity_ratio` of one executed step, on floats (the slave's per-step path: numpy's
+    scalar calls cost more, and evict what the next step's model run needs)."""
+    if u_mm == 0:
+        return 1.0
+    r = u_mm / d_mm if abs(d_mm) > 1e-9 else RATIO_CLIP[1]
+    return min(max(r, RATIO_CLIP[0]), RATIO_CLIP[1])
+
+
 def step_rows(
     u_mm: np.ndarray, v_mm_s: np.ndarray, d_mm: np.ndarray, first: np.ndarray
 ) -> np.ndarray:
@@ -110,4 +119,4 @@ class FeatureWindow:
         """A step was executed: `u_mm` sent, the slave moved `d_mm`."""
         self._history = [*self._history[1:], (u_mm, v_mm_s, self._ratio)]
         self._flat = tuple(chain.from_iterable(self._history))
-        self._ratio = float(velocity_ratio(u_mm, d_mm))
+        self._ratio = _velocity_ratio_one(float(u_mm), float(d_mm))

@@ -31,6 +31,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 import os
 import re
 from pathlib import Path
@@ -54,6 +55,10 @@ INPUT_NAME = "x"
 OUTPUT_NAME = "y"
 DEFAULT_MODEL = Path(__file__).with_name("models") / "default.onnx"
 
+
+#: the inputs whose training range `in_domain` checks, and the margin beyond it (of the range)
+DOMAIN_INPUTS = ("displacement_mm", "master_v_mm_s")
+DOMAIN_MARGIN = 0.05
 
 MODEL_ID_RE = re.compile(r"^(gru|lstm)-[0-9a-f]{12}$")
 
@@ -177,6 +182,8 @@ class OnnxModel:
             )
         domain = self.input_spec.get("domain") or {}
         self.domain = {k: (float(v[0]), float(v[1])) for k, v in domain.items()}
+        #: per input `in_domain` checks: the domain widened by its margin (infinite if none)
+        self._within = tuple(self._widened(name) for name in DOMAIN_INPUTS)
         output = self.session.get_outputs()[0].name
         try:
             self._one = _BoundBatch(data, inputs[0].shape[0], 1, output)
@@ -247,14 +254,17 @@ class OnnxModel:
         y = self._two.y
         return float(y[0]), float(y[1])
 
+    def _widened(self, name: str) -> tuple[float, float]:
+        lo_hi = self.domain.get(name)
+        if lo_hi is None:
+            return -math.inf, math.inf
+        lo, hi = lo_hi
+        margin = DOMAIN_MARGIN * (hi - lo)
+        return lo - margin, hi + margin
+
     def in_domain(self, u_mm: float, v_mm_s: float) -> bool:
-        """Whether a step lies inside what the model was trained on (a learned model says
-        nothing outside it: the compensator passes such a step through unchanged)."""
-        for name, value in (("displacement_mm", u_mm), ("master_v_mm_s", v_mm_s)):
-            lo_hi = self.domain.get(name)
-            if lo_hi is not None:
-                lo, hi = lo_hi
-                margin = 0.05 * (hi - lo)
-                if not lo - margin <= value <= hi + margin:
-                    return False
-        return True
+        """Whether a step lies inside what the model was trained on, with a margin of
+        `DOMAIN_MARGIN` of each range (a learned model says nothing outside it: the
+        compensator passes such a step through unchanged)."""
+        (u_lo, u_hi), (v_lo, v_hi) = self._within
+        return u_lo <= u_mm <= u_hi and v_lo <= v_mm_s <= v_hi
