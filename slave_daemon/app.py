@@ -4,6 +4,7 @@ The only place that knows which backend implements which boundary."""
 from __future__ import annotations
 
 import asyncio
+import gc
 
 import structlog
 
@@ -121,6 +122,8 @@ class SlaveApp:
 
     async def run(self, ready_file: str | None = None) -> int:
         port = await self.start()
+        gc.collect()  # then what start-up left alive out of the collector's walks: a full
+        gc.freeze()  # collection later costs µs, not the ~70 ms of 55k objects, mid-step
         if ready_file:
             # loopback and tests learn the ephemeral port from this file (written atomically)
             import os

@@ -2,7 +2,8 @@
 the whole compensation per step (window + inversion; the combined compensator — a plant plus a
 learned residual — on one repeated step and over a recorded sequence of varied steps), and the
 slave's resident memory with the model loaded (measured in a fresh process that imports the
-slave daemon and builds it)."""
+slave daemon and builds it). Beside each row's percentiles: the share of calls the scheduler
+left alone and their p99 (on a machine shared with other jobs, the code's own tail)."""
 
 from __future__ import annotations
 
@@ -59,15 +60,48 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _time(fn, n: int) -> list[float]:
+#: a call the scheduler took the CPU from for longer than this (wall − thread CPU time, µs)
+#: is "disturbed": on a shared machine the undisturbed calls' p99 is the code's own
+DISTURBED_US = 20.0
+
+#: per call: wall time (µs) and the part of it this thread was not running (µs)
+Samples = tuple[list[float], list[float]]
+
+
+def _timed(fn) -> tuple[float, float]:
+    """One call: its wall time and the wall time it did not run (µs); the CPU clock is read
+    outside the wall interval, so its own cost is not timed."""
+    c0 = time.thread_time_ns()
+    t0 = time.perf_counter_ns()
+    fn()
+    t1 = time.perf_counter_ns()
+    c1 = time.thread_time_ns()
+    wall = t1 - t0
+    return wall / 1e3, max(wall - (c1 - c0), 0) / 1e3
+
+
+def _time(fn, n: int) -> Samples:
     for _ in range(min(200, n)):
         fn()
-    out = []
+    wall, stolen = [], []
     for _ in range(n):
-        t0 = time.perf_counter_ns()
-        fn()
-        out.append((time.perf_counter_ns() - t0) / 1e3)
-    return out
+        w, s = _timed(fn)
+        wall.append(w)
+        stolen.append(s)
+    return wall, stolen
+
+
+def _row(what: str, samples: Samples) -> dict[str, Any]:
+    """A table row: the calls' percentiles, and the share of calls the scheduler left alone
+    with their p99."""
+    wall, stolen = np.asarray(samples[0]), np.asarray(samples[1])
+    alone = wall[stolen <= DISTURBED_US]
+    return {
+        "what": what,
+        **percentiles(wall),
+        "undisturbed_%": 100.0 * alone.size / max(wall.size, 1),
+        "undisturbed_p99": float(np.percentile(alone, 99)) if alone.size else math.nan,
+    }
 
 
 def run(args: argparse.Namespace) -> BenchResult:
@@ -93,23 +127,17 @@ def run(args: argparse.Namespace) -> BenchResult:
     x = win.window(4.0, 10.0)
     model.window_one[...] = x
     rows = [
-        {
-            "what": "onnxruntime run, 1 window",
-            **percentiles(_time(lambda: model.predict(x), args.n)),
-        },
-        {
-            "what": "onnxruntime one-window session (bound buffers: the per-step path)",
-            **percentiles(_time(model.predict_one, args.n)),
-        },
+        _row("onnxruntime run, 1 window", _time(lambda: model.predict(x), args.n)),
+        _row(
+            "onnxruntime one-window session (bound buffers: the per-step path)",
+            _time(model.predict_one, args.n),
+        ),
     ]
     ctx = StepContext(Axis.TRANSLATION, 4.0, 60.0, 10.0, 56.0, 56.0)
     for kind in ("paper", "inverse"):
         comp = build_compensator(CompensationConfig(kind=kind, model_file=path, feedback=True))
         rows.append(
-            {
-                "what": f"compensate() {kind}+feedback",
-                **percentiles(_time(lambda c=comp: c.compensate(ctx), args.n)),
-            }
+            _row(f"compensate() {kind}+feedback", _time(lambda c=comp: c.compensate(ctx), args.n))
         )
     combined, combined_what = _combined(args.combined, path)
     watched = WatchedCompensator(combined)
@@ -122,28 +150,29 @@ def run(args: argparse.Namespace) -> BenchResult:
         max_correction_mm=1.0,
     )
     rows += [
-        {
-            "what": f"plant + learned residual, 1 prediction ({combined_what})",
-            **percentiles(_time(lambda: combined.predictor.predict_one(ctx, 4.0), args.n)),
-        },
-        {
-            "what": "compensate() plant + learned residual, inverse+feedback",
-            **percentiles(_time(lambda: combined.compensate(ctx), args.n)),
-        },
-        {
-            "what": "compensate() its plant alone (kind model), inverse+feedback",
-            **percentiles(_time(lambda: plant_only.compensate(ctx), args.n)),
-        },
-        {
-            "what": "the combined step through the slave's compensation watch (its prediction of "
+        _row(
+            f"plant + learned residual, 1 prediction ({combined_what})",
+            _time(lambda: combined.predictor.predict_one(ctx, 4.0), args.n),
+        ),
+        _row(
+            "compensate() plant + learned residual, inverse+feedback (one step repeated, as "
+            "in a steady stroke)",
+            _time(lambda: combined.compensate(ctx), args.n),
+        ),
+        _row(
+            "compensate() its plant alone (kind model), inverse+feedback",
+            _time(lambda: plant_only.compensate(ctx), args.n),
+        ),
+        _row(
+            "the combined step through the slave's compensation watch (its prediction of "
             "the sent step)",
-            **percentiles(_time(lambda: watched.compensate(ctx), args.n)),
-        },
-        {
-            "what": f"compensate() plant + learned residual, {SEQUENCE_N} varied steps "
+            _time(lambda: watched.compensate(ctx), args.n),
+        ),
+        _row(
+            f"compensate() plant + learned residual, {SEQUENCE_N} varied steps "
             "(bracketing included)",
-            **percentiles(_sequence(combined, spec, args.n)),
-        },
+            _sequence(combined, spec, args.n),
+        ),
     ]
     for r in rows:
         r.update({k: round(v, 2) for k, v in r.items() if isinstance(v, float)})
@@ -157,8 +186,8 @@ def run(args: argparse.Namespace) -> BenchResult:
             check=True,
         )
         rss[kind] = json.loads(proc.stdout.strip().splitlines()[-1])
-    p99 = float(rows[0]["p99"])  # type: ignore[arg-type]
-    combined_p99 = float(rows[5]["p99"])  # type: ignore[arg-type]
+    p99 = float(rows[0]["p99"])
+    combined_p99 = float(rows[5]["p99"])
     load = [round(a, 2) for a in (*load_before, *os.getloadavg())]
     figures = {
         "model_id": model.model_id,
@@ -172,6 +201,8 @@ def run(args: argparse.Namespace) -> BenchResult:
         "compensate_plant_p99_us": rows[6]["p99"],
         "compensate_combined_watched_p99_us": rows[7]["p99"],
         "compensate_combined_sequence_p99_us": rows[8]["p99"],
+        "compensate_combined_undisturbed_p99_us": rows[5]["undisturbed_p99"],
+        "compensate_combined_sequence_undisturbed_p99_us": rows[8]["undisturbed_p99"],
         "target_p99_us": TARGET_P99_US,
         "meets_target": bool(p99 <= TARGET_P99_US),
         "load_average_before_after": load,
@@ -184,7 +215,9 @@ def run(args: argparse.Namespace) -> BenchResult:
         f"model {model.model_id}; times in µs; target p99 ≤ {TARGET_P99_US:.0f} µs "
         f"({'met' if figures['meets_target'] else 'NOT met'})",
         f"load average (1, 5, 15 min) before {load[:3]}, after {load[3:]} on "
-        f"{os.cpu_count()} CPUs: p99 on a shared machine is an upper bound",
+        f"{os.cpu_count()} CPUs: p99 on a shared machine is an upper bound; undisturbed: the "
+        f"calls the scheduler took the CPU from for at most {DISTURBED_US:.0f} µs (wall − "
+        "thread CPU time), the code's own p99",
         f"slave RSS: bare python {figures['rss_python_mib']} MiB, slave without a model "
         f"{figures['rss_slave_no_model_mib']} MiB, with the model loaded "
         f"{figures['rss_slave_with_model_mib']} MiB (torch loaded: {figures['torch_in_slave']})",
@@ -194,7 +227,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         .with_target("inference p99", p99, TARGET_P99_US, unit=" µs")
         .with_target(
             "plant + learned residual, one prediction p99",
-            float(rows[4]["p99"]),  # type: ignore[arg-type]
+            float(rows[4]["p99"]),
             TARGET_P99_US,
             unit=" µs",
         )
@@ -204,7 +237,7 @@ def run(args: argparse.Namespace) -> BenchResult:
     )
 
 
-def _sequence(comp: Any, spec: Any, n: int) -> list[float]:
+def _sequence(comp: Any, spec: Any, n: int) -> Samples:
     """Per-step compensate() times over a recorded sequence of varied steps (0.02–10 mm,
     1–30 mm/s, both ways, pauses): the contexts of one closed loop on the plant `spec`,
     replayed (each step observed as recorded) until `n` steps are timed."""
@@ -228,15 +261,16 @@ def _sequence(comp: Any, spec: Any, n: int) -> list[float]:
         steps.append((ctx, sent, d))
         master += cmd
         drive += sent
-    out: list[float] = []
-    while len(out) < n:
+    wall: list[float] = []
+    stolen: list[float] = []
+    while len(wall) < n:
         comp.reset()
         for ctx, sent, d in steps:
-            t0 = time.perf_counter_ns()
-            comp.compensate(ctx)
-            out.append((time.perf_counter_ns() - t0) / 1e3)
+            w, s = _timed(lambda c=ctx: comp.compensate(c))
+            wall.append(w)
+            stolen.append(s)
             comp.observe(ctx, sent, d)
-    return out[:n]
+    return wall[:n], stolen[:n]
 
 
 def _combined(artefact: str | None, shipped: str) -> tuple[Any, str]:
