@@ -10,15 +10,15 @@ context, then the recorded sent step and measured displacement observed — thro
   simulated world (the noise-free world simulator): against the sent steps saved in
   `data/compensation_replay.json`, recorded with the code as it was before the fast paths
   (the plant's prediction is float64 numpy, the same on any machine to far below 1e-9 mm);
-* all three and the combined compensator (the reference plant plus the shipped model as its
-  learned residual): against the same compensator predicting through its batched path only
-  (1-element arrays; onnxruntime's dynamic-batch session), what every prediction was before.
+* all three, the combined compensator (the reference plant plus the shipped model as its
+  learned residual, also against its saved steps) and the shipped model alone (kind
+  `inverse`, on the combined's steps): against the same compensator predicting through its
+  batched path only (1-element arrays; onnxruntime's dynamic-batch session, the secant).
 
-The combined compensator inverts the plant exactly and its learned share by chords (fewer
-runs of the model, `PredictiveCompensator._solve_learned`); the secant stops anywhere within
-`tol_mm` (1e-4 mm) of the wanted displacement, and so does the new solver, so the two send
-steps apart by up to ~2e-4 mm: bounded here by a tenth of the drive's 0.006 mm step (what the
-drive could not even execute), both against the saved steps and the batched path.
+With a learned model the inversion takes fewer of its runs (the plant inverted exactly, the
+learned share by chords: `PredictiveCompensator._solve_learned`). The secant stops anywhere
+within `tol_mm` (1e-4 mm) of the wanted displacement and so does the new solver, so the two
+send steps up to ~2e-4 mm apart: bounded here by a tenth of the drive's 0.006 mm step.
 
 Regenerate the saved file (only after a deliberate change of behaviour) with
 `python tests/test_compensation_replay.py`.
@@ -93,8 +93,11 @@ PLANTS = {"all-effects": ALL_EFFECTS, "world": WORLD}
 
 
 def compensator(case: str) -> PredictiveCompensator:
+    predictor: Predictor
     if case == "combined":
         predictor = PhysicsPredictor(default_plant(), residual=OnnxPredictor(DEFAULT_MODEL))
+    elif case == "learned":  # the shipped model alone (kind inverse), on the combined's steps
+        predictor = OnnxPredictor(DEFAULT_MODEL)
     else:
         predictor = PhysicsPredictor(PLANTS[case])
     return PredictiveCompensator(predictor, rule="inverse", feedback=True, max_correction_mm=1.0)
@@ -194,7 +197,7 @@ def saved() -> dict[str, list[list[float]]]:
 
 
 def tolerance(case: str) -> float:
-    return DRIVE_STEP_TENTH_MM if case == "combined" else TOL_MM
+    return DRIVE_STEP_TENTH_MM if case in ("combined", "learned") else TOL_MM
 
 
 @pytest.mark.timeout(60)
@@ -210,16 +213,16 @@ def test_the_inversion_sends_what_it_sent_before(saved, case: str) -> None:
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("case", [*sorted(PLANTS), "combined"])
+@pytest.mark.parametrize("case", [*sorted(PLANTS), "combined", "learned"])
 def test_the_fast_path_sends_what_the_batched_path_sends(saved, case: str) -> None:
-    rows = saved[case]
+    rows = saved["combined" if case == "learned" else case]
     fast, _ = replay(compensator(case), rows)
     ref = compensator(case)
     ref.predictor = BatchedPath(ref.predictor)
     batched, bracketed = replay(ref, rows)
     assert np.max(np.abs(fast - batched)) <= tolerance(case)
     assert np.count_nonzero(fast != np.array([r[0] for r in rows])) > STEPS_N // 2
-    if case != "combined":
+    if case not in ("combined", "learned"):
         assert bracketed >= 5
 
 

@@ -214,7 +214,8 @@ def learned_predictor(path: str | Path) -> Predictor:
 
 class PredictiveCompensator(Compensator):
     """`rule` is "paper" (one correction by the prediction's shortfall) or "inverse" (solve
-    prediction(u) = desired by secant iterations, starting from the paper's step)."""
+    prediction(u) = desired: secant iterations starting from the paper's step; with a learned
+    model, chords of its share around the plant's exact inversion, `_solve_learned`)."""
 
     def __init__(
         self,
@@ -348,7 +349,7 @@ class PredictiveCompensator(Compensator):
                 else:
                     c, l_u = c_b, l_b
                 if (c + l_u < desired) == (u > hi):  # the bound gives less than needed
-                    self._last_solved = (desired, edge, l_u, slope_l, slope_c)
+                    self._keep_solved(desired, edge, l_u, slope_l, slope_c)
                     return u, edge, c + l_u, True
                 u = edge
                 if u == u_b:
@@ -358,8 +359,14 @@ class PredictiveCompensator(Compensator):
                 converged = abs(best_p - desired) < tol
             u_a, l_a, u_b, c_b, l_b = u_b, l_b, u, c, l_u
             slope_l = (l_b - l_a) / (u_b - u_a)
-        self._last_solved = (desired, best_u, best_l, min(max(slope_l, -0.5), 0.5), slope_c)
+        self._keep_solved(desired, best_u, best_l, slope_l, slope_c)
         return best_u, best_u, best_p, converged
+
+    def _keep_solved(
+        self, desired: float, u: float, learned: float, slope_l: float, slope_c: float
+    ) -> None:
+        """The next step's first guess (its learned share's slope bounded: a guess only)."""
+        self._last_solved = (desired, u, learned, min(max(slope_l, -0.5), 0.5), slope_c)
 
     def _invert_cheap(
         self, ctx: StepContext, target: float, k: float, u: float, c: float, slope: float
