@@ -230,10 +230,11 @@ def test_the_fast_path_sends_what_the_batched_path_sends(saved, case: str) -> No
 @pytest.mark.parametrize("case", [*sorted(PLANTS), "combined"])
 def test_the_watch_records_the_prediction_of_the_step_sent(saved, case: str) -> None:
     """The compensation watch takes the solver's own prediction of the sent step when it has
-    one: the same number as predicting that step afresh, one inference a step fewer."""
+    one: the same number as predicting that step afresh, one inference a step fewer. With a
+    learned share a step held at the bound has it too (predicted there by the solver)."""
     comp = compensator(case)
     watched = WatchedCompensator(comp)
-    kept = 0
+    kept = moves = 0
     for cmd, target, v, pos, drive, was_sent, d, new_session in saved[case]:
         if new_session:
             watched.reset()
@@ -244,8 +245,11 @@ def test_the_watch_records_the_prediction_of_the_step_sent(saved, case: str) -> 
             fresh = comp.predictor.predict_one(ctx, sent)
             assert watched._pending[0] == pytest.approx(fresh, abs=1e-12)
             kept += comp.prediction_of(ctx, sent) is not None
+            moves += 1
         watched.observe(ctx, was_sent, d)
     assert kept > STEPS_N // 3  # the rest were held at the bound, or were pauses
+    if case == "combined":  # the rest (23): a solution that would reverse the command
+        assert kept >= 0.9 * moves
 
 
 @pytest.mark.timeout(60)
