@@ -189,7 +189,9 @@ class OnnxModel:
             self._one = _BoundBatch(data, inputs[0].shape[0], 1, output)
             self._two = _BoundBatch(data, inputs[0].shape[0], 2, output)
         except Exception as exc:  # onnxruntime raises its own exception types
-            raise self._error(f"cannot run it one window at a time ({type(exc).__name__})") from exc
+            raise self._error(
+                f"cannot run it one or two windows at a time ({type(exc).__name__})"
+            ) from exc
         #: the bound inputs `predict_one` and `predict_two` read: write the windows into them
         self.window_one = self._one.x
         self.window_two = self._two.x
