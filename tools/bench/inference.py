@@ -149,6 +149,8 @@ def run(args: argparse.Namespace) -> BenchResult:
         feedback=True,
         max_correction_mm=1.0,
     )
+    runs_repeated = _runs_per_call(combined, ctx)
+    sequence, runs_varied = _sequence(combined, spec, args.n)
     rows += [
         _row(
             f"plant + learned residual, 1 prediction ({combined_what})",
@@ -171,7 +173,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         _row(
             f"compensate() plant + learned residual, {SEQUENCE_N} varied steps "
             "(bracketing included)",
-            _sequence(combined, spec, args.n),
+            sequence,
         ),
     ]
     for r in rows:
@@ -203,6 +205,8 @@ def run(args: argparse.Namespace) -> BenchResult:
         "compensate_combined_sequence_p99_us": rows[8]["p99"],
         "compensate_combined_undisturbed_p99_us": rows[5]["undisturbed_p99"],
         "compensate_combined_sequence_undisturbed_p99_us": rows[8]["undisturbed_p99"],
+        "combined_model_runs_per_step": round(runs_repeated, 2),
+        "combined_model_runs_per_varied_step": round(runs_varied, 2),
         "target_p99_us": TARGET_P99_US,
         "meets_target": bool(p99 <= TARGET_P99_US),
         "load_average_before_after": load,
@@ -218,6 +222,9 @@ def run(args: argparse.Namespace) -> BenchResult:
         f"{os.cpu_count()} CPUs: p99 on a shared machine is an upper bound; undisturbed: the "
         f"calls the scheduler took the CPU from for at most {DISTURBED_US:.0f} µs (wall − "
         "thread CPU time), the code's own p99",
+        f"the combined compensator's learned-model runs per compensate(): the repeated step "
+        f"{figures['combined_model_runs_per_step']}, the varied steps "
+        f"{figures['combined_model_runs_per_varied_step']} a move",
         f"slave RSS: bare python {figures['rss_python_mib']} MiB, slave without a model "
         f"{figures['rss_slave_no_model_mib']} MiB, with the model loaded "
         f"{figures['rss_slave_with_model_mib']} MiB (torch loaded: {figures['torch_in_slave']})",
@@ -237,10 +244,46 @@ def run(args: argparse.Namespace) -> BenchResult:
     )
 
 
-def _sequence(comp: Any, spec: Any, n: int) -> Samples:
+class _Runs:
+    """Counts the runs of a compensator's learned model (one or two windows each) while on."""
+
+    def __init__(self, comp: Any) -> None:
+        self.n = 0
+        model = getattr(comp.predictor, "model", None)
+        for name in ("predict_one", "predict_two"):
+            if model is not None:
+                run = getattr(model, name)
+                setattr(model, name, self._counted(run))
+        self._model = model
+
+    def _counted(self, run: Any) -> Any:
+        def counted() -> Any:
+            self.n += 1
+            return run()
+
+        return counted
+
+    def off(self) -> None:
+        if self._model is not None:
+            for name in ("predict_one", "predict_two"):
+                delattr(self._model, name)  # the class's own methods again
+
+
+def _runs_per_call(comp: Any, ctx: Any, n: int = 10) -> float:
+    """The learned model's runs per compensate() of `ctx` repeated (after a first call)."""
+    comp.compensate(ctx)
+    runs = _Runs(comp)
+    for _ in range(n):
+        comp.compensate(ctx)
+    runs.off()
+    return runs.n / n
+
+
+def _sequence(comp: Any, spec: Any, n: int) -> tuple[Samples, float]:
     """Per-step compensate() times over a recorded sequence of varied steps (0.02–10 mm,
     1–30 mm/s, both ways, pauses): the contexts of one closed loop on the plant `spec`,
-    replayed (each step observed as recorded) until `n` steps are timed."""
+    replayed (each step observed as recorded) until `n` steps are timed; and the learned
+    model's runs per moving step while it was recorded."""
     from protocol.messages import Axis
     from slave_daemon.compensation import StepContext
 
@@ -249,6 +292,7 @@ def _sequence(comp: Any, spec: Any, n: int) -> Samples:
     sim.reset(60.0)
     master = drive = 60.0
     steps = []
+    runs = _Runs(comp)
     for i in range(SEQUENCE_N):
         sign = 1.0 if (i // 25) % 2 == 0 else -1.0
         size = float(rng.choice([rng.uniform(0.02, 0.5), rng.uniform(1, 5), rng.uniform(1, 10)]))
@@ -261,6 +305,8 @@ def _sequence(comp: Any, spec: Any, n: int) -> Samples:
         steps.append((ctx, sent, d))
         master += cmd
         drive += sent
+    runs.off()
+    moves_n = sum(1 for ctx, _, _ in steps if ctx.cmd_delta_mu)
     wall: list[float] = []
     stolen: list[float] = []
     while len(wall) < n:
@@ -270,7 +316,7 @@ def _sequence(comp: Any, spec: Any, n: int) -> Samples:
             wall.append(w)
             stolen.append(s)
             comp.observe(ctx, sent, d)
-    return wall[:n], stolen[:n]
+    return (wall[:n], stolen[:n]), runs.n / max(moves_n, 1)
 
 
 def _combined(artefact: str | None, shipped: str) -> tuple[Any, str]:
