@@ -30,6 +30,8 @@ RATIO_CLIP = (0.0, 4.0)
 REST_ROW = (0.0, 0.0, 1.0)
 #: one window as the graph reads it: WINDOW_N rows of the features, float32, native order
 _WINDOW_F32 = struct.Struct(f"={WINDOW_N * len(FEATURES)}f")
+#: two such windows, one after the other (a batch of two candidates)
+_WINDOWS2_F32 = struct.Struct(f"={2 * WINDOW_N * len(FEATURES)}f")
 
 
 def velocity_ratio(u_mm: np.ndarray | float, d_mm: np.ndarray | float) -> np.ndarray:
@@ -41,6 +43,15 @@ def velocity_ratio(u_mm: np.ndarray | float, d_mm: np.ndarray | float) -> np.nda
         r = np.where(np.abs(d) > 1e-9, u / np.where(d == 0, 1.0, d), RATIO_CLIP[1])
     r = np.where(u == 0, 1.0, r)
     return np.clip(r, *RATIO_CLIP)
+
+
+def _velocity_ratio_one(u_mm: float, d_mm: float) -> float:
+    """`velocity_ratio` of one executed step, on floats (the slave's per-step path: numpy's
+    scalar calls cost more, and evict what the next step's model run needs)."""
+    if u_mm == 0:
+        return 1.0
+    r = u_mm / d_mm if abs(d_mm) > 1e-9 else RATIO_CLIP[1]
+    return min(max(r, RATIO_CLIP[0]), RATIO_CLIP[1])
 
 
 def step_rows(
@@ -90,6 +101,13 @@ class FeatureWindow:
         (the per-step path: packed as numpy would cast it, without a numpy call)."""
         _WINDOW_F32.pack_into(out, 0, *self._flat, u_mm, v_mm_s, self._ratio)
 
+    def fill_two(self, out: memoryview, u_a_mm: float, u_b_mm: float, v_mm_s: float) -> None:
+        """`fill` of two candidates into a bound (2, WINDOW_N, 3) input: `windows([a, b], v)`."""
+        r = self._ratio
+        _WINDOWS2_F32.pack_into(
+            out, 0, *self._flat, u_a_mm, v_mm_s, r, *self._flat, u_b_mm, v_mm_s, r
+        )
+
     def windows(self, u_mm: np.ndarray, v_mm_s: float) -> np.ndarray:
         """(k, WINDOW_N, 3): the same history with k candidate steps (one batched inference)."""
         base = self.window(0.0, v_mm_s)
@@ -101,4 +119,4 @@ class FeatureWindow:
         """A step was executed: `u_mm` sent, the slave moved `d_mm`."""
         self._history = [*self._history[1:], (u_mm, v_mm_s, self._ratio)]
         self._flat = tuple(chain.from_iterable(self._history))
-        self._ratio = float(velocity_ratio(u_mm, d_mm))
+        self._ratio = _velocity_ratio_one(float(u_mm), float(d_mm))
