@@ -27,6 +27,7 @@ WORLD: dict[str, dict[str, Any]] = {
     "direction_lead": {"kind": "direction_lead", "forward_ratio": -0.02, "backward_ratio": 0.015},
     "warmup_drift": {"kind": "warmup_drift", "ratio": -0.03, "length_m": 0.2},
     "accel_slip": {"kind": "accel_slip", "knee_mm_s2": 10.0, "loss_mm_per_mm_s2": 0.001},
+    "cross_axis_loss": {"kind": "cross_axis_loss", "loss_mm": 0.05},  # tests/test_cross_axis.py
     "missed_steps": {"kind": "missed_steps", "probability": 0.05, "loss_mm": 0.024},
     "dahl_hysteresis": {"kind": "dahl_hysteresis", "width_mm": 0.08, "length_mm": 0.5},
 }
@@ -165,7 +166,7 @@ def test_the_world_oracle_reaches_the_floor_with_library_effects(kind: str) -> N
     assert got["end_max_mm"] <= max(1.3 * fl["end_max_mm"], fl["end_max_mm"] + 0.006)
     library_only = p.model_copy(update={"world": []})
     lib = maxima(simulate_session(p, oracle(library_only, max_correction_mm=2.0), st, 2))
-    if kind != "missed_steps":
+    if kind not in ("missed_steps", "cross_axis_loss"):  # random; acts with the other axis
         assert lib["step_max_mm"] > 1.5 * fl["step_max_mm"]
 
 

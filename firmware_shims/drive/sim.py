@@ -14,6 +14,7 @@ from firmware_shims.daemon.clock import Clock
 from firmware_shims.drive import Drive, DriveFault, DriveStats, FaultReason, MoveResult
 from firmware_shims.world.plant import PlantSpec
 from firmware_shims.world.plant.sensing import FeedbackSees, MotorSide
+from firmware_shims.world.reality import Motions
 from protocol.messages import Axis
 
 if TYPE_CHECKING:
@@ -49,7 +50,10 @@ class SimDrive(Drive):
         accel_mu_s2: float = ACCEL_MU_S2,
         stroke_mu: tuple[float, float] = (-math.inf, math.inf),
         feedback_sees: FeedbackSees = "carriage",
+        motions: Motions | None = None,
     ) -> None:
+        """`motions`: the world this drive's axis shares with the robot's other axis (its
+        own, alone, without one)."""
         self.axis = axis
         self.stats = DriveStats()
         self.clock = clock
@@ -57,6 +61,8 @@ class SimDrive(Drive):
         self.stroke_mu = stroke_mu
         self.sim = plant.simulator(seed)
         self.sim.reset(start_mu)
+        self.motions = motions or Motions()
+        self.motions.attach(self.sim, axis)
         self.motor = MotorSide(plant, seed, feedback_sees)
         self.lost_mu = 0.0  # the mechanism's lost motion: carriage − what the feedback reads
         self._stop = asyncio.Event()
@@ -92,6 +98,7 @@ class SimDrive(Drive):
         duration = move_time_s(u, speed_mu_s, self.accel_mu_s2)
         self._stop.clear()
         t0 = self.clock.now()
+        self.motions.begin(self.axis, t0, t0 + duration)
         stopped = False
         if duration > 0:
             try:  # asyncio.timeout: wait_for may swallow a cancellation on Python 3.11
@@ -101,6 +108,7 @@ class SimDrive(Drive):
             except TimeoutError:
                 pass
         elapsed = self.clock.now() - t0
+        self.motions.end(self.axis, t0 + elapsed)
         v = speed_mu_s * math.copysign(1.0, u) if u else 0.0
         d = self.sim.step(u, v)
         lost = self.motor.step(u, v, d)
@@ -138,6 +146,7 @@ def build_sim_drives(config: SimDriveConfig, clock: Clock) -> dict[Axis, Drive]:
     """The "sim" backend: both axes in-process, no bus; each follows its axis of the plant
     file (the rotation ideal unless the file has a rotation section)."""
     plant = config.plant()
+    motions = Motions()
     return {
         Axis.TRANSLATION: SimDrive(
             Axis.TRANSLATION,
@@ -148,6 +157,7 @@ def build_sim_drives(config: SimDriveConfig, clock: Clock) -> dict[Axis, Drive]:
             accel_mu_s2=config.accel_mm_s2,
             stroke_mu=config.stroke_mm,
             feedback_sees=config.feedback_sees,
+            motions=motions,
         ),
         Axis.ROTATION: SimDrive(
             Axis.ROTATION,
@@ -156,5 +166,6 @@ def build_sim_drives(config: SimDriveConfig, clock: Clock) -> dict[Axis, Drive]:
             seed=config.seed + 1,
             accel_mu_s2=ROTATION_ACCEL_DEG_S2,
             feedback_sees=config.feedback_sees,
+            motions=motions,
         ),
     }

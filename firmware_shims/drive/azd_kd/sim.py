@@ -46,6 +46,7 @@ from firmware_shims.serial_line.rtu import RtuReceiver, silences_s
 from firmware_shims.serial_line.sim_pty import PtyPair, RelayPty, link_end, make_pty_pair
 from firmware_shims.world.plant import PlantSpec, baseline_plant
 from firmware_shims.world.plant.sensing import FeedbackSees, MotorSide
+from firmware_shims.world.reality import Motions
 from protocol.messages import Axis
 
 log = structlog.get_logger("azd_kd.sim")
@@ -128,12 +129,15 @@ class _Move:
 class SimAzdKd:
     """The driver behind one device id."""
 
-    def __init__(self, axis: SimAxis, clock: Clock) -> None:
+    def __init__(self, axis: SimAxis, clock: Clock, motions: Motions | None = None) -> None:
+        """`motions`: the world this driver's axis shares with the others on the bus."""
         self.axis = axis
         self.clock = clock
         self.k = axis.units.steps_per_mu
         self.plant = axis.plant.simulator(axis.seed)
         self.plant.reset(axis.start_mu)
+        self.motions = motions or Motions()
+        self.motions.attach(self.plant, axis.device_id)
         self.carriage_mu = axis.start_mu
         self.motor = MotorSide(axis.plant, axis.seed, axis.feedback_sees)
         self.lost_mu = 0.0  # the mechanism's lost motion: carriage − what the motor's sensor reads
@@ -209,6 +213,7 @@ class SimAzdKd:
     def _halt(self, alarm: int = 0) -> None:
         """Stop where the carriage is; the command follows it (as after STOP or an alarm)."""
         self.move = None
+        self.motions.end(self.axis.device_id, self.clock.now())
         self.command_steps = self.feedback_steps
         self._at_rest()
         if alarm:
@@ -335,6 +340,7 @@ class SimAzdKd:
         profile = Trapezoid(u_mu, v_mu_s / slow, rate / self.k / slow, stop_rate / self.k / slow)
         self.moves_n += 1
         v_signed = math.copysign(v_mu_s, u_mu) if u_mu else 0.0
+        self.motions.begin(self.axis.device_id, now, now + profile.duration)
         travel = self.plant.step(u_mu, v_signed)
         lost = self.motor.step(u_mu, v_signed, travel)
         alarm_at: float | None = None
@@ -569,7 +575,8 @@ class SimAzdKdServer:
     ) -> None:
         self.clock = clock
         self.transmit = transmit  # the emulated line's way in, if the answers skip the port
-        self.drivers = {a.device_id: SimAzdKd(a, clock) for a in axes}
+        motions = Motions()  # the drivers of one bus drive one robot
+        self.drivers = {a.device_id: SimAzdKd(a, clock, motions) for a in axes}
         self.port = port
         self.baudrate = baudrate
         self.parity = parity

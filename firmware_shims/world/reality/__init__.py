@@ -11,11 +11,16 @@ parameters, its place in the order, its simulation) but without fit hints: nothi
 Per step, in `KINDS` order (machine units: mm, mm/s, s; `u` the step the drive executes, `v`
 its signed speed, `T = |u|/|v|` its duration): the timing stage, the per-step stage, the
 random stage, then the library's effects on the result, then the output stage.
+
+One kind reads the other axis: `Motions` is the world both simulated axes of a robot share
+(when each axis's drive train moves, in the clock's seconds); each drive records its moves in
+it and attaches its simulator to it (`Motions.attach`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Union
@@ -39,12 +44,14 @@ class WorldStage(IntEnum):
 @dataclass(frozen=True)
 class WorldStep:
     """What a per-step world effect reads: the signed speed, the step's duration (s), the
-    session's travel before it (mm) and the previous step's speed (mm/s, 0 from rest)."""
+    session's travel before it (mm), the previous step's speed (mm/s, 0 from rest) and whether
+    the other axis is moving as the step starts (`Motions`)."""
 
     v_mm_s: np.ndarray
     t_s: np.ndarray
     travel_mm: float
     v_prev_mm_s: float
+    other_moving: bool = False
 
 
 class WorldEffect(PhysicalEffect):
@@ -122,6 +129,23 @@ class AccelSlip(WorldEffect):
         return u_mm - np.sign(u_mm) * np.minimum(excess, np.abs(u_mm))
 
 
+class CrossAxisLoss(WorldEffect):
+    """Friction from the other axis: a step that starts while the other axis is moving loses
+    `loss_mm` (at most |u|): the catheter's twist held back in the introducer while it
+    advances. A combined step starts the translation first, then the rotation (the executor's
+    order), so it is the rotation's: its section's `world`, `loss_deg`."""
+
+    kind: Literal["cross_axis_loss"] = "cross_axis_loss"
+    loss_mm: float = Field(ge=0.0, le=5.0)
+    stage: ClassVar[WorldStage] = WorldStage.STEP
+    rank: ClassVar[int] = 3
+
+    def apply(self, u_mm: np.ndarray, st: WorldStep) -> np.ndarray:
+        if not st.other_moving:
+            return u_mm
+        return u_mm - np.sign(u_mm) * np.minimum(self.loss_mm, np.abs(u_mm))
+
+
 class MissedSteps(WorldEffect):
     """With probability `probability` a step loses `loss_mm` (the motor slipped a few steps;
     random, so part of the noise an oracle cannot know)."""
@@ -162,6 +186,7 @@ _CLASSES: tuple[type[WorldEffect], ...] = (
     DirectionLead,
     WarmupDrift,
     AccelSlip,
+    CrossAxisLoss,
     MissedSteps,
     DahlHysteresis,
 )
@@ -199,6 +224,37 @@ def noise_only(section: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [w for w in section if w.get("kind") in RANDOM_KINDS]
 
 
+class Motions:
+    """The world one robot's simulated axes share: each axis's latest move (its drive's key:
+    the axis, or the AZD-KD's device id) as a span of the clock's seconds, so that one axis's
+    physics can read whether another is moving."""
+
+    def __init__(self) -> None:
+        self._spans: dict[Hashable, tuple[float, float]] = {}
+
+    def begin(self, key: Hashable, t0_s: float, t1_s: float) -> None:
+        """Axis `key` starts a move at `t0_s`, planned to end at `t1_s`."""
+        self._spans[key] = (t0_s, t1_s)
+
+    def end(self, key: Hashable, t_s: float) -> None:
+        """Axis `key` is at rest from `t_s` (its move completed or stopped)."""
+        t0, t1 = self._spans.get(key, (t_s, t_s))
+        self._spans[key] = (t0, min(t1, max(t0, t_s)))
+
+    def other_moving(self, key: Hashable) -> bool:
+        """Whether another axis is moving as `key`'s latest move starts."""
+        if key not in self._spans:
+            return False
+        t = self._spans[key][0]
+        return any(t0 <= t < t1 for k, (t0, t1) in self._spans.items() if k != key)
+
+    def attach(self, sim: object, key: Hashable) -> None:
+        """A drive's simulator reads this world as axis `key` (a library simulator, with no
+        world-only physics, has nothing to read)."""
+        if isinstance(sim, WorldSimulator):
+            sim.other_moving = lambda: self.other_moving(key)
+
+
 class WorldSimulator:
     """`PlantSimulator`'s interface (`reset`, `anchor`, `step`, `preview`, `position_mm`,
     `command_mm`, `travel_mm`) with the world-only physics around the library's."""
@@ -218,6 +274,8 @@ class WorldSimulator:
         self._missed: MissedSteps | None = slot(WorldStage.RANDOM)
         self._dahl: DahlHysteresis | None = slot(WorldStage.OUTPUT)
         self.travel_mm = 0.0
+        #: whether the other axis is moving as this step starts (a drive attaches `Motions`)
+        self.other_moving: Callable[[], bool] = lambda: False
         self.reset(0.0)
 
     def reset(self, start_mm: float) -> None:
@@ -245,7 +303,7 @@ class WorldSimulator:
             late = self._limit.late_mm(u, t)
             u = u - late
         u = u + self._late
-        st = WorldStep(v, t, self.travel_mm, self._v_prev)
+        st = WorldStep(v, t, self.travel_mm, self._v_prev, self.other_moving())
         for e in self._steps:
             u = e.apply(u, st)
         return u, late
