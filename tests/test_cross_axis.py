@@ -114,3 +114,38 @@ def test_both_simulated_drives_lose_the_same_on_combined_steps(tmp_path: Path) -
     expect = [d - (loss if c else 0.0) * (1 if d > 0 else -1) for c, d, _ in steps]
     assert sim == pytest.approx(expect, abs=1e-9)
     assert azd == pytest.approx(expect, abs=ROTATION_STEP_DEG / 2)
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("loss_deg", [0.4, None])
+def test_the_calibrations_check_finds_the_effect_and_its_size(
+    tmp_path: Path, loss_deg: float | None
+) -> None:
+    """Stage 7 of `rcs calibrate --axis rotation` in loopback (`_with_and_without` on two
+    same-noise twins, then `cross_axis`) on the example belt: with the loss in the world it
+    reports the effect found, its size within ±30 % of `loss_deg` (every step of the strokes
+    runs one way, the belt short of the command, so the loss adds to each |error|); without
+    it, no effect and a difference of exactly 0."""
+    from tools.calibrate.axis import _with_and_without, cross_axis, rotation_strokes
+    from tools.calibrate.pipeline import Twins
+    from tools.client import Target
+
+    plant = belt_with_loss(tmp_path / "belt.json", loss_deg)
+    twins = Twins(
+        plant,
+        tmp_path,
+        time_scale=10.0,  # the bus inside a 2 mm translation even on a loaded machine
+        seed=5,
+        store=tmp_path / "store",
+        slave_set=[],
+        axis="rotation",
+    )
+    strokes = rotation_strokes(3, 17)
+    nobody = Target("127.0.0.1", 0)  # with twins, both sets run on them
+    got = cross_axis(*_with_and_without(nobody, twins, strokes, "", None))
+    if loss_deg is None:
+        assert not got["found"] and got["difference_deg"] == 0.0
+        assert got["text"].startswith("no cross-axis effect found: ")
+    else:
+        assert got["found"] and got["text"].startswith("cross-axis effect found: ")
+        assert got["difference_deg"] == pytest.approx(loss_deg, rel=0.3)
