@@ -59,6 +59,12 @@ ROTATION_ROBOTS: dict[str, dict[str, Any]] = {
         "−1.5 %, 0.3° cyclic per turn",
         "effects": _belt(2.0, -0.015, 0.3, 360.0, 45.0, 0.01),
     },
+    "belt-introducer": {
+        "description": "friction in the introducer: 0.4° of each twist lost while the catheter "
+        "advances (a cross-axis effect, world-only), 1° of play, ratio −2 %, 0.3° cyclic",
+        "effects": _belt(1.0, -0.02, 0.3, 360.0, 90.0, 0.004),
+        "world": [{"kind": "cross_axis_loss", "loss_deg": 0.4}],
+    },
 }
 
 
@@ -71,6 +77,7 @@ def robot_plant(name: str) -> Any:
     rotation = {
         "sigma_deg": SIGMA_DEG,
         "effects": spec["effects"],
+        "world": spec.get("world", []),
         "description": f"made-up belt '{name}': {spec['description']}",
     }
     return PlantSpec.model_validate(
