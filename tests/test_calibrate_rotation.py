@@ -1,6 +1,6 @@
-"""`rcs calibrate --axis rotation`: the rotation's design in degrees, the analysis' plant scaled
-back to a rotation section within the rotation's bounds, and a small calibration of the example
-belt through a slave process that deploys a rotation model which beats identity."""
+"""`rcs calibrate --axis rotation`: the rotation's design in degrees, and a small calibration of
+the example belt (analysed in degrees) through a slave process that deploys a rotation model
+which beats identity."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_shims.world.plant import belt_rotation_path, load_plant, reference_robot_path
+from firmware_shims.world.plant import belt_rotation_path, reference_robot_path
 from tools.calibrate import axis
 from tools.calibrate.axis import (
     DEG_PER_MM,
@@ -19,9 +19,7 @@ from tools.calibrate.axis import (
     calibrate_rotation,
     excitation_runs,
     rotation_design,
-    rotation_plant_file,
     rotation_strokes,
-    unit_power,
 )
 from tools.calibrate.pipeline import LOOPBACK_SETS, CalibrationError, Options, loopback_slave
 
@@ -41,25 +39,6 @@ def test_the_design_is_the_translations_in_degrees_over_two_turns() -> None:
     assert -SPAN_DEG / 2 <= lo < -0.8 * SPAN_DEG / 2 and 0.8 * SPAN_DEG / 2 < hi <= SPAN_DEG / 2
     strokes = rotation_strokes(4, seed=11)
     assert all(abs(sum(s.steps_mm) - (-1) ** i * SPAN_DEG) < 1e-6 for i, s in enumerate(strokes))
-
-
-def test_parameters_scale_with_their_unit_of_length() -> None:
-    powers = {"gap_mm": 1, "knee_mm_s": 1, "loss_mm_per_mm": 0, "slope_s": 0, "ratio": 0}
-    assert {p: unit_power(p) for p in powers} == powers
-    assert unit_power("ratio_per_m") == -1
-
-
-def test_a_period_past_the_rotation_s_bound_is_clamped_to_it(tmp_path: Path) -> None:
-    """A fit just past the bound (400°: the output pulley's turn as the belt's ratio error
-    shows it) is clamped and said; one inside it (364.9°) is kept as fitted."""
-    effects = [{"name": "periodic", "amplitude_deg": 0.3, "period_deg": 412.5, "phase_rad": 1.0}]
-    path, clamped = rotation_plant_file(effects, 0.03, None, tmp_path / "p.json", tmp_path)
-    assert path is not None and clamped == ["periodic.period_deg 412.5 → 400"]
-    rotation = load_plant(path).rotation
-    assert rotation is not None and rotation.effects[0].params()["period_mm"] == 400.0
-    effects[0]["period_deg"] = 364.9
-    path, clamped = rotation_plant_file(effects, 0.03, None, tmp_path / "q.json", tmp_path)
-    assert path is not None and clamped == []
 
 
 def test_the_translation_is_calibrated_as_before_and_both_is_one_then_the_other(

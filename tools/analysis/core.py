@@ -304,19 +304,34 @@ def _mean_before_noise(final: Fit, data: StepData, keep: tuple[str, ...]) -> tup
 def _tails_before_mean(final: Fit, data: StepData, keep: tuple[str, ...]) -> tuple[list[str], str]:
     """While the noise needs tails heavier than the Student-t allows (df pinned at its lower
     bound) and they fall on one side (the tail-balance test), the likelihood pulls the typical
-    step towards them, and a small loss imitates that pull: the effects (but the given
-    baseline's, `keep`) are named as the closest of what is unexplained, not found."""
-    drop = [n for n in final.model.names if n not in keep]
+    step towards them, and a small loss imitates that pull: an effect (but the given
+    baseline's, `keep`) that moves the typical step by less than the noise scale (the 90th
+    percentile of what it changes in the deterministic response, the others held) is named as
+    the closest of what is unexplained, not found. An effect moving steps by more than the
+    noise is no such pull: it stays, and the tails leave the log unexplained with their own
+    diagnostic."""
+    names = [n for n in final.model.names if n not in keep]
     i_df = final.model.index("noise", "log_df")
-    if not drop or final.x[i_df] > final.model.lo[i_df] + 1e-4:
+    if not names or final.x[i_df] > final.model.lo[i_df] + 1e-4:
         return [], ""
     diag = _ext_diagnostics(final, data)
     if diag.tails_p >= diag.threshold:
         return [], ""
+    t = final.model.terms(final.x, data)
+    m = data.moving
+    sigma = float(np.median(t.sigma[m]))
+    params = final.model.split(final.x)
+    drop = []
+    for n in names:
+        rest = Model.of([k for k in final.model.names if k != n], final.model.ranges)
+        det = rest.terms(rest.join(params), data).det0
+        if float(np.quantile(np.abs(det - t.det0)[m], 0.9)) < sigma:
+            drop.append(n)
     why = (
         f"the noise needs one-sided tails heavier than a Student-t with df "
         f"{float(np.exp(final.model.lo[i_df])):g} (tail balance p {diag.tails_p:.2g}): an "
-        "effect cannot be told from their pull on the typical step: closest, not found"
+        "effect smaller than the noise cannot be told from their pull on the typical step: "
+        "closest, not found"
     )
     return drop, why
 

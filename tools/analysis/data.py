@@ -20,7 +20,7 @@ import numpy as np
 
 from firmware_shims.world.plant import RunLayout
 from firmware_shims.world.plant.vector import Chains, prev_moving, session_travel
-from protocol.steplog import AXIS_COLUMNS, REQUIRED_COLUMNS
+from protocol.steplog import AXIS_COLUMNS, REQUIRED_COLUMNS, TRANSLATION
 
 #: a run whose start is within this of the previous run's end continues it (encoder counts)
 CARRY_TOL_MM = 1e-3
@@ -45,9 +45,12 @@ class StepData:
     carried: np.ndarray  # per run: continues the previous run's state
     layout: RunLayout = field(repr=False)
     extras: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    axis: str = "translation"  # whose machine unit, physical bounds and drive step
 
     @classmethod
-    def from_columns(cls, cols: dict[str, np.ndarray]) -> StepData:
+    def from_columns(cls, cols: dict[str, np.ndarray], axis: str | None = None) -> StepData:
+        """The log's columns (one axis's rows); `axis` by default the rows' `axis` column
+        (translation without one)."""
         labels = np.asarray(cols["run"]).astype(str)
         uniq, first_at, inv = np.unique(labels, return_index=True, return_inverse=True)
         rank = np.empty(uniq.size, dtype=np.int64)
@@ -86,6 +89,7 @@ class StepData:
             carried=carried,
             layout=layout,
             extras=extras,
+            axis=axis or _axis_of(cols),
         )
 
     @property
@@ -105,19 +109,33 @@ class StepData:
         return Chains.of(self.layout, self.carried)
 
     @cached_property
+    def x_after_mm(self) -> np.ndarray:
+        return self.x_before_mm + self.u_mm
+
+    def _from_chain_start(self, moved_mm: np.ndarray) -> np.ndarray:
+        """Cumulative `moved_mm` before each step, from the measured start of each chain."""
+        ch = self.chains
+        cstart = self.start_mm[ch.start_run]
+        after = cstart[ch.layout.run_of] + ch.layout.cumsum(moved_mm)
+        return ch.layout.before(after, cstart)
+
+    @cached_property
     def x_before_mm(self) -> np.ndarray:
         """Commanded cumulative position X before each step: from the measured start of each
         chain of runs, carried runs continuing the chain's commanded position (the plant's
         `deterministic_responses` definition; the grid scan, the starts and the diagnostics
         all use this one)."""
-        ch = self.chains
-        cstart = self.start_mm[ch.start_run]
-        after = cstart[ch.layout.run_of] + ch.layout.cumsum(self.u_mm)
-        return ch.layout.before(after, cstart)
+        return self._from_chain_start(self.u_mm)
 
     @cached_property
-    def x_after_mm(self) -> np.ndarray:
-        return self.x_before_mm + self.u_mm
+    def carriage_mm(self) -> tuple[np.ndarray, np.ndarray]:
+        """The carriage's position before and after each step, where a cyclic lead error acts
+        (after the per-step losses and the play, which the commanded position X does not see:
+        0.1 mm of stiction a step puts X 3 mm off in 30 steps): the measured one, from the
+        same chain starts as X. The periodogram of the fit's start and the periodicity
+        diagnostic both read it."""
+        before = self._from_chain_start(self.d_mm)
+        return before, before + self.d_mm
 
     @cached_property
     def prev(self) -> np.ndarray:
@@ -144,6 +162,14 @@ class StepData:
         p = self.prev
         last = np.where(p >= 0, s[np.maximum(p, 0)], 0.0)
         return (s != 0) & (last != 0) & (s != last)
+
+
+def _axis_of(cols: dict[str, np.ndarray]) -> str:
+    names = np.unique(np.asarray(cols.get("axis", []), dtype=str))
+    names = names[names != ""]
+    if names.size > 1:
+        raise ValueError(f"the log's rows hold more than one axis: {', '.join(names)}")
+    return str(names[0]) if names.size else TRANSLATION
 
 
 @dataclass(frozen=True)

@@ -25,13 +25,12 @@ from firmware_shims.world.plant import (
     LIBRARY_NAMES,
     NOISE_EFFECTS,
     PlantSpec,
-    Quantisation,
     baseline_plant,
     deterministic_response,
     simulate_runs,
 )
 from tools.analysis.data import StepData, Units
-from tools.analysis.model import DataRanges, Model, start_grid
+from tools.analysis.model import DataRanges, Model, neutral, start_grid
 
 #: the library's effects, in the order the plant defines them (its candidate order)
 CANDIDATES = LIBRARY_NAMES
@@ -268,9 +267,15 @@ def fit_new(
     new: str | None,
     n_best: int = 1,
     maxiter: int = 200,
+    given: dict[str, dict[str, float]] | None = None,
 ) -> Fit:
-    """Fit `model` = current effects + `new`, starting from the current fit and a grid."""
+    """Fit `model` = current effects + `new`, starting from the current fit and a grid; an
+    effect of the model in neither starts from `given` (a baseline plant's values), else
+    from its neutral parameters."""
     params: dict[str, dict[str, float]] = current.model.split(current.x) if current else {}
+    for n in model.names:
+        if n != new and n not in params:
+            params[n] = dict(given[n]) if given and n in given else neutral(n, data, model.ranges)
     if current is not None:
         resid = current.model.innovations(current.x, data)
     else:
@@ -474,10 +479,11 @@ def select(
     tick = progress or (lambda _msg: None)
     base_resid = data.d_mm - data.u_mm
 
-    current = fit_new(Model.of(start_effects, ranges), data, None, None)
+    given = {e.name: e.params() for e in baseline.effects} if baseline else None
+    current = fit_new(Model.of(start_effects, ranges), data, None, None, given=given)
     for name in start_effects:  # refine the given baseline's effects from their own grids
         others = tuple(n for n in start_effects if n != name)
-        sub = fit_new(Model.of(others, ranges), data, None, None)
+        sub = fit_new(Model.of(others, ranges), data, None, None, given=given)
         cand = fit_new(current.model, data, sub, name)
         if cand.nll < current.nll:
             current = cand
@@ -560,7 +566,7 @@ def select(
         if c.name != "quantisation":
             return False
         q = c.fit.model.split(c.fit.x)["quantisation"]["step_mm"]
-        if q > Quantisation.DRIVE_STEP_MM * 1.01:
+        if q > ranges.drive_step * 1.01:
             return False
         c.rejected = f"the drive's own step ({q:.4g} mm): not an effect"
         return True

@@ -35,7 +35,14 @@ from firmware_shims.world.plant import (
     deterministic_responses,
     make_effect,
 )
-from firmware_shims.world.plant.effects import Params, in_slot, quantise
+from firmware_shims.world.plant.effects import (
+    AXIS_BOUNDS,
+    AXIS_DRIVE_STEP,
+    AXIS_LENGTH_UNIT,
+    Params,
+    in_slot,
+    quantise,
+)
 from tools.analysis.data import StepData
 
 DF_BOUNDS = (2.05, 300.0)
@@ -71,7 +78,8 @@ class ParamDef:
 
 @dataclass(frozen=True)
 class DataRanges:
-    """Observed ranges that bound knees, periods, grids (outside them, unidentifiable)."""
+    """Observed ranges that bound knees, periods, grids (outside them, unidentifiable), in the
+    log's machine unit, and its axis (whose physical bounds and drive step the search keeps)."""
 
     u_lo: float
     u_hi: float
@@ -81,15 +89,26 @@ class DataRanges:
     x_hi: float
     travel_m: float
     sigma0: float
+    axis: str = "translation"
+
+    @property
+    def drive_step(self) -> float:
+        return AXIS_DRIVE_STEP[self.axis]
+
+    @property
+    def unit(self) -> float:
+        return AXIS_LENGTH_UNIT[self.axis]
 
     @property
     def x_span(self) -> float:
-        return max(self.x_hi - self.x_lo, 1.0)
+        return max(self.x_hi - self.x_lo, self.unit)
 
     @property
     def period_hi_mm(self) -> float:
-        """The longest period searched for a cyclic lead error."""
-        return min(PERIOD_SPAN_FACTOR * self.x_span, PERIOD_MAX_MM)
+        """The longest period searched for a cyclic lead error (within the axis's bound)."""
+        hi = min(PERIOD_SPAN_FACTOR * self.x_span, PERIOD_MAX_MM)
+        bound = AXIS_BOUNDS[self.axis].get(("periodic", "period_mm"))
+        return min(hi, bound[1]) if bound else hi
 
     @classmethod
     def of(cls, data: StepData) -> DataRanges:
@@ -108,12 +127,13 @@ class DataRanges:
             float(xs.max()),
             max(travel, 1e-3),
             max(mad, 1e-6),
+            data.axis,
         )
 
 
 def param_defs(name: str, rng: DataRanges) -> list[ParamDef]:
     """The search of each parameter of effect `name` (its class's hints) for data `rng`."""
-    return [ParamDef(name, n, *lhs) for n, lhs in EFFECT_TYPES[name].search(rng).items()]
+    return [ParamDef(name, n, *lhs) for n, lhs in EFFECT_TYPES[name].axis_search(rng).items()]
 
 
 def student_t_nll(eta: np.ndarray, sigma: np.ndarray | float, df: float) -> np.ndarray:
@@ -420,20 +440,22 @@ def periodogram_start(
     max_steps: int = 2000,
     longest_mm: float | None = None,
 ) -> tuple[float, float, float, float, int]:
-    """Best period for a cyclic lead error by least squares on Δsin, Δcos of the position.
+    """Best period for a cyclic lead error by least squares on Δsin, Δcos of the carriage's
+    position (`StepData.carriage_mm`: where the cycle acts, after the losses and the play).
 
     Frequencies are spaced so that neighbours drift a quarter cycle apart over the stroke
-    (finer misses nothing, coarser could step over a period), from periods of 1 mm to the
-    span; with `longest_mm` (the fit's start) also partial cycles up to it, spaced finer. At
-    most `max_steps` steps are used (an evenly thinned subset: this is a starting point and a
-    screen, the fit uses all). Returns (amplitude, period, phase, F statistic of the best
-    period, frequencies tried)."""
+    (finer misses nothing, coarser could step over a period), from periods of 1 mm (in the
+    axis's `unit`) to the span; with `longest_mm` (the fit's start) also partial cycles up to
+    it, spaced finer. At most `max_steps` steps are used (an evenly thinned subset: this is a
+    starting point and a screen, the fit uses all). Returns (amplitude, period, phase, F
+    statistic of the best period, frequencies tried)."""
     idx = np.flatnonzero(data.moving)
     if idx.size > max_steps:
         idx = idx[np.linspace(0, idx.size - 1, max_steps).astype(np.int64)]
-    xa, xb, r = data.x_after_mm[idx], data.x_before_mm[idx], resid[idx]
-    span = max(ranges.x_span, 2.0)
-    freqs = np.arange(1.0 / span, 1.0, 0.25 / span)  # cycles per mm
+    before, after = data.carriage_mm
+    xa, xb, r = after[idx], before[idx], resid[idx]
+    span = max(ranges.x_span, 2.0 * ranges.unit)
+    freqs = np.arange(1.0 / span, 1.0 / ranges.unit, 0.25 / span)  # cycles per mm
     if longest_mm is not None and longest_mm > span:
         # partial cycles: their amplitude and period trade off, so they are spaced finer
         part = np.arange(1.0 / longest_mm, 1.0 / span - 0.03 / span, 0.0625 / span)

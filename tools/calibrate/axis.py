@@ -7,8 +7,8 @@ running slave — the translation's stages (pipeline.py) on the other axis.
                    shows); each run a master session, uncompensated, after an unrecorded
                    take-up twist in its direction
     2 record       the runs as the rotation rows of a step log (`axis` "rotation")
-    3 analyse      `rcs analyze` on them, in the translation's range of values (degrees ÷ 6:
-                   `analyse_scaled`), the plant found scaled back: the rotation section
+    3 analyse      `rcs analyze --axis rotation` on them, in degrees (its search ranges follow
+                   the log and the rotation's bounds): the rotation section
     4 candidate    that section's inversion (kind "model"); the learned candidates (GRU,
                    plant + GRU) are the translation's alone
     5 validate     the translation's in-RCS strokes scaled the same way (720° in 18–30° twists
@@ -41,7 +41,6 @@ from typing import Any
 from firmware_shims.drive.azd_kd.units import AxisUnits
 from firmware_shims.world.plant import load_plant
 from protocol.messages import AckStatus, Axis, ModelAction, StepAck, StepMode
-from protocol.steplog import COLUMNS
 from tools.calibrate.design import Design, Director, Limits, excitation
 from tools.calibrate.pipeline import (
     ORACLE,
@@ -204,93 +203,6 @@ async def _upload(target: Target, data: bytes, model_id: str, meta: dict[str, An
         raise CalibrationError(f"upload of rotation model {model_id} refused: {ack.detail}")
 
 
-def rotation_plant_file(
-    effects: list[dict[str, Any]], sigma_deg: Any, noise_df: Any, out: Path, source: Path
-) -> tuple[str | None, list[str]]:
-    """A plant file whose rotation section holds `effects` (parameters named in degrees),
-    each parameter clamped to the rotation's bounds (`AXIS_BOUNDS`): (the file, what was
-    clamped), or (None, []) when they make no plant."""
-    from pydantic import ValidationError
-
-    from firmware_shims.world.plant import PlantSpec
-    from firmware_shims.world.plant.effects import AXIS_BOUNDS, unit_name
-
-    bounds = {(e, unit_name(p, "deg")): b for (e, p), b in AXIS_BOUNDS["rotation"].items()}
-    clamped: list[str] = []
-    for e in effects:
-        for name, value in [(n, v) for n, v in e.items() if n != "name"]:
-            lo, hi = bounds.get((e["name"], name), (-math.inf, math.inf))
-            if not lo <= value <= hi:
-                e[name] = min(max(value, lo), hi)
-                clamped.append(f"{e['name']}.{name} {value:.4g} → {e[name]:.4g}")
-    section = {"sigma_deg": sigma_deg, "noise_df": noise_df, "effects": effects}
-    try:
-        plant = PlantSpec.model_validate(
-            {"rotation": section, "description": f"rcs calibrate --axis rotation: {source}"}
-        )
-    except ValidationError:
-        return None, []
-    out.parent.mkdir(parents=True, exist_ok=True)
-    plant.dump(out)
-    return str(out), clamped
-
-
-#: the step log's columns that hold the machine unit (degrees on a rotation row)
-VALUE_COLUMNS = tuple(c for c in COLUMNS if c.endswith(("_mm", "_mm_s")))
-
-
-def unit_power(param: str) -> int:
-    """How a parameter scales with the unit of length: `gap_mm` 1, `knee_mm_s` 1,
-    `loss_mm_per_mm` 0, `slope_s` 0, a ratio per metre of travel −1."""
-    above, _, below = param.partition("_per_")
-    if not below and param.endswith("_per_m"):
-        above, below = param.removesuffix("_per_m"), "m"
-
-    def lengths(part: str) -> int:
-        return sum(t in ("mm", "m") for t in part.split("_"))
-
-    return lengths(above) - lengths(below)
-
-
-def analyse_scaled(steplog: Path, work: Path, opts: Options) -> dict[str, Any]:
-    """The analysis of the rotation rows in the translation's range of values: degrees ÷
-    `DEG_PER_MM` (0.02–10 per step, 1–30 per second, as the translation's excitation), analysed
-    as a translation, and the plant found scaled back to degrees as a rotation section. The
-    search ranges of the analysis are the translation's: on the degrees themselves (6× larger)
-    a 2,000-step excitation of the example belt fitted a backlash of 111° (past the library's
-    bound of 20) and the analysis failed."""
-    from firmware_shims.world.plant import load_plant
-    from firmware_shims.world.plant.effects import unit_name
-    from protocol.steplog import read_steplog, write_steplog
-
-    k = DEG_PER_MM
-    cols = read_steplog(steplog, axis="rotation")
-    scaled = {c: v / k if c in VALUE_COLUMNS else v for c, v in cols.items()}
-    for c in ("axis", "unit", "combined"):
-        scaled.pop(c, None)
-    path = work / "scaled" / "excitation.csv"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_steplog(path, scaled)
-    found = analyse(path, path.parent, opts)
-    if not found.get("plant"):
-        return found
-    spec = load_plant(found["plant"])
-    effects = []
-    for e in spec.effects:
-        params = {unit_name(p, "deg"): v * k ** unit_power(p) for p, v in e.params().items()}
-        effects.append({"name": e.name, **params})
-    out = work / "analysis" / "extended_plant.json"
-    found["plant"], found["clamped"] = rotation_plant_file(
-        effects, spec.sigma_mm * k, spec.noise_df, out, steplog
-    )
-    found["scaled_by"] = 1 / k
-    # what was found, in degrees (the scaled analysis' own figures are in its report)
-    found["effects"] = [
-        {"name": e["name"], "params": {p: v for p, v in e.items() if p != "name"}} for e in effects
-    ]
-    return found
-
-
 def rotation_floor(plant: Any, strokes: list[Stroke], seed: int) -> dict[str, Any]:
     """The noise floor of the strokes on the rotation section `plant` (its noise and the
     drive's 0.36° step alone; tools/evaluation/floor.py, unit-generic), with the rotation's
@@ -415,7 +327,7 @@ def calibrate_rotation(target: Target, opts: Options, *, cross_runs_n: int = 4) 
         steplog=str(steplog),
     )
     with _stage(opts, "analysis"):
-        analysis = analyse_scaled(steplog, work, opts)
+        analysis = analyse(steplog, work, opts, axis="rotation")
     result["effects"], result["analysis"] = analysis["effects"], analysis
     if not analysis.get("plant"):
         raise CalibrationError(analysis.get("error") or "the analysis wrote no plant file")

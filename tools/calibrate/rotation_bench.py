@@ -139,7 +139,6 @@ def run_robot(name: str, work: Path, args: argparse.Namespace) -> tuple[list[dic
         "accepted": res["accepted"],
         "deployed": res["deployed"],
         "effects": res["effects"],
-        "clamped": res["analysis"].get("clamped", []),
         "cross_axis": res.get("cross_axis"),
         "steps_recorded": res["steps_recorded"],
         "stages_s": res["stages_s"],
@@ -155,7 +154,6 @@ def notes(figures: dict[str, dict]) -> list[str]:
         found = ", ".join(e["name"] for e in f["effects"])
         out.append(
             f"{name} (rotation): {f['steps_recorded']} steps, found {found}"
-            + (f" (clamped: {'; '.join(f['clamped'])})" if f["clamped"] else "")
             + f"; accepted {f['accepted']}; {f['wall_s']:.0f} s; "
             + (f["cross_axis"]["text"] if f.get("cross_axis") else "no cross-axis check")
         )

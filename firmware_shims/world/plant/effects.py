@@ -105,6 +105,13 @@ class Span(Protocol):
     @property
     def period_hi_mm(self) -> float: ...
 
+    @property
+    def axis(self) -> str: ...  # the log's axis: its `AXIS_BOUNDS` and drive step
+    @property
+    def drive_step(self) -> float: ...  # `AXIS_DRIVE_STEP` of the axis (machine units)
+    @property
+    def unit(self) -> float: ...  # `AXIS_LENGTH_UNIT` of the axis
+
 
 class Probe(Protocol):
     """What a starting point may compute from a log and the current model's residual
@@ -171,6 +178,18 @@ AXIS_BOUNDS: dict[str, dict[tuple[str, str], tuple[float, float]]] = {
         ("stiction", "loss_mm"): (0.0, 5.0),
     },
 }
+
+
+#: each axis's drive step (machine units): the finest motion its AZD-KD makes, 1000 steps a
+#: turn (the translation's 6 mm lead; the rotation's 360° on a 1:1 belt). A step grid at it is
+#: the drive itself, the finest grid the analysis searches
+AXIS_DRIVE_STEP: dict[str, float] = {"translation": 0.006, "rotation": 0.36}
+#: machine units per library millimetre in the fit hints' absolute constants (the floors of
+#: typical sizes, starting points, the shortest period looked for), which were set for the
+#: translation's steps: the rotation's steps and speeds are 6× the translation's (the master's
+#: 1 mm is 6° of twist). Every range and start otherwise follows the log (its steps, speeds,
+#: positions, noise, travel), the drive step and `AXIS_BOUNDS`
+AXIS_LENGTH_UNIT: dict[str, float] = {"translation": 1.0, "rotation": 6.0}
 
 
 def unit_name(param: str, unit: str) -> str:
@@ -263,6 +282,20 @@ class PlantEffect(PhysicalEffect):
     def search(cls, r: Span) -> dict[str, Search]:
         """Each parameter's search range for data with ranges `r`, and its typical size."""
         raise NotImplementedError
+
+    @classmethod
+    def axis_search(cls, r: Span) -> dict[str, Search]:
+        """`search(r)` within the physical bounds of the log's axis (`AXIS_BOUNDS`; a signed
+        parameter's bound is on its magnitude, as `check_axis_bounds` reads it)."""
+        out = {}
+        bounds = AXIS_BOUNDS[r.axis]
+        for p, (lo, hi, typical) in cls.search(r).items():
+            b = bounds.get((cls.model_fields["name"].default, p))
+            if b is not None:
+                lo = max(lo, -b[1]) if lo < 0 else max(lo, b[0])
+                hi = max(min(hi, b[1]), lo)
+            out[p] = (lo, hi, typical)
+        return out
 
     @classmethod
     def neutral(cls, r: Span) -> Params:
@@ -361,7 +394,7 @@ class Stiction(PlantEffect):
     @classmethod
     def search(cls, r: Span) -> dict[str, Search]:
         u_hi = max(r.u_hi, 1e-3)
-        return {"loss_mm": (0.0, u_hi, max(0.02, 0.05 * u_hi))}
+        return {"loss_mm": (0.0, u_hi, max(0.02 * r.unit, 0.05 * u_hi))}
 
     @classmethod
     def neutral(cls, r: Span) -> Params:
@@ -369,7 +402,8 @@ class Stiction(PlantEffect):
 
     @classmethod
     def starts(cls, p: Probe) -> list[Params]:
-        return [{"loss_mm": x} for x in (0.01, 0.05, 0.2, 0.5) if x < p.ranges.u_hi]
+        k = p.ranges.unit
+        return [{"loss_mm": x * k} for x in (0.01, 0.05, 0.2, 0.5) if x * k < p.ranges.u_hi]
 
 
 class DepthFriction(PlantEffect):
@@ -399,7 +433,7 @@ class DepthFriction(PlantEffect):
             "entry_mm": (
                 r.x_lo - cls.ENTRY_BEFORE_SPANS * r.x_span,
                 r.x_hi,
-                max(0.5, 0.02 * r.x_span),
+                max(0.5 * r.unit, 0.02 * r.x_span),
             ),
             "loss_mm_per_mm": (0.0, u_hi / r.x_span, 0.05 * u_hi / r.x_span),
         }
@@ -436,7 +470,10 @@ class StepSaturation(PlantEffect):
     @classmethod
     def search(cls, r: Span) -> dict[str, Search]:
         u_hi = max(r.u_hi, 1e-3)
-        return {"knee_mm": (r.u_lo, r.u_hi, max(0.1, 0.1 * u_hi)), "slope": (0.0, 1.0, 0.05)}
+        return {
+            "knee_mm": (r.u_lo, r.u_hi, max(0.1 * r.unit, 0.1 * u_hi)),
+            "slope": (0.0, 1.0, 0.05),
+        }
 
     @classmethod
     def neutral(cls, r: Span) -> Params:
@@ -465,7 +502,7 @@ class VelocityLag(PlantEffect):
     def search(cls, r: Span) -> dict[str, Search]:
         u_hi, v_hi = max(r.u_hi, 1e-3), max(r.v_hi, 1e-3)
         return {
-            "knee_mm_s": (r.v_lo, r.v_hi, max(0.5, 0.1 * v_hi)),
+            "knee_mm_s": (r.v_lo, r.v_hi, max(0.5 * r.unit, 0.1 * v_hi)),
             "slope_s": (0.0, 2.0 * u_hi / v_hi, 0.2 * u_hi / v_hi / 10),
         }
 
@@ -491,12 +528,11 @@ class Quantisation(PlantEffect):
     step_mm: float = Field(gt=0.0, le=50.0)
     phase_mm: float = 0.0
     stage: ClassVar[Stage] = Stage.GRID
-    # the drive's own step: a grid no coarser than the drive is none
+    # the drive's own step (`AXIS_DRIVE_STEP`, the finest grid searched): a grid no coarser
+    # than the drive is none
     natural_zero: ClassVar[frozenset[str]] = frozenset({"step_mm"})
     circular: ClassVar[frozenset[str]] = frozenset({"phase_mm"})
     piecewise: ClassVar[frozenset[str]] = frozenset({"step_mm", "phase_mm"})
-    #: the finest step grid searched: one step of the drive (AZD-KD, 0.006 mm per step)
-    DRIVE_STEP_MM: ClassVar[float] = 0.006
 
     @model_validator(mode="before")
     @classmethod
@@ -516,11 +552,15 @@ class Quantisation(PlantEffect):
     @classmethod
     def search(cls, r: Span) -> dict[str, Search]:
         u_hi = max(r.u_hi, 1e-3)
-        return {"step_mm": (cls.DRIVE_STEP_MM, u_hi, 0.01), "phase_mm": (-1e3, 1e3, 0.01)}
+        typical = max(0.01 * r.unit, r.drive_step)
+        return {
+            "step_mm": (r.drive_step, max(u_hi, r.drive_step), typical),
+            "phase_mm": (-1e3 * r.unit, 1e3 * r.unit, typical),
+        }
 
     @classmethod
     def neutral(cls, r: Span) -> Params:
-        return {"step_mm": cls.DRIVE_STEP_MM, "phase_mm": 0.0}
+        return {"step_mm": r.drive_step, "phase_mm": 0.0}
 
     @classmethod
     def starts(cls, p: Probe) -> list[Params]:
@@ -553,7 +593,7 @@ class Backlash(PlantEffect):
     @classmethod
     def search(cls, r: Span) -> dict[str, Search]:
         u_hi = max(r.u_hi, 1e-3)
-        return {"gap_mm": (0.0, 2.0 * u_hi, max(0.02, 0.05 * u_hi))}
+        return {"gap_mm": (0.0, 2.0 * u_hi, max(0.02 * r.unit, 0.05 * u_hi))}
 
     @classmethod
     def neutral(cls, r: Span) -> Params:
@@ -614,15 +654,16 @@ class Periodic(PlantEffect):
     def search(cls, r: Span) -> dict[str, Search]:
         u_hi = max(r.u_hi, 1e-3)
         a_hi = min(2.0 * u_hi, AMPLITUDE_MAX_MM)  # within the field's bound: a fit may reach it
+        k = r.unit
         return {
-            "amplitude_mm": (-a_hi, a_hi, max(0.01, 0.02 * u_hi)),
-            "period_mm": (0.5, max(1.0, r.period_hi_mm), 0.5),
+            "amplitude_mm": (-a_hi, a_hi, max(0.01 * k, 0.02 * u_hi)),
+            "period_mm": (0.5 * k, max(1.0 * k, r.period_hi_mm), 0.5 * k),
             "phase_rad": (-4.0 * np.pi, 4.0 * np.pi, 0.3),
         }
 
     @classmethod
     def neutral(cls, r: Span) -> Params:
-        return {"amplitude_mm": 0.0, "period_mm": min(10.0, r.x_span), "phase_rad": 0.0}
+        return {"amplitude_mm": 0.0, "period_mm": min(10.0 * r.unit, r.x_span), "phase_rad": 0.0}
 
     @classmethod
     def starts(cls, p: Probe) -> list[Params]:
