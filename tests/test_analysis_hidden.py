@@ -69,6 +69,21 @@ def test_hidden_case_once_wrong_is_right(name: str) -> None:
     assert verdict.right, verdict
 
 
+#: the rotation's cases (degrees, rotation rows): the belt alone and all four together
+ROTATION_FAST = ("rotation-play-0.5", "rotation-belt")
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("name", ROTATION_FAST)
+def test_hidden_rotation_case_is_right(name: str) -> None:
+    """A belt's physics in degrees, read back as the log's rotation rows: the effect set
+    exact, its parameters within the set's tolerances (knees ×6), nothing unexplained."""
+    (case,) = [c for c in all_cases() if c.name == name]
+    assert case.axis == "rotation" and set(case.columns()["unit"]) == {"deg"}
+    verdict = analyse_case(case, n_boot=8)
+    assert verdict.right, verdict
+
+
 def test_effects_one_step_size_cannot_separate_are_named_as_tied() -> None:
     """One step size and one speed (a loopback-like stroke): stiction, a scale error, step
     saturation and velocity lag all predict one constant loss. The report names the tie and

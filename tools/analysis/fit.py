@@ -22,6 +22,7 @@ from scipy import stats
 from scipy.optimize import minimize
 
 from firmware_shims.world.plant import (
+    EFFECT_TYPES,
     LIBRARY_NAMES,
     NOISE_EFFECTS,
     PlantSpec,
@@ -288,6 +289,8 @@ def fit_new(
         if new:
             p[new] = g
         starts.append(model.clip(model.join(p)))
+    if new:
+        n_best = max(n_best, EFFECT_TYPES[new].basins)
     if len(starts) > n_best:
         vals = [model.nll(s, data) for s in starts]
         starts = [starts[i] for i in np.argsort(vals)[:n_best]]

@@ -250,6 +250,10 @@ class PlantEffect(PhysicalEffect):
     #: parameters the likelihood is piecewise constant in (no gradient, no curvature): the
     #: analysis searches them on a grid and holds them in the gradient search
     piecewise: ClassVar[frozenset[str]] = frozenset()
+    #: starting points a fit adding the effect takes to the end (the best by their own
+    #: likelihood): more than one where the starts lie in basins of the likelihood that the
+    #: starting values cannot rank
+    basins: ClassVar[int] = 1
     #: the per-step effect reads the commanded position / the session's travel
     uses_position: ClassVar[bool] = False
     uses_travel: ClassVar[bool] = False
@@ -621,6 +625,9 @@ class Periodic(PlantEffect):
     stage: ClassVar[Stage] = Stage.MAP
     circular: ClassVar[frozenset[str]] = frozenset({"phase_rad"})
     sign_folds: ClassVar[tuple[tuple[str, str], ...]] = (("amplitude_mm", "phase_rad"),)
+    # a cycle within the span and a partial one over it: amplitude and period trade off along
+    # the partial one, and a start there can sit on a ridge lower than its starting value says
+    basins: ClassVar[int] = 2
 
     @model_validator(mode="before")
     @classmethod

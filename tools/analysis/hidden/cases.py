@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from tools.analysis.hidden.generator import OUTSIDE, Motion, Params, generate
+from tools.analysis.hidden.generator import OUTSIDE, ROTATION, Motion, Params, generate
 
 #: tolerance per parameter: ("rel", fraction of the truth) or ("abs", value)
 TOLERANCE: dict[str, tuple[str, float]] = {
@@ -38,6 +39,10 @@ TOLERANCE: dict[str, tuple[str, float]] = {
     "phase_mm": ("abs", 0.3),  # radians of the grid's pitch
 }
 MEAN_STEP_MM, MEAN_SPEED_MM_S = 4.25, 26.0  # of the default motion (a zero truth's yardstick)
+#: the absolute tolerances of lengths and speeds on the rotation, in degrees: its steps and
+#: speeds are 6× the translation's (the master's 1 mm is 6° of twist)
+AXIS_TOLERANCE_SCALE = {"translation": 1.0, "rotation": 6.0}
+SCALED_TOLERANCES = ("knee_mm", "knee_mm_s", "entry_mm")
 
 
 @dataclass(frozen=True)
@@ -53,6 +58,7 @@ class Case:
     df: float | None = None
     outside: str | None = None
     labels: str = "r{:02d}"
+    axis: str = "translation"  # rotation: every value in degrees, rows of that axis
 
     def columns(self) -> dict[str, np.ndarray]:
         return generate(
@@ -66,6 +72,7 @@ class Case:
             df=self.df,
             outside=self.outside,
             labels=self.labels,
+            axis=None if self.axis == "translation" else self.axis,
         )
 
 
@@ -74,6 +81,8 @@ def param_error(
 ) -> float:
     """Error of one parameter in units of its tolerance (≤ 1 passes)."""
     kind, tol = TOLERANCE[key]
+    if key in SCALED_TOLERANCES:
+        tol *= AXIS_TOLERANCE_SCALE[case.axis]
     if key == "phase_rad":
         return abs((found - truth + math.pi) % (2 * math.pi) - math.pi) / tol
     if key == "phase_mm":
@@ -339,6 +348,49 @@ def library_cases() -> list[Case]:
     return out
 
 
+def rotation_cases() -> list[Case]:
+    """A belt drive's physics in degrees (docs/analysis.md, the rotation axis): play 0.5–3°,
+    a pulley ratio error of ±3 %, a cyclic error per 360° pulley revolution, compliance (a
+    loss growing with speed above a knee), alone and together, on rotation rows."""
+
+    def rot(name: str, effects: dict[str, Params], sigma: float, seed: int, **kw: Any) -> Case:
+        return Case(
+            f"rotation-{name}", effects, sigma, seed=seed, motion=ROTATION, axis="rotation", **kw
+        )
+
+    belt = {
+        "scale": {"ratio": 0.02},
+        "velocity_lag": {"knee_mm_s": 90.0, "slope_s": 0.004},
+        "backlash": {"gap_mm": 3.0},
+        "periodic": {"amplitude_mm": 0.5, "period_mm": 360.0, "phase_rad": 1.0},
+    }
+    return [
+        rot("play-0.5", {"backlash": {"gap_mm": 0.5}}, 0.05, 701),
+        rot("ratio-3%", {"scale": {"ratio": -0.03}}, 0.05, 702),
+        rot(
+            "cyclic-0.3-per-360",
+            {"periodic": {"amplitude_mm": 0.3, "period_mm": 360.0, "phase_rad": 2.0}},
+            0.05,
+            703,
+        ),
+        rot("compliance", {"velocity_lag": {"knee_mm_s": 60.0, "slope_s": 0.006}}, 0.05, 704),
+        rot("belt", belt, 0.03, 705),
+        rot(
+            "belt-consecutive",
+            {
+                "scale": {"ratio": -0.01},
+                "backlash": {"gap_mm": 1.5},
+                "periodic": {"amplitude_mm": 0.2, "period_mm": 360.0, "phase_rad": 4.0},
+            },
+            0.03,
+            706,
+            n_runs=12,
+            steps=100,
+            consecutive=True,
+        ),
+    ]
+
+
 def outside_cases() -> list[Case]:
     return [
         Case(f"outside-{k}", {}, 0.01 if k != "missed_steps" else 0.02, seed=600 + i, outside=k)
@@ -347,7 +399,7 @@ def outside_cases() -> list[Case]:
 
 
 def all_cases() -> list[Case]:
-    return library_cases() + outside_cases()
+    return library_cases() + rotation_cases() + outside_cases()
 
 
 #: cases the analysis once got wrong (true effects rejected by their own bounds, a search

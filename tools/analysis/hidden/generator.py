@@ -31,6 +31,13 @@ class Motion:
     fixed_speed_mm_s: float | None = None
 
 
+#: the rotation's motion in degrees (docs/analysis.md, the rotation axis): 2–30° twists at
+#: 20–200 °/s over ±2 turns
+ROTATION = Motion(step_mm=(2.0, 30.0), speed_mm_s=(20.0, 200.0), stroke_mm=(-720.0, 720.0))
+#: each axis's unit in the step log's `unit` column
+UNITS = {"translation": "mm", "rotation": "deg"}
+
+
 @dataclass
 class Log:
     """Per-step arrays of one log (flat over runs, steps in order) and each run's start."""
@@ -205,9 +212,12 @@ def noise(
     return e
 
 
-def columns(log: Log, d: np.ndarray, labels: str = "r{:02d}") -> dict[str, np.ndarray]:
+def columns(
+    log: Log, d: np.ndarray, labels: str = "r{:02d}", axis: str | None = None
+) -> dict[str, np.ndarray]:
     """The step log's columns (protocol/steplog.py): measured positions chain through
-    carried runs, run labels as strings."""
+    carried runs, run labels as strings; with `axis`, the axis columns of its rows (the
+    value columns in its machine unit)."""
     after = np.empty_like(d)
     before = np.empty_like(d)
     master = np.empty_like(d)
@@ -228,6 +238,13 @@ def columns(log: Log, d: np.ndarray, labels: str = "r{:02d}") -> dict[str, np.nd
         "slave_after_mm": after,
     }
     out.update(log.extras)
+    if axis is not None:
+        n = log.u.size
+        out |= {
+            "axis": np.full(n, axis),
+            "unit": np.full(n, UNITS[axis]),
+            "combined": np.zeros(n, dtype=np.int64),
+        }
     return out
 
 
@@ -377,12 +394,14 @@ def generate(
     df: float | None = None,
     outside: str | None = None,
     labels: str = "r{:02d}",
+    axis: str | None = None,
 ) -> dict[str, np.ndarray]:
     """Columns of a step log recorded on `effects` (or on the `outside` kind of physics, with
-    `effects` as far as they are noise: ar1, spread)."""
+    `effects` as far as they are noise: ar1, spread); `axis`: rows of that axis, every value
+    in its machine unit (the physics is the same in degrees)."""
     rng = np.random.default_rng(seed)
     log = motion(n_runs, steps, rng, mo, consecutive)
     det = OUTSIDE[outside][0](log, rng) if outside else response(log, effects)
     det = np.where(log.u != 0, det, 0.0)
     d = det + noise(log, effects, sigma_mm, rng, df)
-    return columns(log, d, labels)
+    return columns(log, d, labels, axis)

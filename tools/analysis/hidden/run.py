@@ -17,7 +17,7 @@ def analyse_case(case: Case, n_boot: int = 20) -> Verdict:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "steplog.csv"
         write_steplog(path, case.columns())
-        data = StepData.from_columns(read_steplog(path))
+        data = StepData.from_columns(read_steplog(path, axis=case.axis))
     res = analyze(data, n_boot=n_boot, seed=0)
     effects = {e.name: dict(e.params) for e in res.effects}
     return judge(case, effects, res.unexplained)
