@@ -4,12 +4,16 @@ fitted plant as `--baseline`, and one-sided heavy tails that leave clear effects
 
 from __future__ import annotations
 
+import gzip
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from firmware_shims.world.plant import PlantSpec, make_effect
-from firmware_shims.world.plant.effects import AXIS_BOUNDS, unit_name
+from firmware_shims.world.plant.effects import AXIS_BOUNDS, check_axis_bounds, unit_name
 from firmware_shims.world.plant.generate import MotionProfile, generate_steplog
+from protocol.steplog import read_steplog
 from tools.analysis.core import analyze
 from tools.analysis.data import StepData
 from tools.analysis.diagnostics import diagnose
@@ -67,6 +71,31 @@ def test_a_rotation_excitation_in_degrees_finds_the_belt() -> None:
     assert found["velocity_lag"]["knee_mm_s"] == pytest.approx(90.0, abs=10.0)
     assert found["velocity_lag"]["slope_s"] == pytest.approx(0.004, rel=0.3)
     assert not res.unexplained, res.details
+
+
+#: the example belt's (`belt_rotation.json`) 2,000-step excitation of `rcs calibrate --axis
+#: rotation`, recorded through a loopback slave (seed 0): the AZD-KD's 0.36° motor steps and
+#: read-back, a take-up twist before each run
+RECORDED = Path(__file__).parent / "data" / "rotation_excitation.csv.gz"
+
+
+@pytest.mark.timeout(300)
+def test_a_recorded_rotation_excitation_makes_a_rotation_plant() -> None:
+    """The recorded excitation analysed in degrees as it is: before, the translation's ranges
+    (a play up to twice the largest step, 120°) fitted a 73° play, past the library's bound:
+    no plant. Now the belt (play 1.5°, ratio −2 %, 0.3° per turn, compliance above 90 °/s)."""
+    with gzip.open(RECORDED, "rt", encoding="utf-8") as f:
+        data = StepData.from_columns(read_steplog(f, axis="rotation"))
+    assert data.axis == "rotation"
+    res = analyze(data, n_boot=4, seed=0)
+    found = {e.name: e.params for e in res.effects}
+    assert {"scale", "velocity_lag", "backlash", "periodic"} <= set(found), res.effects
+    assert found["backlash"]["gap_mm"] == pytest.approx(1.5, abs=0.15)
+    assert found["scale"]["ratio"] == pytest.approx(-0.02, abs=0.002)
+    assert found["periodic"]["amplitude_mm"] == pytest.approx(0.3, abs=0.05)
+    assert found["periodic"]["period_mm"] == pytest.approx(360.0, rel=0.03)
+    assert found["velocity_lag"]["knee_mm_s"] == pytest.approx(90.0, abs=10.0)
+    check_axis_bounds(res.extended_plant.effects, "rotation")  # a rotation section
 
 
 def stiction_cycle(amplitude_mm: float, seed: int) -> StepData:
