@@ -25,13 +25,14 @@ from tools.analysis.fit import (
     Progress,
     Rejection,
     Selection,
-    bootstrap,
     cross_validate,
     noise_inconsistent,
     optimise,
     select,
 )
 from tools.analysis.model import Model, nll_terms
+from tools.analysis.parallel import in_parent
+from tools.analysis.replicates import parallel_bootstrap
 from tools.analysis.schema import EffectReport, Metrics, Noise, Scheme, Unexplained
 
 GAUSSIAN_DF = 100.0  # a fitted df above this is written to the plant file as Gaussian
@@ -338,6 +339,14 @@ def _refit_without(
     return final, cross_validate(final, data, units, folds)
 
 
+def _in_parent_only(progress: Progress) -> Progress:
+    def tick(msg: str) -> None:
+        if in_parent():
+            progress(msg)
+
+    return tick
+
+
 def analyze(
     data: StepData,
     baseline: PlantSpec | None = None,
@@ -351,6 +360,8 @@ def analyze(
     """The whole analysis of one step log (see docs/analysis.md)."""
     if data.n_runs < 1 or int(data.moving.sum()) == 0:
         raise ValueError("the step log holds no moving steps")
+    if progress is not None:  # a worker's fits tick its own copy of the bar: the parent's
+        progress = _in_parent_only(progress)
     start = tuple(e.name for e in baseline.effects) if baseline else ()
     kw = {"candidates": candidates} if candidates else {}
     sel = select(
@@ -364,7 +375,11 @@ def analyze(
         if drop:
             final, final_cv = _refit_without(final, drop, why, data, units, folds, rejections)
     widen = float(stats.t.ppf(0.975, max(units.n_units - 1, 1)) / stats.norm.ppf(0.975))
-    reps = bootstrap(final, data, units, n_boot, seed, progress) if n_boot > 0 else final.x[None, :]
+    reps = (
+        parallel_bootstrap(final, data, units, n_boot, seed, progress)
+        if n_boot > 0
+        else final.x[None, :]
+    )
     ci = _ci(final, reps, widen)
     if n_boot > 0:
         degenerate = _degenerate(final, ci)
@@ -373,7 +388,7 @@ def analyze(
             final, final_cv = _refit_without(
                 final, [degenerate[0].split(".")[0]], why, data, units, folds, rejections
             )
-            reps = bootstrap(final, data, units, n_boot, seed, progress)
+            reps = parallel_bootstrap(final, data, units, n_boot, seed, progress)
             ci = _ci(final, reps, widen)
             degenerate = _degenerate(final, ci)
     params = final.model.split(final.x)

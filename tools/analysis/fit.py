@@ -32,6 +32,7 @@ from firmware_shims.world.plant import (
 )
 from tools.analysis.data import StepData, Units
 from tools.analysis.model import DataRanges, Model, start_grid
+from tools.analysis.parallel import pmap
 
 #: the library's effects, in the order the plant defines them (its candidate order)
 CANDIDATES = LIBRARY_NAMES
@@ -293,14 +294,17 @@ def cross_validate(
     fit: Fit, data: StepData, units: Units, folds: list[np.ndarray], maxiter: int = 60
 ) -> CVScore:
     unit_nll = np.zeros(units.n_units)
-    fold_x = []
-    for test in folds:
+
+    def fold_fit(test: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         w_test = units.weights(test)
         fx = optimise(
             fit.model, data, [fit.x], 1.0 - w_test, maxiter=maxiter, tol_nats=1e-2, refine_grid=True
         ).x
+        return fx, fit.model.terms(fx, data).unit_nll(data, w_test, units.unit_of, units.n_units)
+
+    fold_x = []
+    for test, (fx, per) in zip(folds, pmap(fold_fit, folds), strict=True):
         fold_x.append(fx)
-        per = fit.model.terms(fx, data).unit_nll(data, w_test, units.unit_of, units.n_units)
         unit_nll[test] = per[test]
     return CVScore(unit_nll, fold_x)
 
@@ -594,10 +598,11 @@ def select(
         offered = [n for n in candidates if n not in current.model.names]
         if "ar1" in offered and not autocorrelated(current, data):
             offered.remove("ar1")
-        cands = [
-            fit_candidate((*current.model.names, n), n, current, maxiter=QUICK_ITER)
-            for n in offered
-        ]
+
+        def screen(n: str, ref: Fit = current) -> Candidate:
+            return fit_candidate((*ref.model.names, n), n, ref, maxiter=QUICK_ITER)
+
+        cands = pmap(screen, offered)  # independent fits: on every core
 
         def contender(c: Candidate, top: float, slack: float = 1.0) -> bool:
             behind = top - c.insample_gain_nats

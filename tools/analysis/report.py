@@ -9,6 +9,7 @@ import numpy as np
 
 from tools.analysis.core import AnalysisResult
 from tools.analysis.diagnostics import Binned
+from tools.analysis.parallel import pmap
 from tools.analysis.schema import AnalysisOut, EffectReport, Indistinguishable, RejectedEffect
 
 
@@ -388,7 +389,11 @@ def write_report(
 ) -> None:
     report_dir.mkdir(parents=True, exist_ok=True)
     if plots:
-        plot_residuals(res, report_dir / "residuals.png")
-        plot_noise(res, report_dir / "noise.png")
-        plot_trajectories(res, report_dir / "trajectories.png")
+        _plt()  # imported once, before the figures are shared between processes
+        figures = (
+            (plot_residuals, "residuals.png"),  # the largest first: the others fill the core
+            (plot_noise, "noise.png"),
+            (plot_trajectories, "trajectories.png"),
+        )
+        pmap(lambda fig: fig[0](res, report_dir / fig[1]), figures)
     (report_dir / "report.md").write_text(markdown(res, out), encoding="utf-8")
