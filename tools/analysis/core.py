@@ -31,7 +31,7 @@ from tools.analysis.fit import (
     select,
 )
 from tools.analysis.model import Model, nll_terms
-from tools.analysis.parallel import in_parent
+from tools.analysis.parallel import in_parent, pmap
 from tools.analysis.replicates import parallel_bootstrap
 from tools.analysis.schema import EffectReport, Metrics, Noise, Scheme, Unexplained
 
@@ -421,8 +421,14 @@ def analyze(
     )
     _, base_resid = plant_innovations(base_plant, data)
     ext_resid = final.model.innovations(final.x, data)
-    diag_b = diagnose(base_resid, data, int(base_plant.phi != 0))
-    diag_e = _ext_diagnostics(final, data)
+    diag_b, diag_e = pmap(  # independent: one a core
+        lambda which: (
+            diagnose(base_resid, data, int(base_plant.phi != 0))
+            if which == "baseline"
+            else _ext_diagnostics(final, data)
+        ),
+        ["baseline", "extended"],
+    )
     noise_bins = noise_inconsistent(final.model, final.x, data, data.d_mm - data.u_mm)
     details = _explain(diag_e, rejections, sel, noise_bins)
     scheme = Scheme(

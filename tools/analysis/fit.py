@@ -365,29 +365,39 @@ def heldout_paths(
 ) -> HeldOutPaths:
     """Open-loop and simulated behaviour of each fold's plant on its held-out units; the
     simulation uses the same random numbers for every model (a paired comparison)."""
-    end = np.zeros(units.n_units)
-    sims, meas = [], []
     rng = np.random.default_rng(seed)
-    for test, plant in zip(folds, plants, strict=True):
+    seeds = [[rng.integers(1 << 31) for _ in range(SIM_REPEATS)] for _ in folds]
+
+    def fold_paths(k: int) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        test, plant = folds[k], plants[k]
         sel = units.weights(test) > 0
         det = deterministic_response(
             data.u_mm, data.v_mm_s, data.start_mm, plant.effects, data.layout, data.carried
         )
         per_unit = np.bincount(units.unit_of, weights=data.d_mm - det, minlength=units.n_units)
-        end[test] = per_unit[test]
         m = sel & data.moving
-        for _ in range(SIM_REPEATS):
+        sims = []
+        for s in seeds[k]:
             d_sim = simulate_runs(
                 plant,
                 data.u_mm,
                 data.v_mm_s,
                 data.start_mm,
                 data.layout,
-                np.random.default_rng(rng.integers(1 << 31)),
+                np.random.default_rng(s),
                 data.carried,
             )
             sims.append((d_sim - data.u_mm)[m])
-        meas.append((data.d_mm - data.u_mm)[m])
+        return per_unit[test], sims, (data.d_mm - data.u_mm)[m]
+
+    end = np.zeros(units.n_units)
+    sims, meas = [], []
+    for test, (end_k, sims_k, meas_k) in zip(
+        folds, pmap(fold_paths, range(len(folds))), strict=True
+    ):
+        end[test] = end_k
+        sims += sims_k
+        meas.append(meas_k)
     return HeldOutPaths(end, np.concatenate(sims), np.concatenate(meas))
 
 
@@ -623,11 +633,20 @@ def select(
             if not pool:
                 break
             top = max(c.insample_gain_nats for c in pool)
-            for i, c in enumerate(cands):
-                if c.name in out_now or c.name in full_done or not contender(c, top, slack=2.0):
-                    continue
+            todo = [
+                i
+                for i, c in enumerate(cands)
+                if c.name not in out_now
+                and c.name not in full_done
+                and contender(c, top, slack=2.0)
+            ]
+            fulls = pmap(
+                lambda c: optimise(c.fit.model, data, [c.fit.x], tol_nats=1e-3),
+                [cands[i] for i in todo],
+            )
+            for i, full in zip(todo, fulls, strict=True):
+                c = cands[i]
                 full_done.add(c.name)
-                full = optimise(c.fit.model, data, [c.fit.x], tol_nats=1e-3)
                 if full.nll < c.fit.nll:
                     gain = current.nll - full.nll
                     cands[i] = Candidate(c.name, full, None, gain, 0.0, gain)
@@ -703,11 +722,13 @@ def select(
     while changed and len(current.model.names) > len(start_effects):
         changed = False
         cur_paths: HeldOutPaths | None = None
-        for n in current.model.names:
-            if n in start_effects:
-                continue
-            rest = tuple(m for m in current.model.names if m != n)
-            c = fit_candidate(rest, n, current)
+
+        def without(n: str, ref: Fit = current) -> Candidate:
+            return fit_candidate(tuple(m for m in ref.model.names if m != n), n, ref)
+
+        names = [n for n in current.model.names if n not in start_effects]
+        # each fitted at once (one a core), then judged in turn
+        for n, c in zip(names, pmap(without, names), strict=True):
             score(c, cur_cv)
             assert c.cv is not None
             keep, z = paired_gain(c.cv, cur_cv)  # what keeping `n` gains over dropping it

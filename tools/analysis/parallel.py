@@ -15,6 +15,7 @@ serial. A map called inside a worker (or while one runs) is serial too.
 from __future__ import annotations
 
 import contextlib
+import gc
 import multiprocessing as mp
 import os
 import pickle
@@ -87,6 +88,9 @@ def pmap(fn: Callable[[T], R], items: Sequence[T], n_workers: int | None = None)
 
     sys.stdout.flush()
     sys.stderr.flush()
+    # the collector of a worker would touch every object it inherited, copying the pages
+    # they sit on: frozen, they are left out of its collections
+    gc.freeze()
     children: list[tuple[int, int]] = []  # (pid, read end of its pipe)
     _busy = True
     complete = False
@@ -100,11 +104,13 @@ def pmap(fn: Callable[[T], R], items: Sequence[T], n_workers: int | None = None)
                 _worker(share, w)
             os.close(w)
             children.append((pid, r))
+        gc.unfreeze()
         results: dict[int, Any] = share()
         for pid, r in children:
             results.update(_collect(pid, r))
         complete = True
     finally:
+        gc.unfreeze()
         _busy = False
         for pid, r in children:
             _reap(pid, r, kill=not complete)
