@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import argparse
 import time
+from functools import partial
 
 import numpy as np
 
+from tools.analysis.parallel import pmap
 from tools.bench import BenchResult
 
 NAME = "coverage"
@@ -50,7 +52,15 @@ def covered(name: str, key: str, truth: float, lo: float, hi: float) -> bool:
     return lo <= truth <= hi
 
 
-def one_log(name: str, rng: np.random.Generator, args: argparse.Namespace) -> dict[str, bool]:
+def draw(name: str, rng: np.random.Generator) -> tuple[dict[str, float], int, int]:
+    """One log's truth, its generator's seed and its bootstrap's, drawn in the bench's order."""
+    params = {k: float(rng.uniform(*r)) for k, r in FAMILIES[name].items()}
+    return params, int(rng.integers(1 << 31)), int(rng.integers(1 << 31))
+
+
+def one_log(
+    name: str, drawn: tuple[dict[str, float], int, int], args: argparse.Namespace
+) -> dict[str, bool]:
     from scipy import stats
 
     from tools.analysis.core import _canonical, _ci
@@ -59,14 +69,14 @@ def one_log(name: str, rng: np.random.Generator, args: argparse.Namespace) -> di
     from tools.analysis.hidden.generator import generate
     from tools.analysis.model import DataRanges, Model
 
-    params = {k: float(rng.uniform(*r)) for k, r in FAMILIES[name].items()}
-    cols = generate({name: params}, SIGMA_MM, args.runs, args.steps, int(rng.integers(1 << 31)))
+    params, log_seed, boot_seed = drawn
+    cols = generate({name: params}, SIGMA_MM, args.runs, args.steps, log_seed)
     data = StepData.from_columns(cols)
     model = Model.of((name,), DataRanges.of(data))
     base = fit_new(Model.of((), model.ranges), data, None, None)
     fit = fit_new(model, data, base, name)
     units = Units.of(data)
-    reps = bootstrap(fit, data, units, args.bootstrap, int(rng.integers(1 << 31)))
+    reps = bootstrap(fit, data, units, args.bootstrap, boot_seed)
     widen = float(stats.t.ppf(0.975, max(units.n_units - 1, 1)) / stats.norm.ppf(0.975))
     ci = _ci(fit, reps, widen)
     rep = _canonical(name, fit.model.split(fit.x)[name], ci[name])
@@ -80,6 +90,8 @@ def one_log(name: str, rng: np.random.Generator, args: argparse.Namespace) -> di
 
 
 def run(args: argparse.Namespace) -> BenchResult:
+    import tools.analysis.core  # noqa: F401  (imported once, before the workers fork)
+
     fams = [f.strip() for f in args.families.split(",") if f.strip()] or list(FAMILIES)
     bad = [f for f in fams if f not in FAMILIES]
     if bad:
@@ -89,8 +101,9 @@ def run(args: argparse.Namespace) -> BenchResult:
     for name in fams:
         t0 = time.perf_counter()
         hits: dict[str, list[bool]] = {}
-        for _ in range(args.logs):
-            for k, ok in one_log(name, rng, args).items():
+        logs = [draw(name, rng) for _ in range(args.logs)]  # the logs on every core
+        for out in pmap(partial(one_log, name, args=args), logs):
+            for k, ok in out.items():
                 hits.setdefault(k, []).append(ok)
         for k, h in hits.items():
             cov = float(np.mean(h))
