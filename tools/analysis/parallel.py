@@ -21,7 +21,6 @@ import os
 import pickle
 import signal
 import sys
-import traceback
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
@@ -123,7 +122,7 @@ def _worker(share: Callable[[], dict[int, Any]], w: int) -> None:
         try:
             payload = pickle.dumps(("ok", share()), protocol=pickle.HIGHEST_PROTOCOL)
         except BaseException as exc:  # handed to the parent, which raises it
-            payload = pickle.dumps(("error", exc, traceback.format_exc()))
+            payload = pickle.dumps(("error", exc))
         with os.fdopen(w, "wb") as f:
             f.write(payload)
     except BaseException:  # the parent reports a worker without results
