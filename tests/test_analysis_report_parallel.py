@@ -5,7 +5,10 @@ and runs serially where asked to, nested, or on one item."""
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 import time
 import zlib
 from pathlib import Path
@@ -25,6 +28,7 @@ from tools.analysis.replicates import parallel_bootstrap
 from tools.analysis.report import to_out, write_report
 
 pytestmark = pytest.mark.timeout(300)
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _report(tmp: Path, workers: str, monkeypatch: pytest.MonkeyPatch) -> dict[str, bytes]:
@@ -166,3 +170,23 @@ def test_bad_worker_count_is_one_line(raw: str, monkeypatch: pytest.MonkeyPatch)
     monkeypatch.setenv(parallel.WORKERS_ENV, raw)
     with pytest.raises(ValueError, match=parallel.WORKERS_ENV):
         parallel.workers()
+
+
+def test_critical_path_schedules_each_map_on_free_cores() -> None:
+    trace = {"serial_cpu_s": 1.0, "maps": [[3.0, 1.0, 1.0, 1.0], [0.5, 0.5], []]}
+    assert parallel.critical_path(trace, 1) == pytest.approx(8.0)
+    assert parallel.critical_path(trace, 2) == pytest.approx(1.0 + 3.0 + 0.5)
+
+
+def test_trace_is_written_when_the_process_ends(tmp_path: Path) -> None:
+    out = tmp_path / "trace.json"
+    code = (
+        "from tools.analysis.parallel import pmap; pmap(lambda i: sum(range(10**5 * i)), [1, 2, 3])"
+    )
+    env = {**os.environ, parallel.TRACE_ENV: str(out), parallel.WORKERS_ENV: "2"}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=ROOT, timeout=60)
+    trace = json.loads(out.read_text())
+    assert len(trace["maps"]) == 1 and len(trace["maps"][0]) == 3
+    assert all(cpu >= 0 for cpu in trace["maps"][0])
+    assert 0 <= trace["serial_cpu_s"] <= trace["process_cpu_s"]
+    assert parallel.critical_path(trace, 2) <= parallel.critical_path(trace, 1)

@@ -10,28 +10,39 @@ items' order, so the outcome never depends on which process ran what.
 `RCS_ANALYZE_WORKERS` sets the number of processes (1: the serial path in this process);
 without it, one per core this process may run on. Where `fork` is not available the map is
 serial. A map called inside a worker (or while one runs) is serial too.
+
+`RCS_ANALYZE_TRACE=PATH` writes, when the process ends, the CPU time of every item of every
+map and of the process itself (JSON): `critical_path` turns it into the wall time the run
+would take on free cores, a figure a machine that others share does not show.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import gc
+import heapq
+import json
 import multiprocessing as mp
 import os
 import pickle
 import signal
 import sys
+import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
 R = TypeVar("R")
 
 WORKERS_ENV = "RCS_ANALYZE_WORKERS"
+TRACE_ENV = "RCS_ANALYZE_TRACE"
 MAX_WORKERS = 8
 
 _busy = False  # a map is running in this process (a parent's or a worker's): nest serially
 _in_worker = False  # this process is a forked worker of a map
+_trace: list[list[tuple[float, bool]]] = []  # per map: (CPU s, run by the parent) per item
 
 
 def workers() -> int:
@@ -66,6 +77,44 @@ class WorkerError(RuntimeError):
 
 def pmap(fn: Callable[[T], R], items: Sequence[T], n_workers: int | None = None) -> list[R]:
     """`[fn(x) for x in items]`, the items shared between forked processes."""
+    if _busy or not os.environ.get(TRACE_ENV):
+        return _pmap(fn, items, n_workers)
+
+    def timed(x: T) -> tuple[R, float, bool]:
+        t0 = time.process_time()
+        out = fn(x)
+        return out, time.process_time() - t0, in_parent()
+
+    done = _pmap(timed, items, n_workers)
+    if not _trace:
+        atexit.register(_write_trace, Path(os.environ[TRACE_ENV]))
+    _trace.append([(cpu, parent) for _, cpu, parent in done])
+    return [out for out, _, _ in done]
+
+
+def _write_trace(path: Path) -> None:
+    parent_items = sum(cpu for m in _trace for cpu, parent in m if parent)
+    trace = {
+        "process_cpu_s": time.process_time(),
+        "serial_cpu_s": time.process_time() - parent_items,  # the parent's, outside the maps
+        "maps": [[cpu for cpu, _ in m] for m in _trace],
+    }
+    path.write_text(json.dumps(trace), encoding="utf-8")
+
+
+def critical_path(trace: dict[str, Any], cores: int) -> float:
+    """The wall time (s) of a traced run on `cores` free cores: its serial CPU, and each map's
+    items taken in order by whichever process is free first."""
+    total = float(trace["serial_cpu_s"])
+    for items in trace["maps"]:
+        free = [0.0] * max(1, cores)
+        for cpu in items:
+            heapq.heappush(free, heapq.heappop(free) + cpu)
+        total += max(free)
+    return total
+
+
+def _pmap(fn: Callable[[T], R], items: Sequence[T], n_workers: int | None) -> list[R]:
     global _busy, _in_worker
     n = min(workers() if n_workers is None else n_workers, len(items))
     if n <= 1 or _busy:

@@ -4,7 +4,8 @@ its wall time includes start-up and reading the CSV and its peak memory is its o
 The analysis runs on every core (its forked workers' CPU is counted in the CPU time); on a
 machine others share, a wall time says little alone: the load average is reported beside it,
 and `--serial` runs the one-process analysis (`RCS_ANALYZE_WORKERS=1`) after it on the same
-log, whose results must be the same."""
+log, whose results must be the same. Each run is traced (`RCS_ANALYZE_TRACE`): its critical
+path, the wall time it would take on free cores (`free_cores_wall_s`), is reported too."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from tools.analysis.parallel import WORKERS_ENV
+from tools.analysis.parallel import TRACE_ENV, WORKERS_ENV, critical_path
 from tools.bench import BenchResult
 
 NAME = "analyze"
@@ -58,10 +59,14 @@ class Timed:
     peak_rss_mib: float
     load_1min: float
     out: dict
+    trace: dict
 
 
 def _timed(cmd: list[str], workers: str) -> Timed:
-    env = {**os.environ, WORKERS_ENV: workers} if workers else dict(os.environ)
+    trace_path = Path(cmd[cmd.index("--json-out") + 1]).with_suffix(".trace.json")
+    env = {**os.environ, TRACE_ENV: str(trace_path)}
+    if workers:
+        env[WORKERS_ENV] = workers
     load = os.getloadavg()[0]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
@@ -73,7 +78,8 @@ def _timed(cmd: list[str], workers: str) -> Timed:
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     peak_mib = after.ru_maxrss / 1024.0  # Linux: KiB; the largest child so far
     out = json.loads(Path(cmd[cmd.index("--json-out") + 1]).read_text())
-    return Timed(workers or "auto", wall, cpu, peak_mib, load, out)
+    trace = json.loads(trace_path.read_text())
+    return Timed(workers or "auto", wall, cpu, peak_mib, load, out, trace)
 
 
 def run(args: argparse.Namespace) -> BenchResult:
@@ -114,6 +120,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         if args.serial:
             runs.append(_timed(cmd, "1"))
     main = runs[0]
+    n_workers = int(chosen) if chosen else workers()
     n = args.runs * args.steps
     found = ",".join(e["name"] for e in main.out["effects"])
     rows = [
@@ -125,6 +132,7 @@ def run(args: argparse.Namespace) -> BenchResult:
             "wall_s": r.wall_s,
             "cpu_s": r.cpu_s,
             "load_1min": r.load_1min,
+            "free_cores_wall_s": critical_path(r.trace, 1 if r.workers == "1" else n_workers),
             "peak_rss_mib": r.peak_rss_mib,
             "target_s": TARGET_S,
             "effects": ",".join(e["name"] for e in r.out["effects"]),
@@ -133,9 +141,11 @@ def run(args: argparse.Namespace) -> BenchResult:
     ]
     figures = {
         "steps": n,
-        "workers": int(chosen) if chosen else workers(),
+        "workers": n_workers,
         "wall_s": main.wall_s,
         "cpu_s": main.cpu_s,
+        "free_cores_wall_s": critical_path(main.trace, n_workers),
+        "one_core_wall_s": critical_path(main.trace, 1),
         "load_1min": main.load_1min,
         "peak_rss_mib": main.peak_rss_mib,
         "target_wall_s": TARGET_S,
