@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 import zlib
 from pathlib import Path
@@ -130,6 +131,22 @@ def test_pmap_keeps_order_and_uses_other_processes(
     for pair in nested:
         assert [v for v, _ in pair] == [pair[0][0]] * 2
         assert pair[0][1] == pair[1][1]  # a map inside a map: serial, in one process
+
+
+def test_pmap_serial_while_another_thread_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fork while another thread holds a lock (a logger's, an executor's) would leave the
+    child waiting on it for ever: with a second thread alive the map stays in this process."""
+    monkeypatch.setenv(parallel.WORKERS_ENV, "2")
+    release = threading.Event()
+    other = threading.Thread(target=release.wait, daemon=True)
+    other.start()
+    try:
+        assert parallel.workers() == 1
+        assert parallel.pmap(lambda _i: os.getpid(), [0, 1, 2]) == [os.getpid()] * 3
+    finally:
+        release.set()
+        other.join()
+    assert parallel.workers() == 2
 
 
 def test_pmap_serial_with_one_worker(monkeypatch: pytest.MonkeyPatch) -> None:

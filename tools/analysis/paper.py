@@ -510,6 +510,10 @@ def paper_markdown(out: PaperOut) -> str:
 def run_paper(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    # no monitor thread beside the bar: the analysis forks its workers only from a
+    # process without other threads (tools/analysis/parallel.py)
+    tqdm.monitor_interval = 0
+
     bar = tqdm(desc="calibrate", unit="fit", disable=args.no_progress, leave=False)
 
     def progress(msg: str) -> None:

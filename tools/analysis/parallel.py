@@ -9,7 +9,9 @@ items' order, so the outcome never depends on which process ran what.
 
 `RCS_ANALYZE_WORKERS` sets the number of processes (1: the serial path in this process);
 without it, one per core this process may run on. Where `fork` is not available the map is
-serial. A map called inside a worker (or while one runs) is serial too.
+serial, and so is it while other threads run in this process (a lock one of them holds at the
+fork would stay held in the child for ever). A map called inside a worker (or while one runs)
+is serial too.
 
 `RCS_ANALYZE_TRACE=PATH` writes, when the process ends, the CPU time of every item of every
 map and of the process itself (JSON): `critical_path` turns it into the wall time the run
@@ -28,6 +30,7 @@ import os
 import pickle
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -47,8 +50,8 @@ _trace: list[list[tuple[float, bool]]] = []  # per map: (CPU s, run by the paren
 
 def workers() -> int:
     """The number of processes a map uses: the environment's `RCS_ANALYZE_WORKERS`, else the
-    cores this process may run on; 1 where `fork` is not available."""
-    if "fork" not in mp.get_all_start_methods():
+    cores this process may run on; 1 where `fork` is not available or other threads run."""
+    if "fork" not in mp.get_all_start_methods() or threading.active_count() > 1:
         return 1
     raw = os.environ.get(WORKERS_ENV, "").strip()
     if raw:

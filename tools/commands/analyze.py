@@ -131,6 +131,10 @@ def analyze_steplog(
     all the same), raises `ValueError`."""
     from tqdm import tqdm
 
+    # no monitor thread beside the bar: the analysis forks its workers only from a
+    # process without other threads (tools/analysis/parallel.py)
+    tqdm.monitor_interval = 0
+
     from firmware_shims.world.plant import AXIS_UNITS, load_plant
     from protocol.steplog import read_steplog
     from tools.analysis.core import analyze
