@@ -39,6 +39,13 @@ HELD_OUT_FRACTION = 0.3
 #: epochs 0.0085 (34 s); batch 256, 300 epochs 0.0091; 2 × 32, batch 128, 150 epochs 0.0072 (50 s)
 CANDIDATE = {"residual": True, "lr": 3e-3, "hidden_n": 32, "batch_n": 128}
 EPOCHS_N = 150
+#: the residual of plant + learned differs from the candidate GRU in its batches (32) and a
+#: learning rate decayed to a tenth over them: a residual must be learnt to a fraction of the
+#: noise, where 150 epochs of 128 (1,650 steps of Adam at a constant 3e-3) left it 7–12 µm off
+#: the truth. Chosen on the "two-leads" robot's 2,000 recorded steps (σ 6.7 µm): held-out MAE
+#: 11.2 → 8.9 µm (the oracle's 6.0), off the noise-free truth on the validation's 3–5 mm steps
+#: 7.6 → 4.6 µm rms, and on a stroke's short last step 11.8 → 6.7 µm rms
+RESIDUAL = {"batch_n": 32, "lr_final_ratio": 0.1}
 #: the candidate kind "the extended plant plus a learned model of what it gets wrong"
 PLANT_GRU = "plant+gru"
 
@@ -240,7 +247,13 @@ def train_candidate(
             metrics["extended_plant"] = errors(plant_err + held.y, held.y)
             if kind in ("auto", PLANT_GRU):
                 combined_err, combined = train_residual(
-                    train, held, fitted, config, seed + 1, out.with_name("residual.onnx"), progress
+                    train,
+                    held,
+                    fitted,
+                    config.model_copy(update=RESIDUAL),
+                    seed + 1,
+                    out.with_name("residual.onnx"),
+                    progress,
                 )
                 metrics["plant_plus_learned"] = combined["held_out"]
     chosen_kind, kind_why = choose_kind(err, plant_err, kind, why_none, combined_err)

@@ -5,6 +5,7 @@ machine is shared)."""
 from __future__ import annotations
 
 import copy
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -77,6 +78,7 @@ def fit(
         xv, yv = _tensors(val_ds)
         tv = model.scaled_target(xv, yv)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    sched = _schedule(opt, config, math.ceil(len(x) / config.batch_n) * config.epochs_n)
     gen = torch.Generator().manual_seed(seed)
     history: list[dict[str, float]] = []
     t0 = time.perf_counter()
@@ -97,6 +99,8 @@ def fit(
             loss = torch.mean((model.raw(x[idx]) - target[idx]) ** 2)
             loss.backward()
             opt.step()
+            if sched is not None:
+                sched.step()
             total += loss.item() * len(idx)
         row = {"epoch": epoch + 1, "loss": total / len(x)}
         if xv is not None:
@@ -108,6 +112,20 @@ def fit(
         bar.set_postfix({k: f"{v:.4g}" for k, v in row.items() if k != "epoch"})
     model.eval()
     return FitResult(model, history, time.perf_counter() - t0)
+
+
+def _schedule(
+    opt: torch.optim.Optimizer, config: ModelConfig, batches_n: int
+) -> torch.optim.lr_scheduler.LambdaLR | None:
+    """The cosine decay of `config.lr_final_ratio`, stepped once a batch (None: constant)."""
+    r = config.lr_final_ratio
+    if r is None:
+        return None
+
+    def factor(k: int) -> float:
+        return r + (1.0 - r) * 0.5 * (1.0 + math.cos(math.pi * min(k / batches_n, 1.0)))
+
+    return torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
 def predict(model: StepResponseNet, ds: Dataset) -> np.ndarray:

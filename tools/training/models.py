@@ -14,7 +14,7 @@ from __future__ import annotations
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
 from torch import nn
 
 Arch = Literal["gru", "lstm"]
@@ -30,6 +30,20 @@ class ModelConfig(BaseModel):
     epochs_n: int = Field(default=20, ge=1, le=10000)
     val_fraction: float = Field(default=0.0, ge=0.0, lt=1.0)  # of the training split
     residual: bool = False
+    #: a cosine decay of the learning rate over the batches, from `lr` to `lr · lr_final_ratio`
+    #: (None: constant, the paper's). The noise of the last batches' steps stays in the weights
+    #: otherwise: a residual learnt at a constant 3e-3 was 7–12 µm off the truth on steps a
+    #: noise of 6.7 µm could have told to 1 µm (docs/compensation.md)
+    lr_final_ratio: float | None = Field(default=None, gt=0.0, le=1.0)
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        """Without a schedule the dump is what it was before the field (an artefact's metadata,
+        and so its model id, reproduce)."""
+        out: dict[str, object] = handler(self)
+        if out.get("lr_final_ratio") is None:
+            out.pop("lr_final_ratio", None)
+        return out
 
 
 #: the paper's reference configurations (section 4.3)
