@@ -446,7 +446,8 @@ LOOPBACK_SETS = (
     # differs by direction): a following error by design here (docs/compensation.md)
     "translation.following_error_mm=50",
     # the same for the rotation (`rcs calibrate --axis rotation`: a belt 3 % off drifts 22° over
-    # a 720° excitation run)
+    # a 720° excitation run; the slave's limit grows with the travel, 10° + 5 % of it, which
+    # holds such a belt, but the bench's belts add play and compliance to the drift)
     "rotation.following_error_deg=200",
 )
 
