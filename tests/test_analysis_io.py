@@ -1,4 +1,4 @@
-"""Issue 14: the step-log reader takes run labels and names any unreadable row in one line;
+"""The step-log reader takes run labels and names any unreadable row in one line;
 `rcs analyze` answers a missing file with one line and prints its summary with units."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 14: physics outside the library is not given a confident wrong cause.
+"""Physics outside the library is not given a confident wrong cause.
 
 The generators (tests/analysis_helpers.py `outside_log`) are written from their own formulas,
 not the library's. Required: an effect is reported as found only as an honest approximation
@@ -33,7 +33,7 @@ def test_outside_physics_is_unexplained_not_a_confident_wrong_cause(kind: str) -
 
 def test_a_candidate_at_its_bound_is_rejected_and_named() -> None:
     """A drive that clips every move at 2.5 mm: step saturation fits it only with its slope at
-    the bound of its range (1), as issue 14 saw. Not a confident cause: it is rejected with that
+    the bound of its range (1). Not a confident cause: it is rejected with that
     reason, and the structure is reported unexplained with it named as the closest effect."""
     res = analyze(
         StepData.from_columns(outside_log("move_limit", 40, 30, seed=310)), n_boot=0, seed=1

@@ -1,4 +1,4 @@
-"""Issue 14: the library's new physics (depth friction, drift, step grid, carry-over,
+"""The library's physics (depth friction, drift, step grid, carry-over,
 heteroscedastic spread) hidden in generated logs is named and recovered, alone and with old
 effects; runs recorded back to back carry the play state as the robot does."""
 

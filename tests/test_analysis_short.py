@@ -1,4 +1,4 @@
-"""Issue 14: short logs (1–3 runs) are analysed with cross-validation blocked within runs
+"""Short logs (1–3 runs) are analysed with cross-validation blocked within runs
 and a block bootstrap; the report says which scheme was used."""
 
 from __future__ import annotations

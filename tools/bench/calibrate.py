@@ -3,7 +3,7 @@ one, each a slave process on a made-up plant: before (the shipped model), after 
 candidate) and the oracle (the inversion of the true plant) on the paper's in-RCS validation,
 with the time per stage.
 
-Targets (issue 12): after calibration with ≤ 2,000 excitation steps, per-step max and
+Targets: after calibration with ≤ 2,000 excitation steps, per-step max and
 end-of-stroke max ≤ 1.2 × the oracle's on every robot; the whole loopback calibration
 ≤ 10 minutes on this machine.
 
