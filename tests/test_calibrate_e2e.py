@@ -51,7 +51,8 @@ def status(port: int, cwd: Path) -> dict:
     return json.loads(proc.stdout)
 
 
-@pytest.mark.heavy  # ~30 s here: a slave, calibrate, status, model
+@pytest.mark.heavy  # ~65 s here: a slave, calibrate (training the residual too), status, model
+@pytest.mark.timeout(300)  # its calibrate may take 240 s on a loaded machine
 def test_calibrate_deploys_without_restart_and_rollback_restores(tmp_path: Path) -> None:
     """A robot 4 % short with a saturation knee at 2 mm, stiction and backlash: the shipped
     model falls short on every step. The candidate is accepted and deployed into the running
@@ -97,6 +98,7 @@ def test_calibrate_deploys_without_restart_and_rollback_restores(tmp_path: Path)
 
 
 @pytest.mark.heavy  # ~20 s here: two slaves and calibrate
+@pytest.mark.timeout(300)  # its calibrate may take 240 s on a loaded machine
 def test_loopback_refuses_a_bad_candidate(tmp_path: Path) -> None:
     """`rcs calibrate --loopback`: a GRU candidate trained on a few dozen steps for one epoch is
     worse than the shipped model; it is refused, not deployed, and the report says so."""
@@ -149,6 +151,7 @@ def test_loopback_refuses_a_bad_plant_file_in_one_line(tmp_path: Path) -> None:
 
 
 @pytest.mark.heavy  # ~40 s here: a slave, calibrate, status, model
+@pytest.mark.timeout(300)  # its calibrate may take 240 s on a loaded machine
 def test_plant_plus_learned_on_a_world_robot_deploys_and_rolls_back(tmp_path: Path) -> None:
     """A robot with smooth hysteresis (world-only physics) beside the reference robot's library
     effects: the plant + learned residual candidate is one ONNX artefact, run by the running
