@@ -9,8 +9,13 @@ running slave — the translation's stages (pipeline.py) on the other axis.
     2 record       the runs as the rotation rows of a step log (`axis` "rotation")
     3 analyse      `rcs analyze --axis rotation` on them, in degrees (its search ranges follow
                    the log and the rotation's bounds): the rotation section
-    4 candidate    that section's inversion (kind "model"); the learned candidates (GRU,
-                   plant + GRU) are the translation's alone
+    4 candidate    the translation's training (train.py `train_candidate`) on the rotation
+                   rows: a GRU (the paper's model, its scaling fitted on the degrees) on 70 %
+                   of the runs against the inversion of the section the analysis fits on
+                   the same runs, judged on the other 30 %; the lower held-out mean |error|
+                   wins: the GRU (an ONNX artefact, kind "inverse" on the slave) or that
+                   section's inversion (kind "model", the section fitted on all the runs). No
+                   simulated data and no plant + learned residual: the translation's alone
     5 validate     the translation's in-RCS strokes scaled the same way (720° in 18–30° twists
                    at 30–96 °/s, both directions), held out from the excitation, on the slave
                    with the current rotation model and with the candidate; in loopback also on
@@ -43,6 +48,7 @@ from firmware_shims.world.plant import load_plant
 from protocol.messages import AckStatus, Axis, ModelAction, StepAck, StepMode
 from tools.calibrate.design import Design, Director, Limits, excitation
 from tools.calibrate.pipeline import (
+    METRIC_OF_KIND,
     ORACLE,
     CalibrationError,
     Options,
@@ -122,6 +128,56 @@ def paired(current: list[RunTrace], candidate: list[RunTrace]) -> dict[str, Any]
         "step_max": paired_better(a["step_max_mm"], b["step_max_mm"]),
         "end": paired_better(a["end_mm"], b["end_mm"]),
     }
+
+
+def train_rotation(steplog: Path, extended: Any, opts: Options) -> dict[str, Any]:
+    """Stage 4: the translation's `train_candidate` on the step log's rotation rows, the GRU's
+    artefact in WORK/candidate-rotation.onnx; `extended` (the analysis' plant file) only says
+    that a section was found, the one compared is fitted on the training runs. In loopback the
+    true plant's rotation section gives the held-out noise floor."""
+    from tools.calibrate.train import train_candidate
+
+    oracle = opts.oracle_plant.axis("rotation") if opts.oracle_plant else None
+    try:
+        return train_candidate(
+            steplog,
+            opts.work / "candidate-rotation.onnx",
+            opts.work,
+            extended=extended,
+            sim_steps_n=0,
+            epochs_n=opts.epochs_n,
+            seed=opts.seed,
+            oracle=oracle,
+            progress=opts.progress,
+            kind=opts.kind,
+            axis="rotation",
+        )
+    except ValueError as exc:
+        raise CalibrationError(f"rotation training: {exc}") from exc
+
+
+def kind_choice(training: dict[str, Any]) -> dict[str, Any]:
+    """Which candidate won on the held-out rotation runs, and by how much (degrees)."""
+    metrics = training["metrics"]
+    gru = metrics["test"]["mae_mm"]
+    plant = metrics.get("extended_plant", {}).get("mae_mm")
+    kind = training["kind"]
+    out: dict[str, Any] = {"kind": kind, "gru_mae_deg": gru, "plant_mae_deg": plant}
+    names = {"gru": "the GRU", "plant": "the plant inversion"}
+    if plant is None:
+        out["text"] = f"{names[kind]} ({training['kind_reason']})"
+        return out
+    won, lost = (gru, plant) if kind == "gru" else (plant, gru)
+    out["margin_deg"] = lost - won
+    figures = f"mean |error| GRU {gru:.4f} deg, plant inversion {plant:.4f} deg"
+    if lost < won:  # forced (`--kind`)
+        out["text"] = f"{names[kind]}, asked for ({figures}: {won - lost:.4f} deg worse)"
+    else:
+        ratio = f", {lost / won:.2f}× lower" if won > 0 else ""
+        out["text"] = (
+            f"{names[kind]} won on the held-out runs ({figures}: {lost - won:.4f} deg lower{ratio})"
+        )
+    return out
 
 
 def _done(ack: StepAck, what: str) -> StepAck:
@@ -331,11 +387,19 @@ def calibrate_rotation(target: Target, opts: Options, *, cross_runs_n: int = 4) 
     result["effects"], result["analysis"] = analysis["effects"], analysis
     if not analysis.get("plant"):
         raise CalibrationError(analysis.get("error") or "the analysis wrote no plant file")
-    data, model_id = _artefact(Path(analysis["plant"]), "rotation")
-    candidate = work / "candidate-rotation.plant"
-    candidate.write_bytes(data)
+    with _stage(opts, "training"):
+        training = train_rotation(steplog, load_plant(analysis["plant"]), opts)
+    if training["kind"] == "gru":
+        candidate = Path(training["path"])
+        data, model_id = _artefact(candidate, "rotation")
+    else:
+        data, model_id = _artefact(Path(analysis["plant"]), "rotation")
+        candidate = work / "candidate-rotation.plant"
+        candidate.write_bytes(data)
+    training["model_id"] = model_id
     result["model_id"] = model_id
-    result["training"] = {"kind": "plant", "model_id": model_id, "variant": "", "kind_reason": ""}
+    result["training"] = {k: v for k, v in training.items() if k != "data"}
+    result["choice"] = kind_choice(training)
     strokes = rotation_strokes(opts.validation_runs_n, opts.seed + 11)
     sets: dict[str, list[RunTrace]] = {}
     with _stage(opts, "validation"):
@@ -343,7 +407,9 @@ def calibrate_rotation(target: Target, opts: Options, *, cross_runs_n: int = 4) 
         meta = {
             "label": "rcs calibrate --axis rotation",
             "axis": "rotation",
-            "kind": "plant",
+            "kind": training["kind"],
+            "variant": training["variant"] if training["kind"] == "gru" else "",
+            "test_mae_mm": training["metrics"][METRIC_OF_KIND[training["kind"]]]["mae_mm"],
             "steps_recorded": result["steps_recorded"],
             "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
@@ -432,6 +498,8 @@ def summary_lines(result: dict[str, Any]) -> list[str]:
         )
     if result.get("cross_axis"):
         lines.append(f"  {result['cross_axis']['text']}")
+    if result.get("choice"):
+        lines.append(f"  candidate: {result['choice']['text']}")
     lines.append(
         f"rotation candidate {result['model_id']}: "
         f"{'accepted' if result['accepted'] else 'refused'}; active rotation model "

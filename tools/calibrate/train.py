@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import structlog
 
-from firmware_shims.world.plant import PlantSpec
+from firmware_shims.world.plant import AXIS_UNITS, PlantSpec
 from slave_daemon.compensation.features import FEATURES
 
 log = structlog.get_logger("calibrate.train")
@@ -64,14 +64,17 @@ def concat_datasets(a: Any, b: Any) -> Any:
     )
 
 
-def plant_on_runs(recorded: Path, run_keys: np.ndarray, seed: int) -> PlantSpec:
-    """`rcs analyze`'s extended plant fitted on some runs of the step log only (`run_keys`:
-    the training data set's run indices, i.e. positions in the sorted run labels)."""
+def plant_on_runs(
+    recorded: Path, run_keys: np.ndarray, seed: int, axis: str = "translation"
+) -> PlantSpec:
+    """`rcs analyze`'s extended plant fitted on some runs of the step log's `axis` rows only
+    (`run_keys`: the training data set's run indices, i.e. positions in the sorted run
+    labels), in the axis's unit at the top level."""
     from protocol.steplog import read_steplog
     from tools.analysis.core import analyze
     from tools.analysis.data import StepData
 
-    cols = read_steplog(recorded)
+    cols = read_steplog(recorded, axis=axis)
     labels = np.unique(cols["run"])
     keep = np.isin(cols["run"], labels[np.unique(run_keys)])
     data = StepData.from_columns({k: np.asarray(v)[keep] for k, v in cols.items()})
@@ -84,18 +87,21 @@ def choose_kind(
     kind: str,
     why_none: str = "",
     combined_err: np.ndarray | None = None,
+    unit: str = "mm",
 ) -> tuple[str, str]:
     """GRU, plant or plant + learned residual, by held-out mean |error| on the same steps
-    (`kind` "auto"), or forced (a forced plant + learned without one is the plant)."""
+    (`kind` "auto"), or forced (a forced plant + learned without one is the plant); the
+    figures in the axis's `unit`."""
     if plant_err is None:
         return "gru", why_none or "no extended plant"
     errs = {"gru": float(np.mean(np.abs(gru_err))), "plant": float(np.mean(np.abs(plant_err)))}
     figures = (
-        f"held-out mean |error| GRU {errs['gru']:.4f} mm, extended plant {errs['plant']:.4f} mm"
+        f"held-out mean |error| GRU {errs['gru']:.4f} {unit}, extended plant "
+        f"{errs['plant']:.4f} {unit}"
     )
     if combined_err is not None:
         errs[PLANT_GRU] = float(np.mean(np.abs(combined_err)))
-        figures += f", plant + learned residual {errs[PLANT_GRU]:.4f} mm"
+        figures += f", plant + learned residual {errs[PLANT_GRU]:.4f} {unit}"
     if kind != "auto":
         return (kind if kind in errs else "plant"), f"{kind} asked for ({figures})"
     return min(errs, key=lambda k: errs[k]), figures
@@ -169,9 +175,12 @@ def train_candidate(
     oracle: PlantSpec | None = None,
     progress: bool = True,
     kind: str = "auto",
+    axis: str = "translation",
 ) -> dict[str, Any]:
     """Write the GRU candidate's artefact to `out`; returns the training report, with the
-    candidate kind chosen on the held-out runs (`kind`: auto, or gru / plant forced)."""
+    candidate kind chosen on the held-out runs (`kind`: auto, or gru / plant forced).
+    `axis`: the step log's rows trained on, in its unit (the rotation's degrees: the scaling
+    inside the model is fitted on them); plant + learned residual is the translation's only."""
     import torch
 
     from tools.training.dataset import errors, load_steplogs, oracle_predictions, split_by_run
@@ -180,7 +189,7 @@ def train_candidate(
     from tools.training.models import PAPER_CONFIGS
 
     config = PAPER_CONFIGS["gru"].model_copy(update={**CANDIDATE, "epochs_n": epochs_n})
-    ds = load_steplogs([recorded])
+    ds = load_steplogs([recorded], axis=axis)
     if ds.n_runs < 2:
         raise ValueError(f"{recorded}: {ds.n_runs} run(s); a split by run needs at least two")
     tr_mask, held_mask = split_by_run(ds, HELD_OUT_FRACTION, seed)
@@ -239,13 +248,13 @@ def train_candidate(
     combined_err, combined = None, None
     if extended is not None and kind != "gru":
         try:
-            fitted = plant_on_runs(recorded, train.run_key, seed)
+            fitted = plant_on_runs(recorded, train.run_key, seed, axis)
         except ValueError as exc:  # e.g. too few moving steps in the training runs
             why_none = f"the analysis of the training runs failed: {exc}"
         else:
             plant_err = oracle_predictions(held, fitted) - held.y
             metrics["extended_plant"] = errors(plant_err + held.y, held.y)
-            if kind in ("auto", PLANT_GRU):
+            if kind in ("auto", PLANT_GRU) and axis == "translation":
                 combined_err, combined = train_residual(
                     train,
                     held,
@@ -256,7 +265,9 @@ def train_candidate(
                     progress,
                 )
                 metrics["plant_plus_learned"] = combined["held_out"]
-    chosen_kind, kind_why = choose_kind(err, plant_err, kind, why_none, combined_err)
+    chosen_kind, kind_why = choose_kind(
+        err, plant_err, kind, why_none, combined_err, AXIS_UNITS[axis]
+    )
     if oracle is not None:
         metrics["noise_floor"] = errors(oracle_predictions(held, oracle), held.y)
     training = {
@@ -280,6 +291,7 @@ def train_candidate(
         "exporter": f"torch.onnx legacy (dynamo=False), opset {OPSET}",
         "torch": torch.__version__,
         "origin": "rcs calibrate",
+        **({} if axis == "translation" else {"axis": axis, "unit": AXIS_UNITS[axis]}),
     }
     model_id = export(res.model, out, domain=data.domain(), training=training)
     diff = parity(res.model, out, held.x)

@@ -66,9 +66,13 @@ def _sha256(path: Path) -> str:
 
 
 def load_steplogs(
-    paths: list[str | os.PathLike[str]], displacement_column: str = "cmd_mm"
+    paths: list[str | os.PathLike[str]],
+    displacement_column: str = "cmd_mm",
+    axis: str = "translation",
 ) -> Dataset:
-    """Read step logs, keep each run's steps in order, and build windows within each run.
+    """Read one axis's rows of step logs (`axis`: translation by default, the rows a log
+    without axis columns holds; "rotation": its degrees, in the `_mm` fields), keep each run's
+    steps in order, and build windows within each run.
 
     The model must learn the response to what the drive was sent; in an uncompensated log the
     command and the sent step are the same, so `cmd_mm` (the paper's input) is used. A log
@@ -77,7 +81,7 @@ def load_steplogs(
     xs, ys, keys, us, vs, starts, sources = [], [], [], [], [], [], []
     next_key = 0
     for path in map(Path, paths):
-        cols = read_steplog(path)
+        cols = read_steplog(path, axis=axis)
         n = len(cols["run"])
         sources.append({"path": path.name, "sha256": _sha256(path), "rows": n})
         if n == 0:
@@ -108,7 +112,7 @@ def load_steplogs(
         starts.append(before)
         next_key += int(run_index[-1]) + 1
     if not ys:
-        raise ValueError(f"no steps in {[str(p) for p in paths]}")
+        raise ValueError(f"no {axis} steps in {[str(p) for p in paths]}")
     ds = Dataset(
         np.concatenate(xs),
         np.concatenate(ys),
