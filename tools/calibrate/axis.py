@@ -173,9 +173,9 @@ def kind_choice(training: dict[str, Any]) -> dict[str, Any]:
     if lost < won:  # forced (`--kind`)
         out["text"] = f"{names[kind]}, asked for ({figures}: {won - lost:.4f} deg worse)"
     else:
-        ratio = f", {lost / won:.2f}× lower" if won > 0 else ""
+        share = f" ({(lost - won) / lost:.0%})" if lost > 0 else ""
         out["text"] = (
-            f"{names[kind]} won on the held-out runs ({figures}: {lost - won:.4f} deg lower{ratio})"
+            f"{names[kind]} won on the held-out runs ({figures}: {lost - won:.4f} deg{share} lower)"
         )
     return out
 
