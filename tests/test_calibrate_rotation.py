@@ -129,8 +129,13 @@ def test_the_translation_is_calibrated_as_before_and_both_is_one_then_the_other(
 
 
 @pytest.mark.heavy
-@pytest.mark.timeout(180)  # ~40 s alone on one core; more on a loaded machine
-def test_a_small_rotation_calibration_deploys_a_model_that_beats_identity(tmp_path: Path) -> None:
+@pytest.mark.timeout(180)  # ~50 s alone on one core; more on a loaded machine
+@pytest.mark.parametrize("kind", ["auto", "gru"])
+def test_a_small_rotation_calibration_deploys_a_model_that_beats_identity(
+    tmp_path: Path, kind: str
+) -> None:
+    """Either candidate the choice makes (auto), and the GRU forced: the learned model goes
+    through the store and the rotation's slot as the plant does."""
     belt = belt_rotation_path()
     store = tmp_path / "store"
     opts = Options(
@@ -141,6 +146,7 @@ def test_a_small_rotation_calibration_deploys_a_model_that_beats_identity(tmp_pa
         analyze_bootstrap=4,
         progress=False,
         report_dir=tmp_path / "report",
+        kind=kind,
     )
     with loopback_slave(
         belt,
@@ -152,6 +158,10 @@ def test_a_small_rotation_calibration_deploys_a_model_that_beats_identity(tmp_pa
         res = calibrate_rotation(target, opts, cross_runs_n=2)
     assert res["steps_recorded"] <= 300 and res["unit"] == "deg"
     assert "scale" in {e["name"] for e in res["effects"]}, res["effects"]  # the belt's −2 %
+    trained = res["training"]
+    assert trained["kind"] == (kind if kind != "auto" else res["choice"]["kind"])
+    assert res["model_id"].startswith("gru-" if trained["kind"] == "gru" else "plant-")
+    assert "training" in res["stages_s"]
     # the rotation model is in the store, for the rotation, and active on its axis
     assert res["deployed"] and res["active_model_id_after"] == res["model_id"]
     meta = json.loads((store / "models" / f"{res['model_id']}.json").read_text())
@@ -162,4 +172,5 @@ def test_a_small_rotation_calibration_deploys_a_model_that_beats_identity(tmp_pa
     assert after["step_max_mm"] < 0.5 * before["step_max_mm"], (before, after)
     assert after["step_median_mm"] < 0.5 * before["step_median_mm"], (before, after)
     assert res["cross_axis"]["text"].startswith(("no cross-axis effect", "cross-axis effect"))
-    assert (tmp_path / "report" / "rotation.md").is_file()
+    report = (tmp_path / "report" / "rotation.md").read_text(encoding="utf-8")
+    assert f"candidate: {res['choice']['text']}" in report
