@@ -98,6 +98,7 @@ def test_the_choice_says_which_candidate_won_and_by_how_much() -> None:
     assert "asked for" in forced["text"] and "0.0500 deg worse" in forced["text"]
     alone = {"kind": "gru", "kind_reason": "no extended plant", "metrics": {"test": {"mae_mm": 1}}}
     assert kind_choice(alone)["text"] == "the GRU (no extended plant)"
+    assert kind_choice(alone, "gru")["text"] == "the GRU (asked for, not compared)"
     assert "margin_deg" not in kind_choice(alone)
 
 

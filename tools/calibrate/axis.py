@@ -156,8 +156,9 @@ def train_rotation(steplog: Path, extended: Any, opts: Options) -> dict[str, Any
         raise CalibrationError(f"rotation training: {exc}") from exc
 
 
-def kind_choice(training: dict[str, Any]) -> dict[str, Any]:
-    """Which candidate won on the held-out rotation runs, and by how much (degrees)."""
+def kind_choice(training: dict[str, Any], asked: str = "auto") -> dict[str, Any]:
+    """Which candidate won on the held-out rotation runs, and by how much (degrees); `asked`:
+    the kind asked for (`--kind gru` trains no plant to compare with)."""
     metrics = training["metrics"]
     gru = metrics["test"]["mae_mm"]
     plant = metrics.get("extended_plant", {}).get("mae_mm")
@@ -165,7 +166,8 @@ def kind_choice(training: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {"kind": kind, "gru_mae_deg": gru, "plant_mae_deg": plant}
     names = {"gru": "the GRU", "plant": "the plant inversion"}
     if plant is None:
-        out["text"] = f"{names[kind]} ({training['kind_reason']})"
+        why = "not compared" if asked == kind else training["kind_reason"]
+        out["text"] = f"{names[kind]} ({'asked for, ' if asked == kind else ''}{why})"
         return out
     won, lost = (gru, plant) if kind == "gru" else (plant, gru)
     out["margin_deg"] = lost - won
@@ -399,7 +401,7 @@ def calibrate_rotation(target: Target, opts: Options, *, cross_runs_n: int = 4) 
     training["model_id"] = model_id
     result["model_id"] = model_id
     result["training"] = {k: v for k, v in training.items() if k != "data"}
-    result["choice"] = kind_choice(training)
+    result["choice"] = kind_choice(training, opts.kind)
     strokes = rotation_strokes(opts.validation_runs_n, opts.seed + 11)
     sets: dict[str, list[RunTrace]] = {}
     with _stage(opts, "validation"):
