@@ -69,8 +69,8 @@ def test_hidden_case_once_wrong_is_right(name: str) -> None:
     assert verdict.right, verdict
 
 
-#: the rotation's cases (degrees, rotation rows): the belt alone and all four together
-ROTATION_FAST = ("rotation-play-0.5", "rotation-belt")
+#: a rotation case (degrees, rotation rows) in the suite; all six in `rcs bench hidden`
+ROTATION_FAST = ("rotation-play-0.5",)
 
 
 @pytest.mark.timeout(300)

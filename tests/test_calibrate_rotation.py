@@ -131,12 +131,11 @@ def test_the_translation_is_calibrated_as_before_and_both_is_one_then_the_other(
 
 @pytest.mark.heavy
 @pytest.mark.timeout(180)  # ~50 s alone on one core; more on a loaded machine
-@pytest.mark.parametrize("kind", ["auto", "gru"])
-def test_a_small_rotation_calibration_deploys_a_model_that_beats_identity(
-    tmp_path: Path, kind: str
-) -> None:
-    """Either candidate the choice makes (auto), and the GRU forced: the learned model goes
-    through the store and the rotation's slot as the plant does."""
+def test_a_small_rotation_calibration_deploys_a_model_that_beats_identity(tmp_path: Path) -> None:
+    """The candidate the choice makes goes through the store and the rotation's slot (the GRU's
+    artefact passing the store's rotation check is tested on the recorded log above; a run
+    with the GRU forced costs another ~40 s of the suite)."""
+    kind = "auto"
     belt = belt_rotation_path()
     store = tmp_path / "store"
     opts = Options(
