@@ -521,7 +521,8 @@ def run(args: argparse.Namespace) -> BenchResult:
     figures["actuator_step_mm"] = STEP_MM
     notes.append(
         "target ≤1.2× on the twins (the same noise step for step); 'met to 1 step': missed by "
-        f"less than one actuator step ({STEP_MM:.3f} mm, the read-back's resolution)"
+        f"less than one actuator step (the read-back's resolution: {STEP_MM:.3f} mm on the "
+        f"translation, {rotation_bench.ROTATION_STEP_DEG:.2f}° on the rotation)"
     )
     figures["wall_all_met"] = all(f["wall_met"] for f in figures["robots"].values())
     if belts:
